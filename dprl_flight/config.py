@@ -1,0 +1,468 @@
+"""One typed configuration with the paper's defaults in one place.
+
+Every parameter of DESIGN.md section 2 is a field below, grouped as the paper groups them. A config is
+loaded from TOML or YAML, overridden with ``group.key=value`` strings (the CLI's ``--set``), validated
+(an unknown key or a wrong type is an error naming the key), and saved beside every run's outputs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+
+class ConfigError(ValueError):
+    """A config file, override or value is wrong; the message names the key (and the file)."""
+
+
+# --------------------------------------------------------------------------------------------- groups
+
+
+@dataclass
+class WorldConfig:
+    """Obstacle world and task geometry (paper: 70 cylinders r 2.5 m h 15 m inside a 60 m circle)."""
+
+    generator: Literal["paper", "random"] = "paper"
+    """World generator used when no world file is given: `paper` (the paper's forest) or `random`."""
+    num_obstacles: int = 70
+    """Number of vertical cylinders."""
+    radius: tuple[float, float] = (2.5, 2.5)
+    """Cylinder radius range in metres (min, max); the paper uses a fixed 2.5 m."""
+    height: tuple[float, float] = (15.0, 15.0)
+    """Cylinder height range in metres (min, max); the paper uses a fixed 15 m."""
+    area_radius: float = 60.0
+    """Cylinder centres lie inside this circle around the origin (metres)."""
+    min_spacing: float = 2.0
+    """Minimum free gap between two cylinder surfaces (metres), so that the forest is flyable."""
+    start_keepout: float = 6.0
+    """No cylinder surface closer than this to the start position (metres)."""
+    bounds_x: tuple[float, float] = (-85.0, 85.0)
+    """Flight area along x (metres); leaving it ends the episode."""
+    bounds_y: tuple[float, float] = (-85.0, 85.0)
+    """Flight area along y (metres)."""
+    bounds_z: tuple[float, float] = (0.2, 15.0)
+    """Flight area along z (metres); below the lower bound counts as a ground crash."""
+    start: tuple[float, float, float] = (0.0, 0.0, 5.0)
+    """Start position (metres, world frame, z up)."""
+    goal_circle_radius: float = 65.0
+    """When a world has no fixed goal, each episode samples it on this circle at a random bearing."""
+    goal_height: float = 5.0
+    """Height of sampled goals (metres)."""
+
+
+@dataclass
+class CameraConfig:
+    """Level-mounted pinhole depth camera (paper/official code: HFOV 120 deg, 320x240 captured, 100x80 used)."""
+
+    width: int = 100
+    """Image width the policy sees (pixels)."""
+    height: int = 80
+    """Image height the policy sees (pixels)."""
+    hfov_deg: float = 120.0
+    """Horizontal field of view (degrees)."""
+    capture_width: int = 320
+    """Width of the simulated sensor; with `capture_height` it fixes the vertical FOV (square sensor pixels)."""
+    capture_height: int = 240
+    """Height of the simulated sensor (pixels)."""
+    render: Literal["direct", "resize"] = "direct"
+    """`direct`: cast one ray per output pixel (fast); `resize`: render at the capture size and resize
+    with area interpolation (the paper's pipeline, ~10x slower)."""
+    max_range: float = 50.0
+    """Depth beyond this is clipped to it (metres); the uint8 encoding maps 0 m -> 255, max_range -> 0."""
+
+    @property
+    def vfov_deg(self) -> float:
+        """Vertical FOV: the capture sensor's aspect with square pixels (104.8 deg for the defaults)."""
+        half = math.tan(math.radians(self.hfov_deg) / 2) * self.capture_height / self.capture_width
+        return math.degrees(2 * math.atan(half))
+
+
+@dataclass
+class NoiseConfig:
+    """Partial observability: depth and self-state noise (paper section 3.2, table 2)."""
+
+    salt_pepper: bool = True
+    """Depth stage 1: salt-and-pepper noise on."""
+    salt_pepper_p: float = 0.005
+    """Probability that a pixel is replaced by 0 or 255 (half each)."""
+    gaussian: bool = True
+    """Depth stage 2: additive Gaussian noise on (added in floating point, then clipped to 0..255)."""
+    gaussian_mean: float = 0.0
+    """Mean of the depth Gaussian noise (0..255 scale)."""
+    gaussian_sigma: float = 3.0
+    """Standard deviation of the depth Gaussian noise (0..255 scale)."""
+    motion_blur: bool = True
+    """Depth stage 3: horizontal box motion blur on."""
+    motion_blur_kernel: int = 3
+    """Motion-blur kernel length k_mb (pixels, odd)."""
+    state: bool = True
+    """Gaussian noise on every entry of the normalised self-state."""
+    state_sigma: float = 0.016
+    """Standard deviation of the self-state noise (on the [-1, 1] normalised scale)."""
+    state_clip: float = 5.0 / 127.5
+    """The self-state noise is clipped to +-this before it is added (official code: 5 on its 0..255 scale)."""
+
+
+@dataclass
+class DynamicsConfig:
+    """Light multirotor model: velocity and yaw-rate tracking with a first-order lag and an acceleration limit."""
+
+    dt: float = 0.1
+    """One action is held for this long (seconds)."""
+    substeps: int = 10
+    """Integration substeps per action."""
+    vxy_max: float = 3.0
+    """Horizontal velocity command range +-vxy_max (m/s)."""
+    vz_max: float = 2.0
+    """Vertical velocity command range +-vz_max (m/s)."""
+    yaw_rate_max: float = 0.3
+    """Yaw-rate command range +-yaw_rate_max (rad/s)."""
+    action_frame: Literal["heading", "world"] = "heading"
+    """`heading`: velocities in the yaw-rotated, gravity-aligned frame (x forward, y left, z up), rotated to the
+    world at the start of each action like an autopilot's BODY_NED setpoint; `world`: world-frame velocities."""
+    velocity_time_constant: float = 0.3
+    """First-order lag of the velocity response (seconds)."""
+    yaw_rate_time_constant: float = 0.15
+    """First-order lag of the yaw-rate response (seconds)."""
+    max_acceleration: float = 4.0
+    """Limit on the norm of the commanded-tracking acceleration (m/s^2)."""
+    max_yaw_acceleration: float = 2.0
+    """Limit on the yaw acceleration (rad/s^2)."""
+    latency: float = 0.0
+    """Command latency (seconds, < dt): the previous command holds for this long into each action."""
+
+
+@dataclass
+class RewardConfig:
+    """Equation 1 of the paper plus the sparse terminal rewards."""
+
+    eta_r: float = 5.0
+    """Weight of the progress reward r_e."""
+    eta_p: float = 0.5
+    """Weight of the path penalty p_p (distance to the start-goal line and height error)."""
+    eta_o: float = 1.0
+    """Weight of the obstacle penalty p_o."""
+    progress_form: Literal["metres", "per_goal_distance"] = "metres"
+    """`metres`: progress in metres clipped to +-1 per step (the official code; learns); `per_goal_distance`:
+    equation 1 as printed, progress divided by the start-goal distance d_g (hovering is a trap, DESIGN.md 3)."""
+    shaped_divisor: float | None = None
+    """The shaped sum is divided by this before clipping to [-1, 1]; None: 3 for `metres` (official code), 1 for
+    `per_goal_distance` (as printed)."""
+    line_scale: float = 10.0
+    """d_l is divided by this in p_p (metres)."""
+    height_scale: float = 5.0
+    """(z - z_g) is divided by this in p_p (metres)."""
+    safe_distance: float = 4.0
+    """d_s: the obstacle penalty starts below this distance to an obstacle surface (metres)."""
+    crash_distance: float = 1.0
+    """d_c: closer than this to an obstacle surface is a crash (metres)."""
+    obstacle_distance_source: Literal["map", "depth"] = "map"
+    """Where d_o comes from: `map` (privileged, exact) or `depth` (the noisy image the actor sees)."""
+    goal_reward: float = 10.0
+    """Reward of the step that reaches the goal (replaces the shaped reward)."""
+    crash_reward: float = -5.0
+    """Reward of the step that crashes or leaves the flight area (replaces the shaped reward)."""
+
+    @property
+    def divisor(self) -> float:
+        if self.shaped_divisor is not None:
+            return self.shaped_divisor
+        return 3.0 if self.progress_form == "metres" else 1.0
+
+
+@dataclass
+class EpisodeConfig:
+    """Episode ends."""
+
+    max_steps: int = 500
+    """Steps before truncation (a time limit: learners bootstrap through it)."""
+    accept_radius: float = 2.0
+    """Within this distance of the goal is a success (metres)."""
+    start_yaw: Literal["goal", "random"] = "goal"
+    """Initial heading: facing the goal, or uniform at random."""
+
+
+@dataclass
+class ObservationConfig:
+    """Normalisation of the 8-dim self-state [dx, dy, dz, vx, vy, vz, yaw deviation, yaw rate] to [-1, 1]."""
+
+    goal_scale: tuple[float, float, float] = (65.0, 65.0, 5.0)
+    """The goal offset (dx, dy, dz) is divided by these (metres); velocities by the action ranges."""
+    yaw_deviation_scale: float = math.pi / 2
+    """The yaw deviation to the goal bearing is divided by this and saturates at +-1 (radians)."""
+
+
+@dataclass
+class Config:
+    """Everything a simulation run needs; later groups (training, flight) are added by their issues."""
+
+    seed: int = 0
+    """Master seed: worlds, goals, noise and exploration derive from it."""
+    world: WorldConfig = field(default_factory=WorldConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    episode: EpisodeConfig = field(default_factory=EpisodeConfig)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+
+    def validate(self) -> "Config":
+        _check_values(self)
+        return self
+
+
+# Hardware-named camera presets (Aerial Gym style): `camera = "realsense_d435"` in a config file picks one.
+CAMERA_PRESETS: dict[str, CameraConfig] = {
+    "paper": CameraConfig(),
+    # Intel RealSense D435 depth stream: 87 x 58 deg, reliable to ~10 m.
+    "realsense_d435": CameraConfig(hfov_deg=87.0, capture_width=848, capture_height=480, max_range=10.0),
+    # OAK-D Pro W: 127 x 80 deg wide stereo, reliable to ~15 m.
+    "oak_d_pro_w": CameraConfig(hfov_deg=127.0, capture_width=1280, capture_height=800, max_range=15.0),
+}
+
+
+# --------------------------------------------------------------------------------- typed (de)serialising
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    """Return `value` as type `tp`, or raise ConfigError naming `key`. No silent conversions beyond int->float."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, key)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{key}: got {value!r}")
+    if origin is Literal:
+        if value not in args:
+            choices = ", ".join(repr(a) for a in args)
+            raise ConfigError(f"{key}: {value!r} is not one of {choices}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{key}: expected a list of {len(args)} values, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(f"{key}: expected {len(args)} values, got {len(value)} ({value!r})")
+        return tuple(_coerce(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{key}: expected a table of fields, got {value!r}")
+        return from_dict(tp, value, prefix=key + ".")
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: expected a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{key}: unsupported field type {_type_name(tp)}")
+
+
+def from_dict(cls: type, data: dict, prefix: str = "") -> Any:
+    """Build dataclass `cls` from a nested dict; unknown keys and wrong types raise ConfigError naming the key."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in names:
+            known = ", ".join(sorted(names))
+            raise ConfigError(f"unknown key {prefix}{key!s} (known here: {known})")
+        if cls is Config and key == "camera" and isinstance(value, str):
+            if value not in CAMERA_PRESETS:
+                raise ConfigError(f"camera: unknown preset {value!r} (presets: {', '.join(CAMERA_PRESETS)})")
+            kwargs[key] = dataclasses.replace(CAMERA_PRESETS[value])
+            continue
+        kwargs[key] = _coerce(value, hints[key], prefix + key)
+    return cls(**kwargs)
+
+
+def to_dict(obj: Any) -> dict:
+    """Plain nested dict of a dataclass (tuples as lists), for TOML/JSON."""
+    out = {}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = to_dict(value)
+        elif isinstance(value, tuple):
+            out[f.name] = list(value)
+        else:
+            out[f.name] = value
+    return out
+
+
+def _check_values(cfg: Config) -> None:
+    """Range checks that types alone cannot express."""
+
+    def need(cond: bool, key: str, msg: str) -> None:
+        if not cond:
+            raise ConfigError(f"{key}: {msg}")
+
+    w, c, n, d, r, e = cfg.world, cfg.camera, cfg.noise, cfg.dynamics, cfg.reward, cfg.episode
+    need(w.num_obstacles >= 0, "world.num_obstacles", "must be >= 0")
+    for key, (lo, hi) in (("world.radius", w.radius), ("world.height", w.height)):
+        need(0 < lo <= hi, key, f"need 0 < min <= max, got {lo}, {hi}")
+    for key, (lo, hi) in (("world.bounds_x", w.bounds_x), ("world.bounds_y", w.bounds_y), ("world.bounds_z", w.bounds_z)):
+        need(lo < hi, key, f"need min < max, got {lo}, {hi}")
+    need(c.width > 0 and c.height > 0, "camera.width/height", "must be positive")
+    need(0 < c.hfov_deg < 180, "camera.hfov_deg", "must be in (0, 180)")
+    need(c.max_range > 0, "camera.max_range", "must be positive")
+    need(c.capture_width >= c.width and c.capture_height >= c.height, "camera.capture_width/height",
+         "the capture size must be at least the output size")
+    need(0 <= n.salt_pepper_p <= 1, "noise.salt_pepper_p", "must be in [0, 1]")
+    need(n.gaussian_sigma >= 0, "noise.gaussian_sigma", "must be >= 0")
+    need(n.motion_blur_kernel >= 1 and n.motion_blur_kernel % 2 == 1, "noise.motion_blur_kernel", "must be odd and >= 1")
+    need(n.state_sigma >= 0 and n.state_clip >= 0, "noise.state_sigma/state_clip", "must be >= 0")
+    need(d.dt > 0, "dynamics.dt", "must be positive")
+    need(d.substeps >= 1, "dynamics.substeps", "must be >= 1")
+    for key in ("vxy_max", "vz_max", "yaw_rate_max", "velocity_time_constant", "yaw_rate_time_constant",
+                "max_acceleration", "max_yaw_acceleration"):
+        need(getattr(d, key) > 0, f"dynamics.{key}", "must be positive")
+    need(0 <= d.latency < d.dt, "dynamics.latency", f"must be in [0, dt={d.dt})")
+    need(r.safe_distance > r.crash_distance >= 0, "reward.safe_distance", "need safe_distance > crash_distance >= 0")
+    need(r.shaped_divisor is None or r.shaped_divisor > 0, "reward.shaped_divisor", "must be positive")
+    need(e.max_steps >= 1, "episode.max_steps", "must be >= 1")
+    need(e.accept_radius > 0, "episode.accept_radius", "must be positive")
+    need(all(s > 0 for s in cfg.observation.goal_scale), "observation.goal_scale", "must be positive")
+
+
+# ------------------------------------------------------------------------------------------ file I/O
+
+
+def _read_mapping(path: Path) -> dict:
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".toml":
+            data = tomllib.loads(text)
+        elif suffix in (".yaml", ".yml"):
+            import yaml
+
+            data = yaml.safe_load(text) or {}
+        elif suffix == ".json":
+            data = json.loads(text)
+        else:
+            raise ConfigError(f"{path}: unknown config format {suffix!r} (use .toml, .yaml or .json)")
+    except ConfigError:
+        raise
+    except Exception as exc:  # parser errors differ per format; all are the user's file
+        raise ConfigError(f"{path}: not valid {suffix[1:].upper()}: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a table of groups")
+    return data
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """`reward.eta_r=5` -> (['reward', 'eta_r'], 5); the value is read as TOML, else taken as a string."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected key=value, e.g. reward.eta_r=5")
+    key, raw = text.split("=", 1)
+    key, raw = key.strip(), raw.strip()
+    if not key:
+        raise ConfigError(f"--set {text!r}: empty key")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.split("."), value
+
+
+def _merge(base: dict, path: list[str], value: Any) -> None:
+    node = base
+    for part in path[:-1]:
+        node = node.setdefault(part, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"{'.'.join(path)}: {part} is a value, not a group")
+    node[path[-1]] = value
+
+
+def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = (), cls: type = Config) -> Any:
+    """Defaults <- the file (TOML/YAML/JSON) <- `key=value` overrides; validated. Errors name the key and file."""
+    data: dict = to_dict(cls())
+    if path is not None:
+        path = Path(path)
+        file_data = _read_mapping(path)
+        try:
+            from_dict(cls, file_data)  # names unknown keys / wrong types against the file
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
+        data = _deep_update(data, file_data)
+    for text in overrides:
+        keys, value = parse_override(text)
+        _merge(data, keys, value)
+        try:
+            from_dict(cls, data)
+        except ConfigError as exc:
+            raise ConfigError(f"--set {text}: {exc}") from None
+    cfg = from_dict(cls, data)
+    cfg.validate()
+    return cfg
+
+
+def _deep_update(base: dict, new: dict) -> dict:
+    out = dict(base)
+    for key, value in new.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_update(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _drop_none(d: dict) -> dict:
+    return {k: (_drop_none(v) if isinstance(v, dict) else v) for k, v in d.items() if v is not None}
+
+
+def save_config(cfg: Any, path: str | Path) -> Path:
+    """Write the resolved config as TOML (None fields, which mean 'derived', are omitted)."""
+    import tomli_w
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(tomli_w.dumps(_drop_none(to_dict(cfg))))
+    tmp.replace(path)
+    return path
+
+
+def config_hash(cfg: Any) -> str:
+    """Short stable hash of the resolved config (for run ids and the ONNX contract)."""
+    import hashlib
+
+    blob = json.dumps(to_dict(cfg), sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:12]
