@@ -1,0 +1,404 @@
+"""Obstacle worlds: vertical cylinders in a bounded flight area, their JSON files, and their generators.
+
+A world file is one JSON object (DESIGN.md section 4)::
+
+    {"cylinders": [[x, y, radius, height], ...],
+     "bounds": {"x": [lo, hi], "y": [lo, hi], "z": [lo, hi]},
+     "start": [x, y, z], "goal": [x, y, z] or null, "name": "optional"}
+
+Every error is a WorldError whose message names the source (file path or "<memory>") and the entry.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from dprl_flight.config import WorldConfig
+
+__all__ = [
+    "WorldError",
+    "World",
+    "world_from_dict",
+    "world_to_dict",
+    "load_world",
+    "save_world",
+    "validate_world",
+    "sample_goal",
+    "generate_world",
+    "generate_worlds",
+    "GENERATORS",
+]
+
+GENERATORS = ("paper", "random")
+
+_TOP_KEYS = ("name", "cylinders", "bounds", "start", "goal")
+_AXES = ("x", "y", "z")
+_CYL_FIELDS = ("x", "y", "radius", "height")
+# Candidates drawn per cylinder before giving up; the paper's forest fills ~25 % of its disc, so this is ample.
+_BATCH = 128
+_MAX_TRIES_PER_CYLINDER = 80 * _BATCH
+_MAX_GOAL_TRIES = 1000
+
+
+class WorldError(ValueError):
+    """A world file, dict or generator request is wrong; the message names the source and the entry."""
+
+
+@dataclass(eq=False)  # arrays make the generated __eq__ ambiguous; ours compares values exactly
+class World:
+    """Vertical cylinders standing on z=0, the flight-area box, the start and an optional fixed goal."""
+
+    cylinders: np.ndarray
+    bounds: np.ndarray
+    start: np.ndarray
+    goal: np.ndarray | None = None
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        # Copies, so a World never aliases the caller's (or another World's) arrays.
+        self.cylinders = np.array(self.cylinders, dtype=np.float64)
+        if self.cylinders.size == 0:
+            self.cylinders = self.cylinders.reshape(0, 4)
+        self.bounds = np.array(self.bounds, dtype=np.float64)
+        self.start = np.array(self.start, dtype=np.float64)
+        if self.goal is not None:
+            self.goal = np.array(self.goal, dtype=np.float64)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, World):
+            return NotImplemented
+        if (self.goal is None) != (other.goal is None):
+            return False
+        return (
+            self.name == other.name
+            and np.array_equal(self.cylinders, other.cylinders)
+            and np.array_equal(self.bounds, other.bounds)
+            and np.array_equal(self.start, other.start)
+            and (self.goal is None or np.array_equal(self.goal, other.goal))
+        )
+
+    __hash__ = None  # mutable arrays
+
+    def nearest_obstacle(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distance (N,) from each point (N, 3) to the nearest solid cylinder, and its index (N,); -1/inf if none."""
+        pts = _as_points(points)
+        n = pts.shape[0]
+        if len(self.cylinders) == 0:
+            return np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
+        dist = _solid_distance(pts, self.cylinders)  # (N, K)
+        index = np.argmin(dist, axis=1)
+        return dist[np.arange(n), index], index.astype(np.int64)
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """Bool (N,): each point (N, 3) lies inside the bounds box, boundary included."""
+        pts = _as_points(points)
+        return np.all((pts >= self.bounds[:, 0]) & (pts <= self.bounds[:, 1]), axis=1)
+
+
+def _as_points(points: Any) -> np.ndarray:
+    pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {np.shape(points)}")
+    return pts
+
+
+def _solid_distance(pts: np.ndarray, cyl: np.ndarray) -> np.ndarray:
+    """(N, K) Euclidean distance from points to the finite solid cylinders [x, y, r, h] on the ground."""
+    dxy = np.hypot(pts[:, None, 0] - cyl[None, :, 0], pts[:, None, 1] - cyl[None, :, 1])
+    radial = np.maximum(dxy - cyl[None, :, 2], 0.0)
+    z = pts[:, None, 2]
+    above = np.maximum(z - cyl[None, :, 3], 0.0)
+    below = np.maximum(-z, 0.0)  # the solid is z in [0, h]; the ground itself is not an obstacle here
+    return np.sqrt(radial**2 + above**2 + below**2)
+
+
+# ------------------------------------------------------------------------------------------ validation
+
+
+def _fail(source: str, entry: str, msg: str) -> WorldError:
+    return WorldError(f"{source}: {entry}: {msg}")
+
+
+def _number(value: Any, source: str, entry: str) -> float:
+    # bool is an int subclass in Python; `true` as a coordinate is always a mistake.
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _fail(source, entry, f"expected a number, got {value!r}")
+    out = float(value)
+    if not math.isfinite(out):
+        raise _fail(source, entry, f"expected a finite number, got {value!r}")
+    return out
+
+
+def _vector(value: Any, n: int, source: str, entry: str, what: str) -> list[float]:
+    if not isinstance(value, (list, tuple)) or len(value) != n:
+        raise _fail(source, entry, f"expected {what} ({n} numbers), got {value!r}")
+    return [_number(v, source, f"{entry}[{i}]") for i, v in enumerate(value)]
+
+
+def world_from_dict(data: dict, source: str = "<memory>") -> World:
+    """Build and validate a World from the JSON form; errors name `source` and the entry."""
+    if not isinstance(data, dict):
+        raise WorldError(f"{source}: the top level must be an object, got {type(data).__name__}")
+    for key in data:
+        if key not in _TOP_KEYS:
+            raise _fail(source, str(key), f"unknown key (known: {', '.join(_TOP_KEYS)})")
+
+    name = data.get("name", "")
+    if not isinstance(name, str):
+        raise _fail(source, "name", f"expected a string, got {name!r}")
+
+    raw_cyl = data.get("cylinders", [])
+    if not isinstance(raw_cyl, list):
+        raise _fail(source, "cylinders", f"expected a list of [x, y, radius, height], got {raw_cyl!r}")
+    rows = []
+    for i, row in enumerate(raw_cyl):
+        entry = f"cylinders[{i}]"
+        if not isinstance(row, (list, tuple)) or len(row) != 4:
+            raise _fail(source, entry, f"expected [x, y, radius, height], got {row!r}")
+        rows.append([_number(v, source, f"{entry}.{f}") for f, v in zip(_CYL_FIELDS, row)])
+
+    if "bounds" not in data:
+        raise _fail(source, "bounds", 'missing (expected {"x": [lo, hi], "y": [lo, hi], "z": [lo, hi]})')
+    raw_b = data["bounds"]
+    if not isinstance(raw_b, dict):
+        raise _fail(source, "bounds", f'expected {{"x": [lo, hi], "y": [lo, hi], "z": [lo, hi]}}, got {raw_b!r}')
+    for key in raw_b:
+        if key not in _AXES:
+            raise _fail(source, f"bounds.{key}", "unknown axis (known: x, y, z)")
+    bounds = []
+    for axis in _AXES:
+        if axis not in raw_b:
+            raise _fail(source, f"bounds.{axis}", "missing")
+        bounds.append(_vector(raw_b[axis], 2, source, f"bounds.{axis}", "[lo, hi]"))
+
+    if "start" not in data:
+        raise _fail(source, "start", "missing (expected [x, y, z])")
+    start = _vector(data["start"], 3, source, "start", "[x, y, z]")
+    goal = data.get("goal")
+    if goal is not None:
+        goal = _vector(goal, 3, source, "goal", "[x, y, z] or null")
+
+    world = World(
+        cylinders=np.array(rows, dtype=np.float64).reshape(-1, 4),
+        bounds=np.array(bounds),
+        start=np.array(start),
+        goal=None if goal is None else np.array(goal),
+        name=name,
+    )
+    return validate_world(world, source)
+
+
+def validate_world(world: World, source: str = "<memory>") -> World:
+    """Check shapes, finiteness and geometry; return `world` unchanged or raise WorldError."""
+    cyl = np.asarray(world.cylinders)
+    if cyl.ndim != 2 or cyl.shape[1] != 4:
+        raise _fail(source, "cylinders", f"expected shape (K, 4), got {cyl.shape}")
+    for j, field in enumerate(_CYL_FIELDS):
+        bad = np.flatnonzero(~np.isfinite(cyl[:, j]))
+        if bad.size:
+            i = int(bad[0])
+            raise _fail(source, f"cylinders[{i}]", f"{field} must be finite, got {cyl[i, j]!r}")
+    for j, field in ((2, "radius"), (3, "height")):
+        bad = np.flatnonzero(cyl[:, j] <= 0)
+        if bad.size:
+            i = int(bad[0])
+            raise _fail(source, f"cylinders[{i}]", f"{field} must be > 0, got {float(cyl[i, j])!r}")
+
+    b = np.asarray(world.bounds)
+    if b.shape != (3, 2):
+        raise _fail(source, "bounds", f"expected shape (3, 2), got {b.shape}")
+    for k, axis in enumerate(_AXES):
+        lo, hi = float(b[k, 0]), float(b[k, 1])
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise _fail(source, f"bounds.{axis}", f"must be finite, got [{lo!r}, {hi!r}]")
+        if lo >= hi:
+            raise _fail(source, f"bounds.{axis}", f"need lo < hi, got [{lo!r}, {hi!r}]")
+
+    for entry, point in (("start", world.start), ("goal", world.goal)):
+        if point is None:
+            if entry == "start":
+                raise _fail(source, "start", "missing")
+            continue
+        p = np.asarray(point)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise _fail(source, entry, f"expected 3 finite numbers [x, y, z], got {p.tolist()!r}")
+        if not world.contains(p)[0]:
+            raise _fail(source, entry, f"{p.tolist()} lies outside the bounds {b.tolist()}")
+        dist, idx = world.nearest_obstacle(p)
+        if dist[0] <= 0:
+            raise _fail(source, entry, f"{p.tolist()} lies inside cylinders[{int(idx[0])}] {cyl[idx[0]].tolist()}")
+    if not isinstance(world.name, str):
+        raise _fail(source, "name", f"expected a string, got {world.name!r}")
+    return world
+
+
+# -------------------------------------------------------------------------------------------- file I/O
+
+
+def world_to_dict(world: World) -> dict:
+    """The JSON form of DESIGN.md section 4 (plain lists and floats); "name" only when set."""
+    out: dict[str, Any] = {}
+    if world.name:
+        out["name"] = world.name
+    out["cylinders"] = [[float(v) for v in row] for row in np.asarray(world.cylinders).reshape(-1, 4)]
+    out["bounds"] = {axis: [float(v) for v in row] for axis, row in zip(_AXES, np.asarray(world.bounds))}
+    out["start"] = [float(v) for v in world.start]
+    out["goal"] = None if world.goal is None else [float(v) for v in world.goal]
+    return out
+
+
+def _dumps(data: dict) -> str:
+    # One cylinder per line: readable and diffable, where indent=2 would spend 6 lines per cylinder.
+    # allow_nan=False: a non-finite number must fail here, before any file is touched.
+    def dump(v: Any) -> str:
+        return json.dumps(v, allow_nan=False)
+
+    parts = []
+    for key, value in data.items():
+        if key == "cylinders" and value:
+            rows = ",\n".join("    " + dump(row) for row in value)
+            parts.append(f'  "cylinders": [\n{rows}\n  ]')
+        elif key == "bounds":
+            axes = ",\n".join(f"    {dump(a)}: {dump(v)}" for a, v in value.items())
+            parts.append(f'  "bounds": {{\n{axes}\n  }}')
+        else:
+            parts.append(f"  {dump(key)}: {dump(value)}")
+    return "{\n" + ",\n".join(parts) + "\n}\n"
+
+
+def load_world(path: str | os.PathLike) -> World:
+    """Read and validate a JSON world file; the name defaults to the file stem."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise WorldError(f"{path}: no such world file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise WorldError(f"{path}: cannot read ({exc})") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise WorldError(f"{path}: not valid JSON: {exc}") from None
+    world = world_from_dict(data, source=str(path))
+    if not world.name:
+        world.name = path.stem
+    return world
+
+
+def save_world(world: World, path: str | os.PathLike) -> Path:
+    """Validate, then write pretty JSON atomically (temp file + os.replace); returns the path."""
+    path = Path(path)
+    validate_world(world, source=str(path))
+    text = _dumps(world_to_dict(world))  # serialise fully before touching the filesystem
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        # mkstemp makes the file 0600; give it the mode a plain open() would (or the replaced file's).
+        os.chmod(tmp, path.stat().st_mode & 0o7777 if path.exists() else 0o666 & ~_umask())
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+# ------------------------------------------------------------------------------------------ sampling
+
+
+def sample_goal(
+    world: World, rng: np.random.Generator, circle_radius: float, height: float, clearance: float = 0.0
+) -> np.ndarray:
+    """world.goal if fixed, else a point on the circle of `circle_radius` around the origin at a uniform bearing.
+
+    Bearings whose goal lies within `clearance` of a cylinder (by default: inside one) are redrawn, since the
+    "random" family may put cylinders on the circle; in the paper's world the circle is free and one draw is used.
+    """
+    if world.goal is not None:
+        return world.goal.copy()
+    for _ in range(_MAX_GOAL_TRIES):
+        bearing = rng.uniform(0.0, 2.0 * math.pi)
+        goal = np.array([circle_radius * math.cos(bearing), circle_radius * math.sin(bearing), float(height)])
+        if world.nearest_obstacle(goal)[0][0] > clearance:
+            return goal
+    raise WorldError(
+        f"{world.name or '<memory>'}: goal: no free point on the {circle_radius} m circle at height {height} "
+        f"(clearance {clearance}) after {_MAX_GOAL_TRIES} bearings"
+    )
+
+
+def generate_world(generator: str, seed: int, cfg: WorldConfig) -> World:
+    """A seeded cylinder forest: "paper" (centres in a disc) or "random" (centres in a square); goal None."""
+    if generator not in GENERATORS:
+        raise WorldError(f"generator: unknown {generator!r} (choices: {', '.join(GENERATORS)})")
+    name = f"{generator}-seed{seed}"
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise _fail(name, "seed", f"expected an integer >= 0, got {seed!r}")
+    n = cfg.num_obstacles
+    if n < 0:
+        raise _fail(name, "num_obstacles", f"must be >= 0, got {n}")
+    for key, (lo, hi) in (("radius", cfg.radius), ("height", cfg.height)):
+        if not 0 < lo <= hi:
+            raise _fail(name, key, f"need 0 < min <= max, got ({lo}, {hi})")
+
+    rng = np.random.default_rng(seed)
+    a = float(cfg.area_radius)
+    start = np.asarray(cfg.start, dtype=np.float64)
+    placed = np.empty((0, 4))
+    for i in range(n):
+        for _ in range(_MAX_TRIES_PER_CYLINDER // _BATCH):
+            if generator == "paper":
+                # sqrt of a uniform radius: uniform density over the disc's area, not crowded at the centre.
+                rho = a * np.sqrt(rng.uniform(0.0, 1.0, _BATCH))
+                phi = rng.uniform(0.0, 2.0 * math.pi, _BATCH)
+                xy = np.stack([rho * np.cos(phi), rho * np.sin(phi)], axis=1)
+            else:
+                xy = rng.uniform(-a, a, (_BATCH, 2))
+            r = rng.uniform(cfg.radius[0], cfg.radius[1], _BATCH)
+            h = rng.uniform(cfg.height[0], cfg.height[1], _BATCH)
+            cand = np.column_stack([xy, r, h])
+            ok = _solid_distance(start[None, :], cand)[0] >= cfg.start_keepout
+            if len(placed):
+                centre = np.hypot(cand[:, None, 0] - placed[None, :, 0], cand[:, None, 1] - placed[None, :, 1])
+                gap = centre - cand[:, None, 2] - placed[None, :, 2]
+                ok &= np.all(gap >= cfg.min_spacing, axis=1)
+            good = np.flatnonzero(ok)
+            if good.size:
+                placed = np.vstack([placed, cand[good[0]]])
+                break
+        else:
+            raise WorldError(
+                f"{name}: could place only {i} of {n} cylinders: no free spot for cylinders[{i}] after "
+                f"{_MAX_TRIES_PER_CYLINDER} tries (area_radius={a}, min_spacing={cfg.min_spacing}, "
+                f"start_keepout={cfg.start_keepout}, radius={cfg.radius})"
+            )
+    world = World(
+        cylinders=placed,
+        bounds=np.array([cfg.bounds_x, cfg.bounds_y, cfg.bounds_z], dtype=np.float64),
+        start=start,
+        goal=None,
+        name=name,
+    )
+    return validate_world(world, source=name)
+
+
+def generate_worlds(generator: str, seeds: Iterable[int], cfg: WorldConfig) -> list[World]:
+    """One generated world per seed (distinct layouts for the distributed collectors)."""
+    return [generate_world(generator, seed, cfg) for seed in seeds]
