@@ -1,0 +1,171 @@
+"""Brute-force reference depth renderer: the correctness oracle for ``dprl_flight.sim.camera``.
+
+Written independently of the fast renderer, straight from the camera contract:
+
+* World: x, y horizontal, z up (metres); ground plane z = 0; obstacles are vertical solid cylinders
+  ``[x, y, radius, height]`` with a side wall for 0 <= z <= height and a top cap disc at z = height.
+* Pose ``(x, y, z, yaw)``: level camera (no pitch/roll) looking along yaw (0 = +x, counter-clockwise positive).
+* Pinhole: fx = (W/2)/tan(hfov/2), fy = (H/2)/tan(vfov/2). Pixel (row i, col j):
+  u = j + 0.5 - W/2 (right), v = i + 0.5 - H/2 (down). Heading-frame ray d = [1, -u/fx, -v/fy] (x fwd, y left,
+  z up), not normalised, so the ray parameter t of a hit is its planar depth; the horizontal part is rotated
+  by yaw into the world.
+* Pixel value: the smallest t > 0 over all surfaces hit; no hit or t > max_range -> max_range. float32 (H, W).
+* ``render == "resize"``: render at (capture_height, capture_width) with the same FOVs, then
+  ``cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)``.
+
+Two implementations live here: ``ray_depth_scalar`` (one ray, plain Python floats, the obviously-correct
+definition) and ``render_reference_image`` (the same equations vectorised over pixels with numpy, one cylinder at a
+time, float64). The tests check the two agree, then use the vectorised one against the fast renderer.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# ---------------------------------------------------------------------------------------------- camera
+
+
+def intrinsics(width: int, height: int, hfov_deg: float, vfov_deg: float) -> tuple[float, float]:
+    """Focal lengths (pixels) of a width x height image with the given horizontal and vertical FOVs."""
+    fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+    fy = (height / 2.0) / math.tan(math.radians(vfov_deg) / 2.0)
+    return fx, fy
+
+
+def pixel_offsets(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """u (H, W): column offset from the centre, + right; v (H, W): row offset, + down."""
+    j = np.arange(width, dtype=np.float64)
+    i = np.arange(height, dtype=np.float64)
+    u = np.broadcast_to(j + 0.5 - width / 2.0, (height, width))
+    v = np.broadcast_to((i + 0.5 - height / 2.0)[:, None], (height, width))
+    return u, v
+
+
+def heading_to_world(fwd: float | np.ndarray, left: float | np.ndarray, yaw: float):
+    """Rotate a heading-frame horizontal vector (forward, left) by yaw into world (x, y)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return c * fwd - s * left, s * fwd + c * left
+
+
+def pixel_ray(i: int, j: int, width: int, height: int, fx: float, fy: float, yaw: float) -> tuple[float, float, float]:
+    """World direction (forward component 1 in the heading frame) of pixel (row i, col j)."""
+    u = j + 0.5 - width / 2.0
+    v = i + 0.5 - height / 2.0
+    dx, dy = heading_to_world(1.0, -u / fx, yaw)
+    return dx, dy, -v / fy
+
+
+# ------------------------------------------------------------------------------------ one ray, scalars
+
+
+def ray_depth_scalar(origin, d, cylinders, max_range: float) -> float:
+    """Smallest t > 0 at which origin + t*d meets the ground or a solid cylinder; max_range if none or farther."""
+    ox, oy, oz = (float(a) for a in origin)
+    dx, dy, dz = (float(a) for a in d)
+    hits = []
+    # Ground plane z = 0.
+    if dz < 0.0:
+        hits.append(-oz / dz)
+    for cx, cy, r, h in np.asarray(cylinders, dtype=np.float64).reshape(-1, 4):
+        cx, cy, r, h = float(cx), float(cy), float(r), float(h)
+        px, py = ox - cx, oy - cy
+        # Side wall: |(px, py) + t (dx, dy)| = r, hit point height within [0, h].
+        a = dx * dx + dy * dy
+        b = 2.0 * (px * dx + py * dy)
+        c = px * px + py * py - r * r
+        disc = b * b - 4.0 * a * c
+        if a > 0.0 and disc >= 0.0:
+            sq = math.sqrt(disc)
+            for t in ((-b - sq) / (2.0 * a), (-b + sq) / (2.0 * a)):
+                z = oz + t * dz
+                if t > 0.0 and 0.0 <= z <= h:
+                    hits.append(t)
+        # Top cap: plane z = h, hit point inside the disc.
+        if dz != 0.0:
+            t = (h - oz) / dz
+            hx, hy = px + t * dx, py + t * dy
+            if t > 0.0 and hx * hx + hy * hy <= r * r:
+                hits.append(t)
+    best = min(hits) if hits else math.inf
+    return max_range if best > max_range else best
+
+
+def render_reference_scalar(cylinders, pose, width: int, height: int, hfov_deg: float, vfov_deg: float,
+                            max_range: float) -> np.ndarray:
+    """Per-pixel loop over ``ray_depth_scalar`` (slow; for small images). float32 (height, width)."""
+    x, y, z, yaw = (float(a) for a in pose)
+    fx, fy = intrinsics(width, height, hfov_deg, vfov_deg)
+    out = np.empty((height, width), dtype=np.float64)
+    for i in range(height):
+        for j in range(width):
+            out[i, j] = ray_depth_scalar((x, y, z), pixel_ray(i, j, width, height, fx, fy, yaw), cylinders, max_range)
+    return out.astype(np.float32)
+
+
+# ------------------------------------------------------------------------- all pixels at once (numpy)
+
+
+def render_reference_image(cylinders, pose, width: int, height: int, hfov_deg: float, vfov_deg: float,
+                           max_range: float) -> np.ndarray:
+    """The same equations as ``ray_depth_scalar``, vectorised over pixels. float64 (height, width)."""
+    x, y, z, yaw = (float(a) for a in pose)
+    fx, fy = intrinsics(width, height, hfov_deg, vfov_deg)
+    u, v = pixel_offsets(width, height)
+    dx, dy = heading_to_world(np.ones_like(u), -u / fx, yaw)
+    dz = -v / fy
+
+    best = np.full((height, width), np.inf)
+
+    def take(t: np.ndarray, ok: np.ndarray) -> None:
+        np.minimum(best, np.where(ok & (t > 0.0), t, np.inf), out=best)
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # Ground plane z = 0.
+        take(-z / dz, dz < 0.0)
+        a = dx * dx + dy * dy
+        for cx, cy, r, h in np.asarray(cylinders, dtype=np.float64).reshape(-1, 4):
+            px, py = x - cx, y - cy
+            # Side wall.
+            b = 2.0 * (px * dx + py * dy)
+            c = px * px + py * py - r * r
+            disc = b * b - 4.0 * a * c
+            has = (disc >= 0.0) & (a > 0.0)
+            sq = np.sqrt(np.where(has, disc, 0.0))
+            for t in ((-b - sq) / (2.0 * a), (-b + sq) / (2.0 * a)):
+                zh = z + t * dz
+                take(t, has & (zh >= 0.0) & (zh <= h))
+            # Top cap.
+            t = (h - z) / dz
+            hx, hy = px + t * dx, py + t * dy
+            take(t, (dz != 0.0) & (hx * hx + hy * hy <= r * r))
+    return np.where(best > max_range, max_range, best)
+
+
+def render_reference(cylinders, pose, cfg) -> np.ndarray:
+    """Reference for ``render_depth(cylinders, pose, cfg)``: float32 (cfg.height, cfg.width), both render modes."""
+    if cfg.render == "direct":
+        img = render_reference_image(cylinders, pose, cfg.width, cfg.height, cfg.hfov_deg, cfg.vfov_deg, cfg.max_range)
+        return img.astype(np.float32)
+    if cfg.render == "resize":
+        import cv2
+
+        big = render_reference_image(cylinders, pose, cfg.capture_width, cfg.capture_height, cfg.hfov_deg,
+                                     cfg.vfov_deg, cfg.max_range)
+        return cv2.resize(big, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA).astype(np.float32)
+    raise ValueError(f"unknown render mode {cfg.render!r}")
+
+
+# ---------------------------------------------------------------------------------------------- poses
+
+
+def distance_to_cylinders(point, cylinders) -> float:
+    """Euclidean distance from a point to the nearest solid cylinder (0 inside); inf with no cylinders."""
+    cyl = np.asarray(cylinders, dtype=np.float64).reshape(-1, 4)
+    if len(cyl) == 0:
+        return math.inf
+    x, y, z = (float(a) for a in point)
+    radial = np.maximum(np.hypot(x - cyl[:, 0], y - cyl[:, 1]) - cyl[:, 2], 0.0)
+    vertical = np.maximum(z - cyl[:, 3], 0.0) + np.maximum(-z, 0.0)
+    return float(np.min(np.hypot(radial, vertical)))
