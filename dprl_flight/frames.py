@@ -1,0 +1,72 @@
+"""Frame conversions: the only place that converts between frames.
+
+Simulator world frame: ENU-like (x east, y north, z up), yaw 0 along +x, counter-clockwise positive.
+Heading frame: the world frame rotated by the yaw about z (x forward, y left, z up); gravity-aligned.
+MAVLink local frame: NED (x north, y east, z down), yaw 0 north, clockwise positive. Body frames on the
+MAVLink side (MAV_FRAME_BODY_NED) are, for velocity setpoints on PX4 and ArduPilot, the NED frame rotated by
+the heading only: x forward, y right, z down.
+
+All functions take arrays whose last axis is the vector (..., 3) and broadcast over the leading axes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def wrap_angle(angle):
+    """Wrap radians to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def enu_to_ned(v):
+    """ENU vector(s) -> NED: (e, n, u) -> (n, e, -u)."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+
+
+def ned_to_enu(v):
+    """NED vector(s) -> ENU: (n, e, d) -> (e, n, -d). The swap is its own inverse up to the z sign."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+
+
+def yaw_enu_to_ned(yaw_enu):
+    """ENU yaw (from east, counter-clockwise) -> NED yaw (from north, clockwise), wrapped."""
+    return wrap_angle(np.pi / 2 - np.asarray(yaw_enu))
+
+
+def yaw_ned_to_enu(yaw_ned):
+    """NED yaw -> ENU yaw, wrapped (the map is an involution)."""
+    return wrap_angle(np.pi / 2 - np.asarray(yaw_ned))
+
+
+def yaw_rate_enu_to_ned(rate):
+    """Yaw rate: counter-clockwise positive (ENU, z up) -> clockwise positive (NED, z down)."""
+    return -np.asarray(rate)
+
+
+yaw_rate_ned_to_enu = yaw_rate_enu_to_ned
+
+
+def world_to_heading(v, yaw):
+    """World-frame vector(s) -> heading frame of a vehicle at `yaw` (rotation by -yaw about z)."""
+    v = np.asarray(v, dtype=np.float64)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1], v[..., 2]], axis=-1)
+
+
+def heading_to_world(v, yaw):
+    """Heading-frame vector(s) -> world frame (rotation by +yaw about z)."""
+    v = np.asarray(v, dtype=np.float64)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1], v[..., 2]], axis=-1)
+
+
+def heading_to_body_ned(v):
+    """Heading frame (forward, left, up) -> MAV_FRAME_BODY_NED as PX4/ArduPilot use it (forward, right, down)."""
+    v = np.asarray(v, dtype=np.float64)
+    return np.stack([v[..., 0], -v[..., 1], -v[..., 2]], axis=-1)
+
+
+body_ned_to_heading = heading_to_body_ned  # the map (x, -y, -z) is its own inverse
