@@ -1,0 +1,102 @@
+"""Light multirotor model: the autopilot's velocity / yaw-rate loop as a first-order lag under acceleration limits.
+
+Per drone the state is position (3), velocity (3), yaw and yaw rate, in the world frame (z up). A command is
+[vx, vy, vz, yaw_rate]; in the `heading` action frame its velocity is rotated to the world by the yaw at the start
+of the action (as PX4 and ArduPilot do with a BODY_NED velocity setpoint when it arrives) and then held.
+Within one action of `dt` seconds the model integrates `substeps` semi-implicit Euler steps of
+
+    a = clip_norm((v_cmd - v) / tau_v, a_max),        yaw_acc = clip((r_cmd - r) / tau_r, +-yaw_acc_max)
+
+With `latency` > 0 the previous command stays in force for the first `latency` seconds of each action.
+Parameters: DynamicsConfig (time constants, limits); a later issue fits them to the JSBSim backend.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from dprl_flight.config import DynamicsConfig
+
+
+@nb.njit(cache=True)
+def _integrate(pos, vel, yaw, yaw_rate, cmd_world, prev_cmd_world, n_latency, substeps, h, tau_v, tau_r, a_max,
+               yaw_acc_max):
+    # a lag integrated with a step longer than its time constant would overshoot: cap the step
+    hv = min(h, tau_v)
+    hr = min(h, tau_r)
+    for n in range(pos.shape[0]):
+        for k in range(substeps):
+            cmd = prev_cmd_world[n] if k < n_latency else cmd_world[n]
+            ax = (cmd[0] - vel[n, 0]) / tau_v
+            ay = (cmd[1] - vel[n, 1]) / tau_v
+            az = (cmd[2] - vel[n, 2]) / tau_v
+            norm = math.sqrt(ax * ax + ay * ay + az * az)
+            if norm > a_max:
+                f = a_max / norm
+                ax *= f
+                ay *= f
+                az *= f
+            vel[n, 0] += ax * hv
+            vel[n, 1] += ay * hv
+            vel[n, 2] += az * hv
+            racc = (cmd[3] - yaw_rate[n]) / tau_r
+            racc = max(-yaw_acc_max, min(yaw_acc_max, racc))
+            yaw_rate[n] += racc * hr
+            pos[n, 0] += vel[n, 0] * h
+            pos[n, 1] += vel[n, 1] * h
+            pos[n, 2] += vel[n, 2] * h
+            yaw[n] += yaw_rate[n] * h
+        yaw[n] = (yaw[n] + math.pi) % (2 * math.pi) - math.pi
+
+
+class MultirotorModel:
+    """Batch of N light multirotors; arrays are public and updated in place by `step`."""
+
+    def __init__(self, cfg: DynamicsConfig, num: int):
+        self.cfg = cfg
+        self.position = np.zeros((num, 3))
+        self.velocity = np.zeros((num, 3))
+        self.yaw = np.zeros(num)
+        self.yaw_rate = np.zeros(num)
+        self.command_world = np.zeros((num, 4))  # the command in force, velocities in the world frame
+
+    @property
+    def action_low(self) -> np.ndarray:
+        c = self.cfg
+        return -np.array([c.vxy_max, c.vxy_max, c.vz_max, c.yaw_rate_max])
+
+    @property
+    def action_high(self) -> np.ndarray:
+        return -self.action_low
+
+    def reset(self, index, position, yaw) -> None:
+        """Put drones `index` at rest at `position` (k, 3) with heading `yaw` (k,)."""
+        self.position[index] = position
+        self.velocity[index] = 0.0
+        self.yaw[index] = yaw
+        self.yaw_rate[index] = 0.0
+        self.command_world[index] = 0.0
+
+    def command_to_world(self, action: np.ndarray) -> np.ndarray:
+        """(N, 4) command in the configured action frame -> velocities in the world frame (yaw rate unchanged)."""
+        if self.cfg.action_frame == "world":
+            return np.array(action, dtype=np.float64)
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        out = np.array(action, dtype=np.float64)
+        out[:, 0] = c * action[:, 0] - s * action[:, 1]
+        out[:, 1] = s * action[:, 0] + c * action[:, 1]
+        return out
+
+    def step(self, action: np.ndarray) -> None:
+        """Advance all drones by one action period; `action` (N, 4) must already be inside the ranges."""
+        c = self.cfg
+        cmd_world = self.command_to_world(action)
+        h = c.dt / c.substeps
+        n_latency = int(round(c.latency / h))
+        _integrate(self.position, self.velocity, self.yaw, self.yaw_rate, cmd_world, self.command_world, n_latency,
+                   c.substeps, h, c.velocity_time_constant, c.yaw_rate_time_constant, c.max_acceleration,
+                   c.max_yaw_acceleration)
+        self.command_world = cmd_world

@@ -1,0 +1,285 @@
+"""The vectorized navigation environment: N drones, each in its own world, stepped as one batch.
+
+Follows gymnasium's VectorEnv with same-step autoreset: when a drone's episode ends, `step` returns the first
+observation of its next episode, and the last observation of the ended one is in ``infos["final_obs"]``
+(valid where ``infos["_final_obs"]``), with its privileged part in ``infos["final_privileged"]``.
+
+Actor observation (noisy): ``depth`` uint8 (N, 1, H, W), near = 255; ``state`` float32 (N, 8) in [-1, 1]
+(see dprl_flight.observation). Privileged observation (``infos["privileged"]``, noise-free): ``depth`` (clean
+uint8), ``state`` (clean), ``position``, ``velocity``, ``yaw``, ``yaw_rate``, ``goal``, ``obstacle_distance`` (to
+the nearest cylinder surface, from the map), ``obstacle_bearing`` (heading frame, radians), ``range_profile`` (W,
+metres: the level ray per image column at the drone's height).
+
+Actions: (N, 4) [vx, vy, vz, yaw_rate] in physical units in the configured action frame; out-of-range values are
+clipped (``infos["action_clipped"]``), NaN or inf is a ValueError naming the drone.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from dprl_flight.config import Config
+from dprl_flight.observation import STATE_DIM, build_state
+from dprl_flight.sim.camera import BatchCamera, ray_norms
+from dprl_flight.sim.dynamics import MultirotorModel
+from dprl_flight.sim.noise import NoiseModel
+from dprl_flight.sim.world import World, generate_worlds, sample_goal
+
+# Episode end causes, as stored in infos["end_reason"] (0 while running).
+RUNNING, SUCCESS, CRASH, OUT_OF_AREA, TIMEOUT = 0, 1, 2, 3, 4
+END_REASONS = {RUNNING: "running", SUCCESS: "success", CRASH: "crash", OUT_OF_AREA: "out_of_area", TIMEOUT: "timeout"}
+
+
+def observation_space(cfg: Config) -> gym.spaces.Dict:
+    """The single-drone actor observation space."""
+    c = cfg.camera
+    return gym.spaces.Dict({
+        "depth": gym.spaces.Box(0, 255, (1, c.height, c.width), np.uint8),
+        "state": gym.spaces.Box(-1.0, 1.0, (STATE_DIM,), np.float32),
+    })
+
+
+def action_space(cfg: Config) -> gym.spaces.Box:
+    """The single-drone action space, physical units: [vx, vy, vz (m/s), yaw_rate (rad/s)]."""
+    d = cfg.dynamics
+    high = np.array([d.vxy_max, d.vxy_max, d.vz_max, d.yaw_rate_max], dtype=np.float32)
+    return gym.spaces.Box(-high, high, dtype=np.float32)
+
+
+class NavVectorEnv(VectorEnv):
+    """N drones navigating cylinder forests; see the module docstring for observations, actions and infos."""
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, cfg: Config, worlds: Sequence[World] | None = None, num_envs: int | None = None,
+                 autoreset: bool = True):
+        cfg.validate()
+        if worlds is None:
+            num_envs = 1 if num_envs is None else num_envs
+            worlds = generate_worlds(cfg.world.generator, [cfg.seed + i for i in range(num_envs)], cfg.world)
+        elif num_envs is not None and num_envs != len(worlds):
+            if len(worlds) != 1:
+                raise ValueError(f"num_envs={num_envs} but {len(worlds)} worlds were given (give 1 or {num_envs})")
+            worlds = list(worlds) * num_envs
+        if len(worlds) == 0:
+            raise ValueError("NavVectorEnv needs at least one world")
+        self.cfg = cfg
+        self.worlds = list(worlds)
+        self.num_envs = n = len(self.worlds)
+        self.autoreset = autoreset
+        self.single_observation_space = observation_space(cfg)
+        self.single_action_space = action_space(cfg)
+        self.observation_space = batch_space(self.single_observation_space, n)
+        self.action_space = batch_space(self.single_action_space, n)
+
+        cam = cfg.camera
+        self.camera = BatchCamera(cam, [w.cylinders for w in self.worlds])
+        self.model = MultirotorModel(cfg.dynamics, n)
+        self._low = self.model.action_low
+        self._high = self.model.action_high
+        self.goal = np.zeros((n, 3))
+        self.start = np.stack([w.start for w in self.worlds])
+        self.bounds = np.stack([w.bounds for w in self.worlds])  # (N, 3, 2)
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.prev_goal_distance = np.zeros(n)
+        self.start_goal_distance = np.ones(n)
+        self.episode_return = np.zeros(n)
+        self.depth_u8 = np.zeros((n, 1, cam.height, cam.width), dtype=np.uint8)
+        self.clean_u8 = np.zeros_like(self.depth_u8)
+        self.state = np.zeros((n, STATE_DIM), dtype=np.float32)
+        self.clean_state = np.zeros_like(self.state)
+        self.obstacle_distance = np.zeros(n)
+        self.obstacle_bearing = np.zeros(n)
+        # rays at or above the horizon cannot see the ground: the non-privileged d_o looks only there
+        self._upper_norms = ray_norms(cam)[: cam.height // 2]
+        self._seed_all(cfg.seed)
+        self._needs_reset = True
+
+    # ------------------------------------------------------------------------------------------ seeding
+
+    def _seed_all(self, seed: int) -> None:
+        children = np.random.SeedSequence(seed).spawn(self.num_envs)
+        self._episode_rngs = [np.random.default_rng(c.spawn(1)[0]) for c in children]
+        self.noise = NoiseModel(self.cfg.noise, self.num_envs, [c.spawn(2)[1] for c in children])
+
+    # --------------------------------------------------------------------------------------- gymnasium API
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Reset every drone (a new goal per drone when its world has none); `seed` re-seeds everything."""
+        if seed is not None:
+            self._seed_all(int(seed))
+        self._reset_drones(np.arange(self.num_envs))
+        self._sense(np.arange(self.num_envs))
+        self._needs_reset = False
+        infos = {"privileged": self._privileged(np.arange(self.num_envs))}
+        return self._obs(), infos
+
+    def step(self, actions):
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.shape != (self.num_envs, 4):
+            raise ValueError(f"actions must have shape ({self.num_envs}, 4), got {actions.shape}")
+        bad = ~np.isfinite(actions).all(axis=1)
+        if bad.any():
+            raise ValueError(f"action for drone {int(np.flatnonzero(bad)[0])} is not finite: "
+                             f"{actions[bad][0].tolist()} (NaN or inf)")
+        clipped = np.clip(actions, self._low, self._high)
+        action_clipped = (clipped != actions).any(axis=1)
+
+        self.model.step(clipped)
+        self.steps += 1
+        every = np.arange(self.num_envs)
+        self._sense(every)
+        rewards, terms, info = self._reward_and_end()
+        terminated = info["end_reason"] != RUNNING
+        truncated = (self.steps >= self.cfg.episode.max_steps) & ~terminated
+        info["end_reason"] = np.where(truncated, TIMEOUT, info["end_reason"])
+        self.episode_return += rewards
+        done = terminated | truncated
+        info.update(terms)
+        info["action_clipped"] = action_clipped
+        info["episode_return"] = self.episode_return.copy()
+        info["episode_length"] = self.steps.copy()
+        info["privileged"] = self._privileged(every)
+        obs = self._obs()
+        if self.autoreset and done.any():
+            idx = np.flatnonzero(done)
+            info["final_obs"] = {k: v.copy() for k, v in obs.items()}
+            info["_final_obs"] = done
+            info["final_privileged"] = info["privileged"]
+            self._reset_drones(idx)
+            self._sense(idx)
+            obs = self._obs()
+            info["privileged"] = self._privileged(every)
+        elif done.any():
+            self._needs_reset = bool(done.all())
+        return obs, rewards.astype(np.float32), terminated, truncated, info
+
+    def reset_drones(self, index) -> None:
+        """Start new episodes for drones `index` (used by single-drone wrappers without autoreset)."""
+        idx = np.atleast_1d(np.asarray(index, dtype=np.int64))
+        self._reset_drones(idx)
+        self._sense(idx)
+        self._needs_reset = False
+
+    def set_world(self, index: int, world: World) -> None:
+        """Give drone `index` another world (curricula); takes effect at its next reset."""
+        self.worlds[index] = world
+        self.camera.set_worlds([w.cylinders for w in self.worlds])
+        self.start[index] = world.start
+        self.bounds[index] = world.bounds
+
+    # ------------------------------------------------------------------------------------------ internals
+
+    def _reset_drones(self, idx: np.ndarray) -> None:
+        cfg = self.cfg
+        for i in idx:
+            rng = self._episode_rngs[i]
+            self.goal[i] = sample_goal(self.worlds[i], rng, cfg.world.goal_circle_radius, cfg.world.goal_height,
+                                       clearance=cfg.reward.safe_distance)
+            if cfg.episode.start_yaw == "goal":
+                delta = self.goal[i] - self.start[i]
+                yaw = float(np.arctan2(delta[1], delta[0]))
+            else:
+                yaw = float(rng.uniform(-np.pi, np.pi))
+            self.model.reset(i, self.start[i], yaw)
+        dist = np.linalg.norm(self.goal[idx] - self.start[idx], axis=1)
+        self.prev_goal_distance[idx] = dist
+        self.start_goal_distance[idx] = np.maximum(dist, 1e-6)
+        self.steps[idx] = 0
+        self.episode_return[idx] = 0.0
+
+    def _sense(self, idx: np.ndarray) -> None:
+        """Render, add noise and build the states of drones `idx` (every drone each step, then the reset ones)."""
+        m, cam = self.model, self.cfg.camera
+        poses = np.concatenate([m.position, m.yaw[:, None]], axis=1)
+        depth = self.camera.render(poses, idx)
+        self.noise.apply_depth(depth, cam.max_range, self.clean_u8[:, 0], self.depth_u8[:, 0], idx)
+        state = build_state(m.position[idx], m.velocity[idx], m.yaw[idx], m.yaw_rate[idx], self.goal[idx], self.cfg)
+        self.clean_state[idx] = state
+        self.state[idx] = self.noise.apply_state(state, idx)
+        self.obstacle_distance[:], self.obstacle_bearing[:] = self._nearest_obstacles()
+
+    def _nearest_obstacles(self) -> tuple[np.ndarray, np.ndarray]:
+        """Distance to the nearest cylinder surface (finite solids) and its bearing in the heading frame."""
+        cyl, ncyl = self.camera.cyl, self.camera.ncyl
+        pos = self.model.position
+        dx = cyl[:, :, 0] - pos[:, None, 0]
+        dy = cyl[:, :, 1] - pos[:, None, 1]
+        dxy = np.maximum(np.hypot(dx, dy) - cyl[:, :, 2], 0.0)
+        z = pos[:, None, 2]
+        dz = np.maximum(z - cyl[:, :, 3], 0.0) + np.maximum(-z, 0.0)
+        dist = np.sqrt(dxy**2 + dz**2)
+        dist[np.arange(cyl.shape[1])[None, :] >= ncyl[:, None]] = np.inf
+        k = np.argmin(dist, axis=1)
+        rows = np.arange(self.num_envs)
+        d = dist[rows, k]
+        bearing = np.arctan2(dy[rows, k], dx[rows, k]) - self.model.yaw
+        bearing = (bearing + np.pi) % (2 * np.pi) - np.pi
+        return np.where(np.isfinite(d), d, self.cfg.camera.max_range), np.where(np.isfinite(d), bearing, 0.0)
+
+    def _depth_obstacle_distance(self) -> np.ndarray:
+        """Non-privileged d_o: the smallest range in the upper half of the noisy image (decoded from uint8)."""
+        cam = self.cfg.camera
+        upper = self.depth_u8[:, 0, : cam.height // 2].astype(np.float32)
+        ranges = (1.0 - upper / 255.0) * cam.max_range * self._upper_norms
+        return ranges.reshape(self.num_envs, -1).min(axis=1)
+
+    def _reward_and_end(self):
+        cfg, r = self.cfg, self.cfg.reward
+        pos = self.model.position
+        goal_distance = np.linalg.norm(self.goal - pos, axis=1)
+        progress = self.prev_goal_distance - goal_distance
+        if r.progress_form == "metres":
+            r_e = np.clip(progress, -1.0, 1.0)
+        else:
+            r_e = progress / self.start_goal_distance
+        self.prev_goal_distance = goal_distance
+        # d_l: horizontal distance to the straight start-goal line (the height error has its own term)
+        line = self.goal[:, :2] - self.start[:, :2]
+        rel = pos[:, :2] - self.start[:, :2]
+        length = np.linalg.norm(line, axis=1)
+        cross = np.abs(line[:, 0] * rel[:, 1] - line[:, 1] * rel[:, 0])
+        d_line = np.where(length > 1e-9, cross / np.maximum(length, 1e-9), np.linalg.norm(rel, axis=1))
+        p_p = np.clip(d_line / r.line_scale, 0.0, 1.0) + 2.0 * np.abs(
+            np.clip((pos[:, 2] - self.goal[:, 2]) / r.height_scale, -1.0, 1.0))
+        d_o = self.obstacle_distance if r.obstacle_distance_source == "map" else self._depth_obstacle_distance()
+        p_o = np.where(d_o < r.safe_distance,
+                       1.0 - np.clip((d_o - r.crash_distance) / (r.safe_distance - r.crash_distance), 0.0, 1.0), 0.0)
+        shaped = np.clip((r.eta_r * r_e - r.eta_p * p_p - r.eta_o * p_o) / r.divisor, -1.0, 1.0)
+
+        b = self.bounds
+        crash = (self.obstacle_distance < r.crash_distance) | (pos[:, 2] < b[:, 2, 0])
+        outside = ((pos[:, 0] < b[:, 0, 0]) | (pos[:, 0] > b[:, 0, 1]) | (pos[:, 1] < b[:, 1, 0])
+                   | (pos[:, 1] > b[:, 1, 1]) | (pos[:, 2] > b[:, 2, 1]))
+        success = goal_distance < cfg.episode.accept_radius
+        reason = np.select([crash, outside, success], [CRASH, OUT_OF_AREA, SUCCESS], RUNNING)
+        reward = np.select([reason == SUCCESS, (reason == CRASH) | (reason == OUT_OF_AREA)],
+                           [r.goal_reward, r.crash_reward], shaped)
+        terms = {"reward_progress": r_e, "penalty_path": p_p, "penalty_obstacle": p_o, "reward_shaped": shaped,
+                 "obstacle_distance_used": d_o, "goal_distance": goal_distance, "line_distance": d_line}
+        return reward, terms, {"end_reason": reason, "success": reason == SUCCESS}
+
+    def _obs(self) -> dict:
+        return {"depth": self.depth_u8.copy(), "state": self.state.copy()}
+
+    def _privileged(self, idx: np.ndarray) -> dict:
+        m = self.model
+        return {
+            "depth": self.clean_u8[idx].copy(),
+            "state": self.clean_state[idx].copy(),
+            "position": m.position[idx].copy(),
+            "velocity": m.velocity[idx].copy(),
+            "yaw": m.yaw[idx].copy(),
+            "yaw_rate": m.yaw_rate[idx].copy(),
+            "goal": self.goal[idx].copy(),
+            "obstacle_distance": self.obstacle_distance[idx].copy(),
+            "obstacle_bearing": self.obstacle_bearing[idx].copy(),
+            "range_profile": self.camera.profile[idx].copy(),
+        }
