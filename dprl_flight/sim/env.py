@@ -240,7 +240,7 @@ class NavVectorEnv(VectorEnv):
             r_e = np.clip(progress, -1.0, 1.0)
         else:
             r_e = progress / self.start_goal_distance
-        self.prev_goal_distance = goal_distance
+        self.prev_goal_distance = goal_distance.copy()  # infos keep their own copy
         # d_l: horizontal distance to the straight start-goal line (the height error has its own term)
         line = self.goal[:, :2] - self.start[:, :2]
         rel = pos[:, :2] - self.start[:, :2]

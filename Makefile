@@ -1,0 +1,28 @@
+# Two commands do the whole set-up on a fresh machine (Python 3.11):
+#   make demo   - create .venv, install, run the end-to-end demo on the embedded simulator (outputs in logs/demo/)
+#   make test   - create .venv, install, run the test suite
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test bench clean
+
+$(STAMP): pyproject.toml
+	$(PY) -m venv $(VENV)
+	# torch pinned to the CPU build on this machine's disk; an unpinned torch pulls a 5 GB CUDA build
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/python -m dprl_flight.cli.demo --out logs/demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/dprl-sim bench --envs 64 --steps 1000
+
+clean:
+	rm -rf $(VENV) logs/demo
