@@ -1,0 +1,208 @@
+"""Pictures for worlds, trajectories and depth images (matplotlib, Agg backend: no display needed).
+
+- ``plot_world``: a top-down map of a world (cylinders to scale, the flight area, start, goal or goal circle),
+  optionally with flown trajectories whose ends are marked by their outcome.
+- ``save_depth_png`` / ``save_depth_pair_png``: a depth image in metres, colour-mapped (near = bright),
+  nearest-neighbour upscaled so that an 80x100 image is readable, with a colourbar in metres.
+
+Every function writes a PNG (parent folders are created) and returns its path; an unwritable path raises
+OSError.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")  # before pyplot: the package never opens windows
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.collections import PatchCollection  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Circle, Patch, Rectangle  # noqa: E402
+
+__all__ = ["plot_world", "save_depth_png", "save_depth_pair_png", "OUTCOME_MARKERS", "DEPTH_CMAP"]
+
+DPI = 150
+DEPTH_CMAP = "viridis_r"  # reversed: small depth (near) is bright yellow, far is dark blue
+
+# End-of-trajectory marker per outcome label (the names of dprl_flight.sim.env.END_REASONS); other labels: "o".
+OUTCOME_MARKERS: dict[str, dict[str, Any]] = {
+    "success": {"marker": "*", "color": "tab:green", "markersize": 12},
+    "crash": {"marker": "X", "color": "tab:red", "markersize": 9},
+    "out_of_area": {"marker": "^", "color": "tab:orange", "markersize": 9},
+    "timeout": {"marker": "s", "color": "tab:gray", "markersize": 8},
+}
+_OTHER_MARKER = {"marker": "o", "color": "black", "markersize": 7}
+
+
+def _prepare(path: str | os.PathLike) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _save(fig, path: Path) -> Path:
+    try:
+        fig.savefig(path, dpi=DPI, format="png")
+    finally:
+        plt.close(fig)
+    return path
+
+
+def _split_trajectory(item: Any) -> tuple[np.ndarray, str | None]:
+    if isinstance(item, tuple) and len(item) == 2 and (item[1] is None or isinstance(item[1], str)):
+        arr, label = item
+    else:
+        arr, label = item, None
+    arr = np.asarray(arr, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] < 2 or arr.shape[0] == 0:
+        raise ValueError(f"a trajectory must have shape (T, 3) (or (T, 2)) with T >= 1, got {arr.shape}")
+    return arr, label
+
+
+def plot_world(
+    world,
+    path: str | os.PathLike,
+    trajectories: Sequence[Any] | None = None,
+    goal: Sequence[float] | None = None,
+    goal_circle_radius: float = 65.0,
+    title: str | None = None,
+) -> Path:
+    """Draw `world` (a dprl_flight.sim.world.World) from above into the PNG `path`; returns the path.
+
+    Shown: the cylinders as filled circles to scale (equal aspect, metres), the flight-area bounds, the start
+    (a triangle), the goal circle (dashed, radius `goal_circle_radius`) when the world has no fixed goal, and a
+    star at the world's fixed goal or at `goal` (e.g. the goal sampled for one episode).
+
+    `trajectories`: a list whose items are either an array (T, 3) of positions (x, y, z; only x, y are drawn) or a
+    tuple (array, outcome) where outcome is "success", "crash", "out_of_area", "timeout" (or any other string,
+    drawn with a dot; None: no end marker). Each trajectory is a coloured line; its end is marked by its outcome
+    and the legend counts the trajectories per outcome.
+    """
+    path = _prepare(path)
+    cyl = np.asarray(world.cylinders, dtype=np.float64).reshape(-1, 4)
+    bounds = np.asarray(world.bounds, dtype=np.float64)
+    start = np.asarray(world.start, dtype=np.float64)
+
+    fig, ax = plt.subplots(figsize=(6.4, 6.4))
+    handles: list[Any] = []
+
+    if len(cyl):
+        patches = [Circle((x, y), r) for x, y, r, _ in cyl]
+        ax.add_collection(PatchCollection(patches, facecolor="#5d6d7e", edgecolor="#2c3e50", linewidth=0.5,
+                                          zorder=2))
+    handles.append(Patch(facecolor="#5d6d7e", edgecolor="#2c3e50", label=f"cylinders ({len(cyl)})"))
+
+    (x0, x1), (y0, y1) = bounds[0], bounds[1]
+    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor="black", linewidth=1.2, zorder=1))
+    handles.append(Line2D([], [], color="black", linewidth=1.2,
+                          label=f"flight area (z {bounds[2, 0]:g}..{bounds[2, 1]:g} m)"))
+
+    extent = [x0, x1, y0, y1]
+    if world.goal is None:
+        ax.add_patch(Circle((0.0, 0.0), goal_circle_radius, fill=False, linestyle="--", edgecolor="tab:purple",
+                            linewidth=1.2, zorder=1))
+        handles.append(Line2D([], [], color="tab:purple", linestyle="--",
+                              label=f"goal circle (r {goal_circle_radius:g} m)"))
+        extent += [-goal_circle_radius, goal_circle_radius, -goal_circle_radius, goal_circle_radius]
+
+    stars = []
+    if world.goal is not None:
+        stars.append(np.asarray(world.goal, dtype=np.float64))
+    if goal is not None:
+        g = np.asarray(goal, dtype=np.float64)
+        if not stars or not np.allclose(stars[0][:2], g[:2]):
+            stars.append(g)
+    for g in stars:
+        ax.plot(g[0], g[1], marker="*", color="gold", markeredgecolor="black", markersize=16, linestyle="none",
+                zorder=5)
+        extent += [g[0], g[0], g[1], g[1]]
+    if stars:
+        handles.append(Line2D([], [], marker="*", color="gold", markeredgecolor="black", markersize=12,
+                              linestyle="none", label="goal"))
+
+    ax.plot(start[0], start[1], marker="^", color="tab:blue", markeredgecolor="black", markersize=10,
+            linestyle="none", zorder=5)
+    handles.append(Line2D([], [], marker="^", color="tab:blue", markeredgecolor="black", markersize=9,
+                          linestyle="none", label="start"))
+
+    counts: dict[str, int] = {}
+    colours = plt.get_cmap("tab10")
+    for k, item in enumerate(trajectories or []):
+        arr, label = _split_trajectory(item)
+        ax.plot(arr[:, 0], arr[:, 1], color=colours(k % 10), linewidth=1.0, alpha=0.9, zorder=3)
+        extent += [arr[:, 0].min(), arr[:, 0].max(), arr[:, 1].min(), arr[:, 1].max()]
+        if label is not None:
+            style = OUTCOME_MARKERS.get(label, _OTHER_MARKER)
+            ax.plot(arr[-1, 0], arr[-1, 1], linestyle="none", markeredgecolor="black", zorder=6, **style)
+            counts[label] = counts.get(label, 0) + 1
+    if trajectories and not counts:
+        handles.append(Line2D([], [], color=colours(0), label=f"trajectories ({len(trajectories)})"))
+    for label, n in counts.items():
+        style = OUTCOME_MARKERS.get(label, _OTHER_MARKER)
+        handles.append(Line2D([], [], linestyle="none", markeredgecolor="black", label=f"{label} ({n})", **style))
+
+    xs, ys = extent[0::4] + extent[1::4], extent[2::4] + extent[3::4]
+    margin = 0.04 * max(max(xs) - min(xs), max(ys) - min(ys))
+    ax.set_xlim(min(xs) - margin, max(xs) + margin)
+    ax.set_ylim(min(ys) - margin, max(ys) + margin)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(True, linewidth=0.3, alpha=0.5)
+    ax.set_title(title if title is not None else (world.name or "world"))
+    ax.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _upscaled(depth_m: np.ndarray, upscale: int) -> np.ndarray:
+    depth = np.asarray(depth_m, dtype=np.float32)
+    if depth.ndim == 3 and depth.shape[0] == 1:
+        depth = depth[0]
+    if depth.ndim != 2:
+        raise ValueError(f"a depth image must have shape (H, W), got {depth.shape}")
+    if int(upscale) < 1:
+        raise ValueError(f"upscale must be >= 1, got {upscale}")
+    up = int(upscale)
+    return np.repeat(np.repeat(depth, up, axis=0), up, axis=1)
+
+
+def _depth_axes(ax, img: np.ndarray, max_range: float, title: str | None):
+    im = ax.imshow(img, cmap=DEPTH_CMAP, vmin=0.0, vmax=max_range, interpolation="nearest")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if title:
+        ax.set_title(title, fontsize=9)
+    return im
+
+
+def save_depth_png(depth_m: np.ndarray, path: str | os.PathLike, max_range: float = 50.0, upscale: int = 4,
+                   title: str | None = None) -> Path:
+    """One depth image (H, W) in metres -> PNG: near bright, `upscale` x nearest-neighbour, colourbar in metres."""
+    path = _prepare(path)
+    img = _upscaled(depth_m, upscale)
+    h, w = img.shape
+    fig, ax = plt.subplots(figsize=(w / DPI + 1.3, h / DPI + (0.55 if title else 0.3)))
+    im = _depth_axes(ax, img, max_range, title)
+    fig.colorbar(im, ax=ax, label="depth (m)", fraction=0.06, pad=0.03)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def save_depth_pair_png(clean_m: np.ndarray, noisy_m: np.ndarray, path: str | os.PathLike, max_range: float = 50.0,
+                        upscale: int = 4, titles: tuple[str, str] = ("clean", "noisy")) -> Path:
+    """Two depth images (H, W) in metres side by side (clean | noisy) with one shared colourbar in metres."""
+    path = _prepare(path)
+    left, right = _upscaled(clean_m, upscale), _upscaled(noisy_m, upscale)
+    h, w = left.shape
+    fig, axes = plt.subplots(1, 2, figsize=(2 * w / DPI + 1.4, h / DPI + 0.45), layout="constrained")
+    im = _depth_axes(axes[0], left, max_range, titles[0])
+    _depth_axes(axes[1], right, max_range, titles[1])
+    fig.colorbar(im, ax=list(axes), label="depth (m)", fraction=0.05, pad=0.02)
+    return _save(fig, path)

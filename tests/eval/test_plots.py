@@ -1,0 +1,76 @@
+"""Plots: each writes a valid, reasonably small PNG; bad inputs are rejected with a clear error."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from dprl_flight.config import WorldConfig
+from dprl_flight.eval.plots import plot_world, save_depth_pair_png, save_depth_png
+from dprl_flight.sim.world import World, generate_world
+
+
+def _png(path, min_w: int, min_h: int) -> np.ndarray:
+    assert path.exists()
+    assert 2_000 < path.stat().st_size < 300_000
+    img = cv2.imread(str(path))
+    assert img is not None, f"{path} is not a readable image"
+    assert img.shape[1] >= min_w and img.shape[0] >= min_h
+    assert img.std() > 5  # not a blank canvas
+    return img
+
+
+@pytest.fixture(scope="module")
+def world():
+    return generate_world("paper", 1, WorldConfig())
+
+
+def test_plot_world_plain(tmp_path, world):
+    out = plot_world(world, tmp_path / "sub" / "top.png")
+    assert out == tmp_path / "sub" / "top.png"
+    _png(out, 600, 600)
+
+
+def test_plot_world_with_trajectories_goal_and_fixed_goal(tmp_path, world):
+    t = np.linspace(0.0, 1.0, 40)[:, None]
+    trajs = [
+        (np.hstack([60 * t, 5 * np.sin(6 * t), 5 + 0 * t]), "success"),
+        (np.hstack([-30 * t, 20 * t, 5 + 0 * t]), "crash"),
+        (np.hstack([-90 * t, -20 * t, 5 + 0 * t]), "out_of_area"),
+        (np.hstack([10 * t, -10 * t, 5 + 0 * t]), "timeout"),
+        (np.hstack([3 * t, 30 * t, 5 + 0 * t]), "something_else"),
+        np.hstack([5 * t, -40 * t, 5 + 0 * t]),  # plain array: no end marker
+    ]
+    _png(plot_world(world, tmp_path / "a.png", trajectories=trajs, goal=[60.0, 0.0, 5.0], title="t"), 600, 600)
+    fixed = World(world.cylinders, world.bounds, world.start, goal=np.array([0.0, 64.0, 5.0]), name="fixed")
+    _png(plot_world(fixed, tmp_path / "b.png", trajectories=[trajs[0][0]]), 600, 600)
+    empty = World(np.zeros((0, 4)), world.bounds, world.start)
+    _png(plot_world(empty, tmp_path / "c.png"), 600, 600)
+
+
+def test_plot_world_rejects_bad_trajectory(tmp_path, world):
+    with pytest.raises(ValueError, match="shape"):
+        plot_world(world, tmp_path / "x.png", trajectories=[np.zeros(5)])
+
+
+def test_depth_png_upscaled(tmp_path):
+    depth = np.linspace(0.5, 60.0, 80 * 100, dtype=np.float32).reshape(80, 100)
+    out = save_depth_png(depth, tmp_path / "d.png", max_range=50.0, upscale=4)
+    _png(out, 400, 320)
+
+
+def test_depth_pair_png(tmp_path):
+    rng = np.random.default_rng(0)
+    clean = np.full((80, 100), 20.0, dtype=np.float32)
+    clean[40:] = np.linspace(2.0, 15.0, 40, dtype=np.float32)[::-1, None]
+    noisy = np.clip(clean + rng.normal(0.0, 0.5, clean.shape), 0, 50).astype(np.float32)
+    out = save_depth_pair_png(clean, noisy, tmp_path / "pair.png", max_range=50.0)
+    _png(out, 800, 320)
+
+
+def test_depth_png_rejects_bad_shape(tmp_path):
+    with pytest.raises(ValueError, match=r"\(H, W\)"):
+        save_depth_png(np.zeros((2, 3, 4)), tmp_path / "x.png")
+    with pytest.raises(ValueError, match="upscale"):
+        save_depth_png(np.zeros((8, 10)), tmp_path / "x.png", upscale=0)
