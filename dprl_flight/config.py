@@ -421,10 +421,11 @@ def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] 
             from_dict(cls, file_data)  # names unknown keys / wrong types against the file
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from None
-        data = _deep_update(data, file_data)
+        data = _deep_update(data, _expand_presets(file_data))
     for text in overrides:
         keys, value = parse_override(text)
         _merge(data, keys, value)
+        data = _expand_presets(data)
         try:
             from_dict(cls, data)
         except ConfigError as exc:
@@ -432,6 +433,14 @@ def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] 
     cfg = from_dict(cls, data)
     cfg.validate()
     return cfg
+
+
+def _expand_presets(data: dict) -> dict:
+    """A camera preset given by name becomes its table of fields, so that later keys can refine it."""
+    camera = data.get("camera")
+    if isinstance(camera, str) and camera in CAMERA_PRESETS:
+        data = dict(data, camera=to_dict(CAMERA_PRESETS[camera]))
+    return data
 
 
 def _deep_update(base: dict, new: dict) -> dict:

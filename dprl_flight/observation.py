@@ -19,9 +19,14 @@ STATE_FIELDS = ("goal_dx", "goal_dy", "goal_dz", "vx", "vy", "vz", "yaw_deviatio
 
 
 def encode_depth(depth_m, max_range: float) -> np.ndarray:
-    """Planar depth in metres -> uint8, 0 m -> 255, >= max_range -> 0 (round half up)."""
-    d = np.clip(np.asarray(depth_m, dtype=np.float32), 0.0, max_range)
-    return np.floor(255.0 * (1.0 - d / max_range) + 0.5).astype(np.uint8)
+    """Planar depth in metres -> uint8, 0 m -> 255, >= max_range -> 0 (round half up).
+
+    float32 throughout, in this order, so that the simulator's numba kernel (noise._encode) rounds identically.
+    """
+    d = np.asarray(depth_m, dtype=np.float32)
+    scale = np.float32(255.0 / max_range)
+    e = np.float32(255.0) - np.minimum(np.maximum(d, np.float32(0.0)) * scale, np.float32(255.0))
+    return (e + np.float32(0.5)).astype(np.int32).astype(np.uint8)
 
 
 def decode_depth(depth_u8, max_range: float) -> np.ndarray:

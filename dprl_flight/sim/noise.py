@@ -6,11 +6,11 @@ Depth noise works on the uint8 encoding's 0..255 scale in floating point, in the
 3. motion blur: a horizontal box of k pixels (borders reflected as cv2.blur does);
 then rounded to uint8. The clean encoding is produced alongside: it is the privileged copy.
 
-Random numbers are the main cost, so each pixel draws one 32-bit word from the drone's own xoshiro256** stream
-(generated inside the kernel, in parallel over drones; seeded from numpy's SeedSequence):
-the high 16 bits decide salt-and-pepper (p resolved to 1/65536), the low 16 bits index a table of the normal
-distribution's quantiles at (k + 0.5)/65536 (exact inverse-CDF sampling at 16-bit resolution; the tails are cut at
-+-4.2 sigma, which changes the variance by < 0.01 %).
+Random numbers are the main cost. Each drone has its own SplitMix64 stream (seeded from numpy's SeedSequence),
+stepped inside the numba kernel, in parallel over drones. Gaussian noise: each pixel takes 16 bits, which index a
+table of the normal distribution's quantiles at (k + 0.5)/65536 (exact inverse-CDF sampling at 16-bit resolution;
+the tails are cut at +-4.2 sigma, which changes the variance by < 0.01 %). Salt-and-pepper: the gaps between
+replaced pixels are drawn from the geometric distribution (exact Bernoulli(p) per pixel, ~p*H*W draws a frame).
 """
 
 from __future__ import annotations
@@ -33,94 +33,95 @@ def normal_quantile_table() -> np.ndarray:
 
 
 @nb.njit(cache=True, inline="always")
-def _rotl(x, k):
-    return (x << np.uint64(k)) | (x >> np.uint64(64 - k))
+def _next(state):
+    """One SplitMix64 step: (output, new state). Only the add is on the dependency chain, so the mixing of
+    successive outputs overlaps in the CPU; SplitMix64 passes BigCrush."""
+    state = state + np.uint64(0x9E3779B97F4A7C15)
+    z = state
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31)), state
 
 
-@nb.njit(cache=True, inline="always")
-def _pixel(d, scale, w, table, sp_threshold, half, g_on, g_mean, g_sigma):
-    """One pixel: clean encoding and the noisy value (before blur), from one 32-bit random word."""
-    e = np.float32(255.0) - min(max(d, np.float32(0.0)) * scale, np.float32(255.0))
-    clean = np.uint8(np.int32(e + np.float32(0.5)))  # e >= 0: truncation is round-half-up
-    hi = np.int64(w >> np.uint64(16))
-    if hi < sp_threshold:
-        e = np.float32(0.0) if hi < half else np.float32(255.0)
-    if g_on:
-        e += g_mean + g_sigma * table[np.int64(w & np.uint64(0xFFFF))]
-        e = min(max(e, np.float32(0.0)), np.float32(255.0))
-    return clean, e
-
-
-@nb.njit(cache=True, inline="always")
-def _xoshiro_next(st, lane):
-    """xoshiro256** step on lane `lane` of st (LANES, 4); independent lanes let the CPU overlap the chains."""
-    s0, s1, s2, s3 = st[lane, 0], st[lane, 1], st[lane, 2], st[lane, 3]
-    word = _rotl(s1 * np.uint64(5), 7) * np.uint64(9)
-    t = s1 << np.uint64(17)
-    s2 ^= s0
-    s3 ^= s1
-    s1 ^= s2
-    s0 ^= s3
-    s2 ^= t
-    st[lane, 0], st[lane, 1], st[lane, 2], st[lane, 3] = s0, s1, s2, _rotl(s3, 45)
-    return word
+@nb.njit(cache=True, nogil=True)
+def _encode(flat, scale, tmp, clean_flat):
+    """The float encoding (near = 255) and its rounding, exactly as observation.encode_depth (no fastmath:
+    reassociating 255 - x + 0.5 would round differently at ties)."""
+    for p in range(flat.shape[0]):
+        e = np.float32(255.0) - min(max(flat[p], np.float32(0.0)) * scale, np.float32(255.0))
+        tmp[p] = e
+        clean_flat[p] = np.uint8(np.int32(e + np.float32(0.5)))  # e >= 0: truncation is floor
 
 
 @nb.njit(cache=True, fastmath=True, nogil=True)
-def _noise_one(depth_m, max_range, state, table, sp_threshold, g_on, g_mean, g_sigma, blur_k, clean_u8, noisy_u8, tmp):
+def _noise_one(depth_m, scale, state, table, sp_log1m, g_on, g_mean, g_sigma, blur_k, clean_u8, noisy_u8, tmp):
     height, width = depth_m.shape
     npix = height * width
     flat = depth_m.reshape(npix)
     clean_flat = clean_u8.reshape(npix)
-    half = sp_threshold // 2
-    scale = np.float32(255.0) / max_range
-    lanes = state.shape[0]
-    for p0 in range(0, npix, 2 * lanes):
-        for lane in range(lanes):
-            word = _xoshiro_next(state, lane)  # each 64-bit output serves two pixels
-            p = p0 + 2 * lane
-            if p < npix:
-                c, e = _pixel(flat[p], scale, word & np.uint64(0xFFFFFFFF), table, sp_threshold, half, g_on, g_mean, g_sigma)
-                clean_flat[p] = c
-                tmp[p] = e
-            if p + 1 < npix:
-                c, e = _pixel(flat[p + 1], scale, word >> np.uint64(32), table, sp_threshold, half, g_on, g_mean, g_sigma)
-                clean_flat[p + 1] = c
-                tmp[p + 1] = e
+    st = state[0]
+    # 1. encode (near = 255) in float; the rounded copy is the clean, privileged image
+    _encode(flat, scale, tmp, clean_flat)
+    # 2. salt-and-pepper: jump from one replaced pixel to the next by geometric gaps
+    if sp_log1m < 0.0:
+        p = -1
+        while True:
+            word, st = _next(st)
+            u = (np.float64(word >> np.uint64(11)) + 0.5) * (1.0 / 9007199254740992.0)  # (0, 1)
+            p += 1 + np.int64(math.log(u) / sp_log1m)
+            if p >= npix:
+                break
+            tmp[p] = np.float32(255.0) if (word & np.uint64(1)) else np.float32(0.0)
+    # 3. Gaussian, added in float and clipped; one 64-bit word serves four pixels
+    if g_on:
+        for p0 in range(0, npix, 4):
+            word, st = _next(st)
+            for q in range(min(4, npix - p0)):
+                v = tmp[p0 + q] + g_mean + g_sigma * table[np.int64((word >> np.uint64(16 * q)) & np.uint64(0xFFFF))]
+                tmp[p0 + q] = min(max(v, np.float32(0.0)), np.float32(255.0))
+    state[0] = st
+    # 4. horizontal box blur (BORDER_REFLECT_101, as cv2.blur), rounded to uint8
     r = blur_k // 2
     inv_k = np.float32(1.0 / blur_k)
     for i in range(height):
         row = tmp[i * width: (i + 1) * width]
         out = noisy_u8[i]
-        if r == 0:
+        if r == 0 or width == 1:
             for j in range(width):
                 out[j] = np.uint8(np.int32(row[j] + np.float32(0.5)))
             continue
-        for j in range(r, width - r):
-            acc = np.float32(0.0)
-            for q in range(-r, r + 1):
-                acc += row[j + q]
-            out[j] = np.uint8(np.int32(acc * inv_k + np.float32(0.5)))
-        for e_idx in range(2 * r):
-            j = e_idx if e_idx < r else width - 2 * r + e_idx  # the r border pixels at each end
-            if j < 0 or j >= width or (e_idx >= r and j < r):
-                continue
+        # interior: a branch-free loop the compiler vectorises (the common k = 3 spelled out)
+        if r == 1:
+            for j in range(1, width - 1):
+                out[j] = np.uint8(np.int32((row[j - 1] + row[j] + row[j + 1]) * inv_k + np.float32(0.5)))
+        else:
+            for j in range(r, width - r):
+                acc = np.float32(0.0)
+                for q in range(-r, r + 1):
+                    acc += row[j + q]
+                out[j] = np.uint8(np.int32(acc * inv_k + np.float32(0.5)))
+        # the r border pixels at each end
+        for e in range(2 * r):
+            j = e if e < r else width - 2 * r + e
+            if j < 0 or (e >= r and j < r):
+                continue  # images narrower than 2r: each border pixel once
             acc = np.float32(0.0)
             for q in range(j - r, j + r + 1):
-                # BORDER_REFLECT_101 (cv2.blur's default): -1 -> 1, W -> W-2
-                qq = -q if q < 0 else (2 * (width - 1) - q if q >= width else q)
+                qq = q
+                while qq < 0 or qq >= width:  # reflect101: -1 -> 1, W -> W-2
+                    qq = -qq if qq < 0 else 2 * (width - 1) - qq
                 acc += row[qq]
             out[j] = np.uint8(np.int32(acc * inv_k + np.float32(0.5)))
 
 
 @nb.njit(cache=True, parallel=True)
-def depth_noise_kernel(depth_m, max_range, index, states, table, sp_threshold, g_on, g_mean, g_sigma, blur_k, clean_u8,
+def depth_noise_kernel(depth_m, scale, index, states, table, sp_log1m, g_on, g_mean, g_sigma, blur_k, clean_u8,
                        noisy_u8):
-    """For drones `index`: depth_m (N, H, W) metres, states (N, LANES, 4) uint64 xoshiro256** -> clean_u8, noisy_u8."""
+    """For drones `index`: depth_m (N, H, W) metres (scale = depth_scale(max_range)), states (N, 1) uint64 SplitMix64 -> clean_u8, noisy_u8."""
     for m in nb.prange(index.shape[0]):
         n = index[m]
         tmp = np.empty(depth_m.shape[1] * depth_m.shape[2], dtype=np.float32)
-        _noise_one(depth_m[n], max_range, states[n], table, sp_threshold, g_on, g_mean, g_sigma, blur_k,
+        _noise_one(depth_m[n], scale, states[n], table, sp_log1m, g_on, g_mean, g_sigma, blur_k,
                    clean_u8[n], noisy_u8[n], tmp)
 
 
@@ -129,30 +130,35 @@ def standard_normal_kernel(states, index, table, out):
     """out (len(index), D) <- standard normals from the streams of drones `index` (16-bit inverse-CDF table)."""
     for m in range(index.shape[0]):
         n = index[m]
+        st = states[n, 0]
         for d in range(out.shape[1]):
-            out[m, d] = table[np.int64(_xoshiro_next(states[n], 0) >> np.uint64(48))]
+            word, st = _next(st)
+            out[m, d] = table[np.int64(word >> np.uint64(48))]
+        states[n, 0] = st
 
 
-LANES = 4  # independent xoshiro256** streams per drone
+def depth_scale(max_range: float) -> np.float32:
+    """255 / max_range as float32: the one scale factor of the uint8 depth encoding."""
+    return np.float32(255.0 / max_range)
 
 
 def seed_state(seed) -> np.ndarray:
-    """A (LANES, 4) uint64 xoshiro256** state from any SeedSequence-compatible seed (no lane all zero)."""
+    """A (1,) uint64 SplitMix64 state from any SeedSequence-compatible seed."""
     seq = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
-    state = seq.generate_state(4 * LANES, np.uint64).reshape(LANES, 4)
-    state[~state.any(axis=1), 0] = 1
-    return state
+    return seq.generate_state(1, np.uint64)
 
 
 class NoiseModel:
-    """Applies the noise stages for N drones, each with its own seeded xoshiro256** streams."""
+    """Applies the noise stages for N drones, each with its own seeded SplitMix64 streams."""
 
     def __init__(self, cfg: NoiseConfig, num: int, seeds: list):
         self.cfg = cfg
         self.num = num
         self.table = normal_quantile_table()
-        self.states = np.stack([seed_state(s) for s in seeds]) if num else np.zeros((0, LANES, 4), np.uint64)
-        self.sp_threshold = int(round(cfg.salt_pepper_p * 65536)) if cfg.salt_pepper else 0
+        self.states = np.stack([seed_state(s) for s in seeds]) if num else np.zeros((0, 1), np.uint64)
+        p = cfg.salt_pepper_p if cfg.salt_pepper else 0.0
+        # log(1 - p) for geometric gaps; 0 switches the stage off, -inf (p = 1) replaces every pixel
+        self.sp_log1m = math.log1p(-p) if p < 1.0 else -math.inf
 
     def reseed(self, index: int, seed) -> None:
         self.states[index] = seed_state(seed)
@@ -162,7 +168,7 @@ class NoiseModel:
         """depth_m (N, H, W) float32 metres -> clean_u8 and noisy_u8 (N, H, W), in place, for drones `index`."""
         c = self.cfg
         index = np.arange(self.num) if index is None else np.ascontiguousarray(index, dtype=np.int64)
-        depth_noise_kernel(depth_m, np.float32(max_range), index, self.states, self.table, self.sp_threshold,
+        depth_noise_kernel(depth_m, depth_scale(max_range), index, self.states, self.table, self.sp_log1m,
                            c.gaussian and c.gaussian_sigma > 0, np.float32(c.gaussian_mean), np.float32(c.gaussian_sigma),
                            c.motion_blur_kernel if c.motion_blur else 1, clean_u8, noisy_u8)
 

@@ -1,0 +1,494 @@
+"""NavVectorEnv: spaces, reward terms against DESIGN.md section 2 by hand, episode ends, autoreset, input checks,
+determinism, the depth-based obstacle distance and the privileged information."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from dprl_flight.config import Config
+from dprl_flight.observation import build_state, decode_depth
+from dprl_flight.sim.camera import ray_norms
+from dprl_flight.sim.env import CRASH, OUT_OF_AREA, RUNNING, SUCCESS, TIMEOUT, NavVectorEnv
+from dprl_flight.sim.world import World, generate_worlds
+
+BOUNDS = [[-85.0, 85.0], [-85.0, 85.0], [0.2, 15.0]]
+START = np.array([0.0, 0.0, 5.0])
+GOAL = np.array([65.0, 0.0, 5.0])
+CYL = np.array([30.0, 10.0, 2.5, 15.0])  # one cylinder beside the start-goal line
+ZERO = np.zeros((1, 4))
+
+
+def _cfg(**kw) -> Config:
+    cfg = Config()
+    for key, value in kw.items():
+        group, name = key.split("__")
+        setattr(getattr(cfg, group), name, value)
+    return cfg
+
+
+def empty_world(goal=GOAL) -> World:
+    return World(cylinders=np.zeros((0, 4)), bounds=BOUNDS, start=START, goal=goal, name="empty")
+
+
+def one_cylinder_world() -> World:
+    return World(cylinders=CYL[None], bounds=BOUNDS, start=START, goal=GOAL, name="one")
+
+
+@pytest.fixture(scope="module")
+def paper_worlds():
+    return generate_worlds("paper", [0, 1], Config().world)
+
+
+@pytest.fixture(scope="module")
+def env_metres():
+    return NavVectorEnv(_cfg(reward__progress_form="metres"), worlds=[empty_world()])
+
+
+@pytest.fixture(scope="module")
+def env_goal_dist():
+    return NavVectorEnv(_cfg(reward__progress_form="per_goal_distance"), worlds=[empty_world()])
+
+
+@pytest.fixture(scope="module")
+def env_cyl():
+    return NavVectorEnv(Config(), worlds=[one_cylinder_world()])
+
+
+@pytest.fixture(scope="module")
+def env_paper(paper_worlds):
+    return NavVectorEnv(Config(), worlds=paper_worlds, num_envs=None)
+
+
+def _place(env, i, position, velocity=(0.0, 0.0, 0.0)):
+    env.model.position[i] = position
+    env.model.velocity[i] = velocity
+
+
+def _hover_step(env):
+    return env.step(np.zeros((env.num_envs, 4)))
+
+
+# ------------------------------------------------------------------------------------------ reset
+
+
+def test_reset_shapes_dtypes(env_paper):
+    obs, info = env_paper.reset(seed=3)
+    n = env_paper.num_envs
+    assert obs["depth"].shape == (n, 1, 80, 100) and obs["depth"].dtype == np.uint8
+    assert obs["state"].shape == (n, 8) and obs["state"].dtype == np.float32
+    assert np.all(np.abs(obs["state"]) <= 1.0)
+    assert obs in env_paper.observation_space
+    assert env_paper.single_action_space.shape == (4,)
+    np.testing.assert_allclose(env_paper.single_action_space.high, [3, 3, 2, 0.3], rtol=1e-6)
+    # drones start at rest at the start, facing the goal, which lies on the 65 m circle at height 5
+    p = info["privileged"]
+    np.testing.assert_allclose(p["position"], np.tile(START, (n, 1)))
+    np.testing.assert_allclose(np.hypot(p["goal"][:, 0], p["goal"][:, 1]), 65.0)
+    np.testing.assert_allclose(p["goal"][:, 2], 5.0)
+    np.testing.assert_allclose(p["state"][:, 6], 0.0, atol=1e-6)  # yaw deviation 0
+    np.testing.assert_allclose(p["velocity"], 0.0)
+
+
+def test_step_before_reset_raises():
+    env = NavVectorEnv(Config(), worlds=[empty_world()])
+    with pytest.raises(RuntimeError):
+        env.step(ZERO)
+
+
+# ------------------------------------------------------------------------------------------ reward terms
+
+
+def _shaped(cfg, r_e, p_p, p_o):
+    r = cfg.reward
+    return float(np.clip((r.eta_r * r_e - r.eta_p * p_p - r.eta_o * p_o) / r.divisor, -1.0, 1.0))
+
+
+def test_reward_metres_hand_case(env_metres):
+    env = env_metres
+    env.reset(seed=0)
+    cfg = env.cfg
+    assert cfg.reward.divisor == 3.0
+    # off the line by 2 m, 1 m above the goal height, 0.5 m along
+    _place(env, 0, [0.5, 2.0, 6.0])
+    _, reward, term, trunc, info = _hover_step(env)
+    d = math.sqrt(64.5**2 + 2.0**2 + 1.0**2)
+    r_e = float(np.clip(65.0 - d, -1, 1))
+    p_p = 2.0 / 10.0 + 2 * abs(1.0 / 5.0)
+    assert info["reward_progress"][0] == pytest.approx(r_e, abs=1e-9)
+    assert info["penalty_path"][0] == pytest.approx(p_p, abs=1e-9)
+    assert info["penalty_obstacle"][0] == 0.0  # no obstacle within d_s
+    assert info["reward_shaped"][0] == pytest.approx(_shaped(cfg, r_e, p_p, 0.0), abs=1e-9)
+    assert reward[0] == pytest.approx(_shaped(cfg, r_e, p_p, 0.0), abs=1e-6)
+    assert info["goal_distance"][0] == pytest.approx(d)
+    assert info["line_distance"][0] == pytest.approx(2.0)
+    assert not term[0] and not trunc[0]
+    # a 3 m jump toward the goal: the progress is clipped to +1 per step
+    d_prev = d
+    _place(env, 0, [3.5, 2.0, 6.0])
+    _, reward, _, _, info = _hover_step(env)
+    d = math.sqrt(61.5**2 + 2.0**2 + 1.0**2)
+    assert d_prev - d > 2.9
+    assert info["reward_progress"][0] == 1.0
+    assert info["reward_shaped"][0] == pytest.approx(min(1.0, (5.0 * 1.0 - 0.5 * p_p) / 3.0), abs=1e-9)
+    assert info["reward_shaped"][0] == 1.0  # (5 - 0.3) / 3 > 1: clipped
+    # moving away: clipped to -1; far off the line and far from the height: p_p saturates at 1 + 2
+    _place(env, 0, [-1.0, -15.0, 14.0])
+    _, reward, _, _, info = _hover_step(env)
+    assert info["reward_progress"][0] == -1.0
+    assert info["penalty_path"][0] == pytest.approx(3.0)
+    assert info["reward_shaped"][0] == pytest.approx(max(-1.0, (-5.0 - 1.5) / 3.0))
+    assert reward[0] == pytest.approx(-1.0)
+
+
+def test_reward_per_goal_distance_hand_case(env_goal_dist):
+    env = env_goal_dist
+    env.reset(seed=0)
+    cfg = env.cfg
+    assert cfg.reward.divisor == 1.0
+    _place(env, 0, [2.0, -1.0, 4.5])
+    _, reward, _, _, info = _hover_step(env)
+    d = math.sqrt(63.0**2 + 1.0 + 0.25)
+    r_e = (65.0 - d) / 65.0  # divided by d_g, not clipped per step
+    p_p = 0.1 + 2 * 0.1
+    assert info["reward_progress"][0] == pytest.approx(r_e, abs=1e-12)
+    assert info["penalty_path"][0] == pytest.approx(p_p, abs=1e-12)
+    assert info["reward_shaped"][0] == pytest.approx(5.0 * r_e - 0.5 * p_p, abs=1e-9)
+    assert reward[0] == pytest.approx(5.0 * r_e - 0.5 * p_p, abs=1e-6)
+    # a big jump is not clipped at 1 m in this form
+    d_prev = d
+    _place(env, 0, [12.0, -1.0, 4.5])
+    _, _, _, _, info = _hover_step(env)
+    d = math.sqrt(53.0**2 + 1.0 + 0.25)
+    assert info["reward_progress"][0] == pytest.approx((d_prev - d) / 65.0, abs=1e-12)
+
+
+def test_reward_progress_from_motion(env_metres):
+    # one real step of flight toward the goal: the progress equals the distance flown along x
+    env = env_metres
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([[3.0, 0.0, 0.0, 0.0]]))
+    x = info["privileged"]["position"][0, 0]
+    assert x > 0
+    assert info["reward_progress"][0] == pytest.approx(x, rel=1e-9)  # on the line: d = 65 - x
+    assert info["penalty_path"][0] == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("gap, expected", [(0.5 + 2.5, None), (2.5, 0.5), (1.75, 0.75), (4.0, 0.0), (5.0, 0.0)])
+def test_obstacle_penalty(env_cyl, gap, expected):
+    env = env_cyl
+    env.reset(seed=0)
+    if expected is None:  # d_o = 3: 1 - (3 - 1) / 3
+        expected = 1.0 - 2.0 / 3.0
+    # straight below the cylinder's centre (y = 10 - 2.5 - gap), on the height of the goal
+    pos = [CYL[0], CYL[1] - CYL[2] - gap, 5.0]
+    _place(env, 0, pos)
+    _, reward, term, _, info = _hover_step(env)
+    d_l = abs(pos[1])
+    p_p = min(d_l / 10.0, 1.0)
+    assert info["privileged"]["obstacle_distance"][0] == pytest.approx(gap)
+    assert info["obstacle_distance_used"][0] == pytest.approx(gap)
+    assert info["penalty_obstacle"][0] == pytest.approx(expected, abs=1e-12)
+    r_e = float(np.clip(info["reward_progress"][0], -1, 1))
+    assert info["reward_shaped"][0] == pytest.approx(_shaped(env.cfg, r_e, p_p, expected), abs=1e-9)
+    assert not term[0]
+
+
+# ------------------------------------------------------------------------------------------ episode ends
+
+
+def test_success_reward(env_metres):
+    env = env_metres
+    env.reset(seed=0)
+    _place(env, 0, GOAL - [1.0, 0.5, 0.0])
+    obs, reward, term, trunc, info = _hover_step(env)
+    assert reward[0] == 10.0
+    assert term[0] and not trunc[0]
+    assert info["end_reason"][0] == SUCCESS and info["success"][0]
+    assert info["_final_obs"][0]
+    # autoreset: the returned observation is the new episode's, back at the start
+    np.testing.assert_allclose(info["privileged"]["position"][0], START)
+    np.testing.assert_allclose(info["final_privileged"]["position"][0], GOAL - [1.0, 0.5, 0.0])
+    assert env.steps[0] == 0
+
+
+def test_crash_next_to_cylinder(env_cyl):
+    env = env_cyl
+    env.reset(seed=0)
+    _place(env, 0, [CYL[0], CYL[1] - CYL[2] - 0.5, 5.0])
+    _, reward, term, trunc, info = _hover_step(env)
+    assert reward[0] == -5.0
+    assert term[0] and not trunc[0]
+    assert info["end_reason"][0] == CRASH and not info["success"][0]
+    assert info["final_privileged"]["obstacle_distance"][0] == pytest.approx(0.5)
+
+
+def test_crash_below_ground_limit(env_metres):
+    env = env_metres
+    env.reset(seed=0)
+    _place(env, 0, [10.0, 0.0, 0.1])
+    _, reward, term, _, info = _hover_step(env)
+    assert reward[0] == -5.0 and term[0]
+    assert info["end_reason"][0] == CRASH
+
+
+@pytest.mark.parametrize("pos", [[86.0, 0.0, 5.0], [0.0, -86.0, 5.0], [10.0, 0.0, 15.5]])
+def test_out_of_area(env_metres, pos):
+    env = env_metres
+    env.reset(seed=0)
+    _place(env, 0, pos)
+    _, reward, term, trunc, info = _hover_step(env)
+    assert reward[0] == -5.0 and term[0] and not trunc[0]
+    assert info["end_reason"][0] == OUT_OF_AREA
+
+
+def test_running_step_info(env_metres):
+    env = env_metres
+    env.reset(seed=0)
+    _, _, term, trunc, info = _hover_step(env)
+    assert info["end_reason"][0] == RUNNING
+    assert not term[0] and not trunc[0]
+    assert "final_obs" not in info
+
+
+def test_truncation_at_max_steps_and_autoreset():
+    env = NavVectorEnv(_cfg(episode__max_steps=5), worlds=[empty_world()], num_envs=2)
+    env.reset(seed=0)
+    act = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+    for k in range(4):
+        obs, _, term, trunc, info = env.step(act)
+        assert not term.any() and not trunc.any()
+    obs, reward, term, trunc, info = env.step(act)
+    assert trunc.tolist() == [True, True]
+    assert term.tolist() == [False, False]
+    assert np.all(info["end_reason"] == TIMEOUT)
+    assert info["_final_obs"].tolist() == [True, True]
+    assert info["episode_length"].tolist() == [5, 5]
+    final = info["final_obs"]
+    assert final["depth"].shape == obs["depth"].shape and final["state"].shape == obs["state"].shape
+    # drone 0 flew forward: its final observation shows it nearer the goal than the new one does
+    fp, p = info["final_privileged"], info["privileged"]
+    assert fp["position"][0, 0] > 0.2
+    np.testing.assert_allclose(p["position"], np.tile(START, (2, 1)))
+    np.testing.assert_allclose(p["velocity"], 0.0)
+    assert fp["state"][0, 0] < p["state"][0, 0] - 0.2 / 65  # dx/65 shrank in the old episode (clean states)
+    assert not np.array_equal(final["depth"][0], obs["depth"][0])
+    expected = build_state(START, [0, 0, 0], 0.0, 0.0, GOAL, env.cfg)[0]
+    np.testing.assert_allclose(p["state"][0], expected, atol=1e-6)
+    np.testing.assert_array_equal(env.steps, [0, 0])
+    # the rewards of the truncating step are the shaped ones (no terminal reward)
+    np.testing.assert_allclose(reward, info["reward_shaped"].astype(np.float32))
+    # and the new episode keeps running
+    _, _, term, trunc, _ = env.step(act)
+    assert not term.any() and not trunc.any()
+
+
+def test_autoreset_only_the_ended_drone():
+    env = NavVectorEnv(Config(), worlds=[empty_world()], num_envs=3)
+    env.reset(seed=0)
+    env.step(np.tile([1.0, 0, 0, 0], (3, 1)))
+    _place(env, 1, [100.0, 0.0, 5.0])  # out of the area
+    before = env.model.position.copy()
+    obs, reward, term, trunc, info = env.step(np.zeros((3, 4)))
+    assert term.tolist() == [False, True, False]
+    assert info["_final_obs"].tolist() == [False, True, False]
+    np.testing.assert_allclose(info["privileged"]["position"][1], START)
+    np.testing.assert_allclose(info["privileged"]["position"][[0, 2]], env.model.position[[0, 2]])
+    assert env.model.position[0, 0] > before[0, 0]  # the others kept flying
+    np.testing.assert_array_equal(env.steps, [2, 0, 2])
+
+
+def test_no_autoreset_needs_reset():
+    env = NavVectorEnv(Config(), worlds=[empty_world()], autoreset=False)
+    env.reset(seed=0)
+    _place(env, 0, [100.0, 0.0, 5.0])
+    _, _, term, _, info = _hover_step(env)
+    assert term[0] and "final_obs" not in info
+    with pytest.raises(RuntimeError):
+        _hover_step(env)
+
+
+# ------------------------------------------------------------------------------------------ action checks
+
+
+def test_nan_action_names_drone():
+    env = NavVectorEnv(Config(), worlds=[empty_world()], num_envs=3)
+    env.reset(seed=0)
+    act = np.zeros((3, 4))
+    act[2, 1] = np.nan
+    with pytest.raises(ValueError, match="drone 2"):
+        env.step(act)
+    act = np.zeros((3, 4))
+    act[1, 3] = np.inf
+    with pytest.raises(ValueError, match="drone 1"):
+        env.step(act)
+
+
+def test_out_of_range_action_clipped_and_flagged():
+    env = NavVectorEnv(_cfg(dynamics__action_frame="world"), worlds=[empty_world()], num_envs=3)
+    env.reset(seed=0)
+    act = np.array([[5.0, 0.0, 0.0, 0.0], [1.0, -1.0, 0.5, 0.1], [0.0, 0.0, -9.0, 1.0]])
+    _, _, _, _, info = env.step(act)
+    assert info["action_clipped"].tolist() == [True, False, True]
+    np.testing.assert_allclose(env.model.command_world, [[3.0, 0, 0, 0], [1.0, -1.0, 0.5, 0.1], [0, 0, -2.0, 0.3]])
+
+
+def test_exact_limits_not_flagged():
+    env = NavVectorEnv(Config(), worlds=[empty_world()])
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(np.array([[3.0, -3.0, 2.0, -0.3]]))
+    assert not info["action_clipped"][0]
+
+
+@pytest.mark.parametrize("shape", [(4,), (1, 3), (2, 4), (1, 4, 1)])
+def test_wrong_action_shape(shape):
+    env = NavVectorEnv(Config(), worlds=[empty_world()])
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(shape))
+
+
+# ------------------------------------------------------------------------------------------ long random run
+
+
+def test_no_nan_over_random_steps(paper_worlds):
+    env = NavVectorEnv(Config(), worlds=paper_worlds * 4)  # 8 drones
+    assert env.num_envs == 8
+    obs, info = env.reset(seed=5)
+    rng = np.random.default_rng(0)
+    high = env.single_action_space.high.astype(np.float64)
+    ends = 0
+    for _ in range(300):
+        act = rng.uniform(-1.3, 1.3, (8, 4)) * high
+        act[:, 0] = np.abs(act[:, 0]) + 1.0  # mostly forward, so that drones reach obstacles and crash
+        obs, reward, term, trunc, info = env.step(act)
+        assert np.all(np.isfinite(obs["state"])) and np.all(np.abs(obs["state"]) <= 1.0)
+        assert obs["depth"].dtype == np.uint8
+        assert np.all(np.isfinite(reward))
+        for key in ("state", "position", "velocity", "yaw", "yaw_rate", "obstacle_distance", "obstacle_bearing",
+                    "range_profile"):
+            assert np.all(np.isfinite(info["privileged"][key])), key
+        for key in ("reward_progress", "penalty_path", "penalty_obstacle", "reward_shaped"):
+            assert np.all(np.isfinite(info[key])), key
+        if "final_obs" in info:
+            assert np.all(np.isfinite(info["final_obs"]["state"]))
+            ends += int(info["_final_obs"].sum())
+        assert np.all(np.abs(info["reward_shaped"]) <= 1.0)
+    assert ends > 0  # crashes / resets were exercised
+
+
+# ------------------------------------------------------------------------------------------ determinism
+
+
+def test_determinism_same_seed(paper_worlds):
+    a = NavVectorEnv(Config(), worlds=paper_worlds)
+    b = NavVectorEnv(Config(), worlds=paper_worlds)
+    oa, _ = a.reset(seed=11)
+    ob, _ = b.reset(seed=11)
+    np.testing.assert_array_equal(oa["depth"], ob["depth"])
+    np.testing.assert_array_equal(oa["state"], ob["state"])
+    rng = np.random.default_rng(1)
+    for _ in range(15):
+        act = rng.uniform(-3, 3, (2, 4)) * [1, 1, 0.5, 0.1]
+        ra = a.step(act)
+        rb = b.step(act)
+        for k in ("depth", "state"):
+            np.testing.assert_array_equal(ra[0][k], rb[0][k])
+        np.testing.assert_array_equal(ra[1], rb[1])
+    # a different seed gives different noise (and goals)
+    c = NavVectorEnv(Config(), worlds=paper_worlds)
+    oc, _ = c.reset(seed=12)
+    assert not np.array_equal(oa["depth"], oc["depth"])
+
+
+def test_reset_seed_reproduces(env_paper):
+    o1, i1 = env_paper.reset(seed=21)
+    o2, i2 = env_paper.reset(seed=21)
+    np.testing.assert_array_equal(o1["depth"], o2["depth"])
+    np.testing.assert_array_equal(o1["state"], o2["state"])
+    np.testing.assert_array_equal(i1["privileged"]["goal"], i2["privileged"]["goal"])
+
+
+# ------------------------------------------------------------------------------------------ d_o from depth
+
+
+def test_obstacle_distance_from_depth_uses_noisy_image(paper_worlds):
+    cfg = _cfg(reward__obstacle_distance_source="depth")
+    env = NavVectorEnv(cfg, worlds=paper_worlds)
+    env.reset(seed=2)
+    norms = ray_norms(cfg.camera)[:40]
+    for _ in range(3):
+        obs, _, term, trunc, info = env.step(np.tile([1.0, 0, 0, 0], (2, 1)))
+        assert not (term | trunc).any()
+        noisy = decode_depth(obs["depth"][:, 0, :40], cfg.camera.max_range) * norms
+        clean = decode_depth(info["privileged"]["depth"][:, 0, :40], cfg.camera.max_range) * norms
+        expected = noisy.reshape(2, -1).min(axis=1)
+        np.testing.assert_allclose(info["obstacle_distance_used"], expected, rtol=1e-5)
+        assert not np.allclose(info["obstacle_distance_used"], clean.reshape(2, -1).min(axis=1))
+        d_o = info["obstacle_distance_used"]
+        r = cfg.reward
+        p_o = np.where(d_o < r.safe_distance, 1 - np.clip((d_o - r.crash_distance) / (r.safe_distance - r.crash_distance),
+                                                          0, 1), 0)
+        np.testing.assert_allclose(info["penalty_obstacle"], p_o, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------ privileged
+
+
+def test_privileged_keys_shapes(env_paper, paper_worlds):
+    obs, info = env_paper.reset(seed=4)
+    _, _, _, _, info = env_paper.step(np.tile([2.0, 0.5, 0.2, 0.1], (2, 1)))
+    p = info["privileged"]
+    n = 2
+    shapes = {"depth": (n, 1, 80, 100), "state": (n, 8), "position": (n, 3), "velocity": (n, 3), "yaw": (n,),
+              "yaw_rate": (n,), "goal": (n, 3), "obstacle_distance": (n,), "obstacle_bearing": (n,),
+              "range_profile": (n, 100)}
+    assert set(p) == set(shapes)
+    for k, s in shapes.items():
+        assert p[k].shape == s, k
+    assert p["depth"].dtype == np.uint8
+    assert p["state"].dtype == np.float32
+    # the clean state is the observation contract's build_state of the privileged vehicle state
+    ref = build_state(p["position"], p["velocity"], p["yaw"], p["yaw_rate"], p["goal"], env_paper.cfg)
+    np.testing.assert_allclose(p["state"], ref, atol=1e-6)
+    # the actor's state is the clean one plus bounded noise
+    obs = env_paper._obs()
+    assert np.all(np.abs(obs["state"] - p["state"]) <= env_paper.cfg.noise.state_clip + 1e-6)
+    assert np.all(p["range_profile"] > 0) and np.all(p["range_profile"] <= 50.0)
+
+
+def test_privileged_obstacle_distance_matches_world(paper_worlds):
+    env = NavVectorEnv(Config(), worlds=paper_worlds)
+    env.reset(seed=8)
+    rng = np.random.default_rng(3)
+    for _ in range(10):
+        pts = np.column_stack([rng.uniform(-50, 50, 2), rng.uniform(-50, 50, 2), rng.uniform(1, 14, 2)])
+        env.model.position[:] = pts
+        env.model.velocity[:] = 0
+        env._sense(np.arange(2))
+        for i, w in enumerate(paper_worlds):
+            d, _ = w.nearest_obstacle(pts[i])
+            assert env.obstacle_distance[i] == pytest.approx(d[0], abs=1e-9)
+    # and through the public step path
+    env.reset(seed=8)
+    _, _, _, _, info = env.step(np.tile([1.0, 0, 0, 0], (2, 1)))
+    p = info["privileged"]
+    for i, w in enumerate(paper_worlds):
+        assert p["obstacle_distance"][i] == pytest.approx(w.nearest_obstacle(p["position"][i])[0][0], abs=1e-9)
+
+
+def test_privileged_obstacle_bearing_hand_case(env_cyl):
+    env = env_cyl
+    env.reset(seed=0)
+    # facing the goal (+x); the cylinder at (30, 10) from (0, 0): bearing atan2(10, 30) to the left
+    _, _, _, _, info = _hover_step(env)
+    assert info["privileged"]["yaw"][0] == pytest.approx(0.0)
+    assert info["privileged"]["obstacle_bearing"][0] == pytest.approx(math.atan2(10, 30))
+    assert info["privileged"]["obstacle_distance"][0] == pytest.approx(math.hypot(30, 10) - 2.5)
+
+
+def test_empty_world_obstacle_distance_is_max_range(env_metres):
+    _, info = env_metres.reset(seed=0)
+    assert info["privileged"]["obstacle_distance"][0] == env_metres.cfg.camera.max_range
