@@ -200,6 +200,82 @@ class ObservationConfig:
 
 
 @dataclass
+class TrainConfig:
+    """DPRL training: asymmetric TD3 (paper table 2) and the multi-environment exploration."""
+
+    privileged: Literal["none", "clean", "clean+noisy", "compact"] = "clean"
+    """What the critic sees: `none` (the actor's noisy inputs; the TD3 baseline), `clean` (its own CNN on the clean
+    depth + the clean state: the paper's DPRL), `clean+noisy` (both branches, the official code), `compact` (an MLP
+    on the clean state + map features: clean range profile and nearest-obstacle vector; fast on a CPU)."""
+    critic_shared_encoder: bool = False
+    """The twin Q heads share one depth encoder (the official code) instead of one each."""
+    num_envs: int = 3
+    """Environments (obstacle layouts and seeds) feeding the one buffer; 1 vs 3 is the paper's distributed ablation."""
+    world_generator: Literal["paper", "random"] = "paper"
+    """Generator of the training layouts; env i uses world seed `world_seed + i`."""
+    world_seed: int = 2024
+    """World seed of env 0 (2024 = sim/worlds/paper_train.json)."""
+    total_steps: int = 330_000
+    """Environment steps (transitions) to collect."""
+    learning_starts: int = 2000
+    """Transitions collected with uniform random actions before learning starts."""
+    buffer_size: int = 50_000
+    """Replay buffer capacity (transitions)."""
+    batch_size: int = 128
+    """Minibatch size of each update."""
+    gamma: float = 0.99
+    """Discount factor."""
+    learning_rate: float = 3e-4
+    """Adam learning rate of actor and critics."""
+    tau: float = 0.005
+    """Soft target update coefficient."""
+    policy_delay: int = 2
+    """Actor and target updates every `policy_delay` critic updates."""
+    exploration_noise: float = 0.1
+    """Gaussian exploration noise std, as a fraction of each action's range."""
+    target_noise: float = 0.2
+    """Target policy smoothing noise std (fraction of the action range)."""
+    target_noise_clip: float = 0.5
+    """Clip of the target smoothing noise (fraction of the action range)."""
+    updates_per_step: float = 1.0
+    """Gradient updates per batch step of all envs (the paper's train_freq 1 with 3 envs: 1 update per 3 transitions)."""
+    collector: Literal["inline", "async", "ray"] = "inline"
+    """How experience is collected: in the learner's process, in worker processes, or in Ray actors."""
+    workers: int = 2
+    """Worker processes / Ray actors for the `async` and `ray` collectors (envs are split among them)."""
+    weight_sync_interval: int = 50
+    """Updates between actor-weight broadcasts to async/ray workers."""
+    ray_address: str = ""
+    """Ray cluster to join (`auto`, `ray://host:port`); empty: start a local Ray."""
+    eval_interval: int = 10_000
+    """Environment steps between evaluations of the deterministic policy."""
+    eval_episodes: int = 30
+    """Episodes per evaluation (spread over the held-out worlds)."""
+    eval_worlds: int = 10
+    """Held-out evaluation layouts (generator `world_generator`, seeds never used for training)."""
+    eval_train_world: bool = True
+    """Also evaluate in env 0's training layout (the paper's 'training world' figure)."""
+    checkpoint_interval: int = 10_000
+    """Environment steps between checkpoints (also written on SIGINT/SIGTERM and at the end)."""
+    save_buffer: bool = False
+    """Also save the replay buffer with each checkpoint (large: ~0.4-0.8 GB at 50 000 transitions)."""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """Learner device."""
+    bf16: bool = True
+    """bfloat16 autocast for the learner's forward passes on CPU (AMX/AVX-512 machines; ~30 % faster here)."""
+    torch_threads: int = 0
+    """torch intra-op threads for the learner (0: all cores)."""
+    curriculum: bool = False
+    """Obstacle-density curriculum (official code): start with few obstacles, level up at `curriculum_success`."""
+    curriculum_levels: tuple[int, ...] = (0, 10, 15, 20, 25, 70)
+    """Obstacle counts of the curriculum levels."""
+    curriculum_success: float = 0.8
+    """Recent training success rate that advances a level."""
+    log_interval: int = 1000
+    """Environment steps between progress-log rows (CSV and TensorBoard)."""
+
+
+@dataclass
 class Config:
     """Everything a simulation run needs; later groups (training, flight) are added by their issues."""
 
@@ -212,6 +288,7 @@ class Config:
     reward: RewardConfig = field(default_factory=RewardConfig)
     episode: EpisodeConfig = field(default_factory=EpisodeConfig)
     observation: ObservationConfig = field(default_factory=ObservationConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
 
     def validate(self) -> "Config":
         _check_values(self)
@@ -356,6 +433,20 @@ def _check_values(cfg: Config) -> None:
     need(e.max_steps >= 1, "episode.max_steps", "must be >= 1")
     need(e.accept_radius > 0, "episode.accept_radius", "must be positive")
     need(all(s > 0 for s in cfg.observation.goal_scale), "observation.goal_scale", "must be positive")
+    t = cfg.train
+    for key in ("num_envs", "total_steps", "buffer_size", "batch_size", "policy_delay", "workers",
+                "weight_sync_interval", "eval_interval", "eval_episodes", "checkpoint_interval", "log_interval"):
+        need(getattr(t, key) >= 1, f"train.{key}", "must be >= 1")
+    need(t.learning_starts >= 0 and t.eval_worlds >= 0 and t.torch_threads >= 0, "train.learning_starts/eval_worlds",
+         "must be >= 0")
+    need(t.buffer_size >= 2 * t.num_envs, "train.buffer_size", f"must be at least 2 * num_envs = {2 * t.num_envs}")
+    need(0 < t.gamma <= 1, "train.gamma", "must be in (0, 1]")
+    need(0 < t.tau <= 1, "train.tau", "must be in (0, 1]")
+    need(t.learning_rate > 0 and t.updates_per_step > 0, "train.learning_rate/updates_per_step", "must be positive")
+    need(min(t.exploration_noise, t.target_noise, t.target_noise_clip) >= 0, "train.*_noise", "must be >= 0")
+    need(len(t.curriculum_levels) >= 1 and all(n >= 0 for n in t.curriculum_levels), "train.curriculum_levels",
+         "need at least one level, counts >= 0")
+    need(0 < t.curriculum_success <= 1, "train.curriculum_success", "must be in (0, 1]")
 
 
 # ------------------------------------------------------------------------------------------ file I/O
