@@ -502,9 +502,14 @@ def _merge(base: dict, path: list[str], value: Any) -> None:
     node[path[-1]] = value
 
 
-def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = (), cls: type = Config) -> Any:
-    """Defaults <- the file (TOML/YAML/JSON) <- `key=value` overrides; validated. Errors name the key and file."""
+def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = (), cls: type = Config,
+                base_overrides: typing.Sequence[str] = ()) -> Any:
+    """Defaults <- `base_overrides` (a preset) <- the file (TOML/YAML/JSON) <- `overrides`; validated.
+    Errors name the key and the file."""
     data: dict = to_dict(cls())
+    for text in base_overrides:
+        keys, value = parse_override(text)
+        _merge(data, keys, value)
     if path is not None:
         path = Path(path)
         file_data = _read_mapping(path)

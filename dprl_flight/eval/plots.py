@@ -206,3 +206,58 @@ def save_depth_pair_png(clean_m: np.ndarray, noisy_m: np.ndarray, path: str | os
     _depth_axes(axes[1], right, max_range, titles[1])
     fig.colorbar(im, ax=list(axes), label="depth (m)", fraction=0.05, pad=0.02)
     return _save(fig, path)
+
+
+def _read_eval_csv(path: Path) -> dict[str, np.ndarray]:
+    import csv
+
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"{path}: no evaluation rows yet")
+    cols = {}
+    for key in rows[0]:
+        try:
+            cols[key] = np.array([float(r[key]) if r[key] not in ("", None) else np.nan for r in rows])
+        except ValueError:
+            continue
+    return cols
+
+
+def plot_learning_curves(runs, path, which: str = "heldout") -> Path:
+    """SR and AER against env steps, one line per run; a folder of seed*/ runs is drawn as the mean over seeds with
+    a min-max band (like the paper's figures). `which`: the `heldout` or the `train` evaluation set."""
+    path = Path(path)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for run in map(Path, runs):
+        seeds = sorted(p for p in run.glob("seed*") if (p / "eval.csv").exists())
+        sources = seeds or [run]
+        curves = []
+        for src in sources:
+            if not (src / "eval.csv").exists():
+                raise ValueError(f"{src}: no eval.csv (not a training run folder?)")
+            curves.append(_read_eval_csv(src / "eval.csv"))
+        label = run.name + (f" ({len(seeds)} seeds)" if seeds else "")
+        for ax, key, scale in ((axes[0], f"{which}_sr", 100.0), (axes[1], f"{which}_aer", 1.0)):
+            if not all(key in c for c in curves):
+                raise ValueError(f"{run}: eval.csv has no column {key}")
+            n = min(len(c["step"]) for c in curves)
+            steps = curves[0]["step"][:n]
+            values = np.stack([c[key][:n] for c in curves]) * scale
+            line, = ax.plot(steps, np.nanmean(values, axis=0), label=label)
+            if len(curves) > 1:
+                ax.fill_between(steps, np.nanmin(values, axis=0), np.nanmax(values, axis=0), alpha=0.2,
+                                color=line.get_color())
+    axes[0].set_ylabel("success rate (%)")
+    axes[0].set_ylim(-2, 102)
+    axes[1].set_ylabel("average episode reward")
+    for ax in axes:
+        ax.set_xlabel("environment steps")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"deterministic evaluation on the {which} worlds")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return path

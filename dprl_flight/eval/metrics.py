@@ -1,0 +1,52 @@
+"""The paper's metrics over evaluation episodes: SR (success rate), ASSE (average steps of successful episodes),
+AER (average episode reward), plus the crash / out-of-area / timeout rates.
+
+`evaluate_policy` runs a policy on a fixed set of worlds with a fixed seed, so successive evaluations of a training
+run see the same goals and noise draws and their figures are comparable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import numpy as np
+
+from dprl_flight.config import Config
+from dprl_flight.sim.env import END_REASONS, NavVectorEnv
+from dprl_flight.sim.world import World
+
+
+def summarize(episodes: list[tuple[str, int, float]]) -> dict:
+    """episodes: (end reason, length, return) -> SR, ASSE, AER and the rates of the other endings."""
+    n = len(episodes)
+    if n == 0:
+        return {"episodes": 0, "sr": float("nan"), "asse": float("nan"), "aer": float("nan")}
+    reasons = [e[0] for e in episodes]
+    success_steps = [e[1] for e in episodes if e[0] == "success"]
+    out = {
+        "episodes": n,
+        "sr": reasons.count("success") / n,
+        "asse": float(np.mean(success_steps)) if success_steps else float("nan"),
+        "aer": float(np.mean([e[2] for e in episodes])),
+    }
+    for reason in ("crash", "out_of_area", "timeout"):
+        out[f"{reason}_rate"] = reasons.count(reason) / n
+    return out
+
+
+def evaluate_policy(policy: Callable[[dict, dict], np.ndarray], cfg: Config, worlds: list[World],
+                    episodes_per_world: int, seed: int) -> dict:
+    """Run `policy(obs, privileged) -> actions` for `episodes_per_world` episodes in each world (in parallel)."""
+    env = NavVectorEnv(dataclasses.replace(cfg, seed=seed), worlds=worlds)
+    obs, info = env.reset()
+    done_count = np.zeros(len(worlds), dtype=np.int64)
+    episodes = []
+    while (done_count < episodes_per_world).any():
+        obs, _, term, trunc, info = env.step(policy(obs, info["privileged"]))
+        for i in np.flatnonzero(term | trunc):
+            if done_count[i] < episodes_per_world:  # later episodes of fast worlds would bias the mix
+                episodes.append((END_REASONS[int(info["end_reason"][i])], int(info["episode_length"][i]),
+                                 float(info["episode_return"][i])))
+            done_count[i] += 1
+    return summarize(episodes)

@@ -1,0 +1,69 @@
+"""What each part of the learner gets: the actor's inputs and the critic's privileged inputs, from env outputs.
+
+Buffer fields (numpy, one row per transition):
+    depth        uint8 (1, H, W)  noisy depth, the actor's image (every mode)
+    state        float32 (8,)     noisy self-state, the actor's vector (every mode)
+    clean_depth  uint8 (1, H, W)  noise-free depth                    (critic: clean, clean+noisy)
+    clean_state  float32 (8,)     noise-free self-state               (critic: clean, clean+noisy, compact)
+    priv         float32 (W + 3,) map features: the clean range profile / max_range per image column, and the
+                                  nearest obstacle as (distance / safe_distance clipped to [0, 2], cos, sin of its
+                                  bearing in the heading frame)                       (critic: compact)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dprl_flight.config import Config
+
+ACTOR_FIELDS = ("depth", "state")
+CRITIC_FIELDS = {
+    "none": ("depth", "state"),
+    "clean": ("clean_depth", "clean_state"),
+    "clean+noisy": ("depth", "state", "clean_depth", "clean_state"),
+    "compact": ("clean_state", "priv"),
+}
+
+
+def priv_dim(cfg: Config) -> int:
+    return cfg.camera.width + 3
+
+
+def buffer_fields(cfg: Config) -> dict[str, tuple[tuple[int, ...], type]]:
+    """The fields the buffer stores for the configured critic mode (the clean copies only where needed)."""
+    c = cfg.camera
+    shapes = {
+        "depth": ((1, c.height, c.width), np.uint8),
+        "state": ((8,), np.float32),
+        "clean_depth": ((1, c.height, c.width), np.uint8),
+        "clean_state": ((8,), np.float32),
+        "priv": ((priv_dim(cfg),), np.float32),
+    }
+    names = dict.fromkeys(ACTOR_FIELDS + CRITIC_FIELDS[cfg.train.privileged])
+    return {name: shapes[name] for name in names}
+
+
+def privileged_features(privileged: dict, cfg: Config) -> np.ndarray:
+    """(N, W + 3) map features from the env's privileged observation (see the module docstring)."""
+    profile = np.asarray(privileged["range_profile"], dtype=np.float32) / cfg.camera.max_range
+    dist = np.clip(np.asarray(privileged["obstacle_distance"]) / cfg.reward.safe_distance, 0.0, 2.0)
+    bearing = np.asarray(privileged["obstacle_bearing"])
+    return np.concatenate([profile, np.stack([dist, np.cos(bearing), np.sin(bearing)], axis=1)],
+                          axis=1).astype(np.float32)
+
+
+def transition_fields(obs: dict, privileged: dict, cfg: Config, index=None) -> dict[str, np.ndarray]:
+    """Buffer rows for the configured mode from an env step's actor observation and privileged observation."""
+    sel = slice(None) if index is None else index
+    wanted = buffer_fields(cfg)
+    out = {}
+    if "depth" in wanted:
+        out["depth"] = obs["depth"][sel]
+        out["state"] = obs["state"][sel]
+    if "clean_depth" in wanted:
+        out["clean_depth"] = privileged["depth"][sel]
+    if "clean_state" in wanted:
+        out["clean_state"] = privileged["state"][sel]
+    if "priv" in wanted:
+        out["priv"] = privileged_features({k: v[sel] for k, v in privileged.items()}, cfg)
+    return out

@@ -1,0 +1,28 @@
+"""Named experiments: each preset is a list of config overrides applied over the paper's defaults
+(and under the user's own --set). The first four are the paper's 2x2 of privileged x distributed learning."""
+
+from __future__ import annotations
+
+PRESETS: dict[str, tuple[str, list[str]]] = {
+    "dprl": ("the paper's DPRL: privileged critic (own CNN on clean depth + clean state), 3 envs",
+             ["train.privileged=clean", "train.num_envs=3"]),
+    "privileged-rl": ("ablation: privileged critic, 1 env", ["train.privileged=clean", "train.num_envs=1"]),
+    "distributed-rl": ("ablation: critic on the actor's noisy inputs, 3 envs",
+                       ["train.privileged=none", "train.num_envs=3", "reward.obstacle_distance_source=depth"]),
+    "td3": ("the paper's TD3 baseline: critic on the noisy inputs, 1 env",
+            ["train.privileged=none", "train.num_envs=1", "reward.obstacle_distance_source=depth"]),
+    "fast": ("DPRL tuned for a 2-core CPU: compact privileged MLP critic, 8 envs, 1 update per 4 transitions",
+             ["train.privileged=compact", "train.num_envs=8", "train.updates_per_step=2",
+              "train.total_steps=200000", "train.eval_interval=10000", "train.eval_episodes=50"]),
+    "smoke": ("a one-minute run for tests and the demo (fast preset, 3 000 steps)",
+              ["train.privileged=compact", "train.num_envs=4", "train.updates_per_step=1", "train.total_steps=3000",
+               "train.learning_starts=500", "train.batch_size=64", "train.eval_interval=3000",
+               "train.eval_episodes=4", "train.eval_worlds=2", "train.checkpoint_interval=1000",
+               "train.log_interval=500", "train.buffer_size=5000"]),
+}
+
+
+def preset_overrides(name: str) -> list[str]:
+    if name not in PRESETS:
+        raise KeyError(name)
+    return list(PRESETS[name][1])

@@ -1,0 +1,158 @@
+"""TD3 with a privileged critic (the DPRL learner), in one readable file.
+
+The actor maps the noisy observation (depth, state) to an action; the twin critics score (critic inputs, action)
+where the critic inputs depend on `train.privileged` (see features.CRITIC_FIELDS): in `clean` mode the critic sees
+only the noise-free depth and state, so value estimates are not corrupted by the sensor noise the actor must live
+with. Everything else is Fujimoto et al.'s TD3: clipped double Q, delayed policy updates, target policy smoothing.
+
+Actions inside the learner are normalised to [-1, 1] (the actor's tanh output); the env gets them times the
+action ranges. BatchNorm: the online networks train in train mode; target networks always run in eval mode with
+running statistics copied from the online networks at every soft update.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from contextlib import nullcontext
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from dprl_flight.config import Config
+from dprl_flight.learn.features import CRITIC_FIELDS, priv_dim
+from dprl_flight.learn.networks import Actor, TwinCritic, soft_update
+
+
+def action_high(cfg: Config) -> np.ndarray:
+    d = cfg.dynamics
+    return np.array([d.vxy_max, d.vxy_max, d.vz_max, d.yaw_rate_max], dtype=np.float32)
+
+
+def make_actor(cfg: Config) -> Actor:
+    return Actor(action_high(cfg).tolist())
+
+
+def to_tensors(fields: dict[str, np.ndarray], device) -> dict[str, torch.Tensor]:
+    """Numpy buffer fields -> float tensors; uint8 depth becomes the network's [0, 1] input (depth_to_network)."""
+    out = {}
+    for name, value in fields.items():
+        t = torch.from_numpy(np.ascontiguousarray(value)).to(device, non_blocking=True)
+        out[name] = t.float().div_(255.0) if t.dtype == torch.uint8 else t.float()
+    return out
+
+
+class TD3:
+    """Networks, optimisers and the update step; `act` for collection, `state_dict` for checkpoints."""
+
+    def __init__(self, cfg: Config, device: str = "cpu"):
+        t = cfg.train
+        self.cfg, self.device = cfg, torch.device(device)
+        self.mode = t.privileged
+        self.actor = make_actor(cfg).to(self.device)
+        self.critic = TwinCritic(self.mode, priv_dim=priv_dim(cfg), shared_encoder=t.critic_shared_encoder).to(self.device)
+        # The target actor only runs forward passes: in channels_last its convolutions and pools take mkldnn's
+        # vectorised path (about 2x faster here); the online actor stays NCHW, faster for forward+backward in bf16.
+        self.actor_target = copy.deepcopy(self.actor).eval().to(memory_format=torch.channels_last)
+        self.critic_target = copy.deepcopy(self.critic).eval()
+        for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
+            p.requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=t.learning_rate)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=t.learning_rate)
+        self.updates = 0
+        self.critic_fields = CRITIC_FIELDS[self.mode]
+        # bf16 autocast pays on CPUs with AMX/AVX-512-BF16; the losses and optimiser state stay fp32
+        use_bf16 = t.bf16 and self.device.type == "cpu"
+        self._autocast = (lambda: torch.autocast("cpu", dtype=torch.bfloat16)) if use_bf16 else nullcontext
+        self.last = {}
+
+    # ------------------------------------------------------------------------------------------- acting
+
+    @torch.no_grad()
+    def act(self, depth_u8: np.ndarray, state: np.ndarray, noise: float = 0.0, rng: np.random.Generator | None = None):
+        """Physical actions (N, 4) for the actor's observation; Gaussian exploration noise as a fraction of the range."""
+        was_training = self.actor.training
+        self.actor.eval()
+        x = to_tensors({"depth": depth_u8, "state": state}, self.device)
+        a = self.actor.normalized(x["depth"], x["state"]).float().cpu().numpy()
+        self.actor.train(was_training)
+        if noise > 0:
+            a = np.clip(a + (rng or np.random.default_rng()).normal(0.0, noise, a.shape), -1.0, 1.0)
+        return a * action_high(self.cfg)
+
+    # ------------------------------------------------------------------------------------------ learning
+
+    def update(self, batch: dict) -> dict:
+        """One TD3 update from a buffer sample (numpy); returns scalar diagnostics."""
+        t = self.cfg.train
+        dev = self.device
+        obs = to_tensors(batch["obs"], dev)
+        next_obs = to_tensors(batch["next_obs"], dev)
+        action = torch.from_numpy(batch["action"]).to(dev) / torch.from_numpy(action_high(self.cfg)).to(dev)
+        reward = torch.from_numpy(batch["reward"]).to(dev).unsqueeze(1)
+        not_done = 1.0 - torch.from_numpy(batch["terminated"]).to(dev).unsqueeze(1)
+        actor_in = lambda o: (o["depth"], o["state"])
+        critic_in = lambda o: {k: o[k] for k in self.critic_fields}
+
+        with torch.no_grad(), self._autocast():
+            noise = (torch.randn_like(action) * t.target_noise).clamp(-t.target_noise_clip, t.target_noise_clip)
+            next_depth = next_obs["depth"].contiguous(memory_format=torch.channels_last)
+            next_action = (self.actor_target.normalized(next_depth, next_obs["state"]).float() + noise).clamp(-1, 1)
+            q1_t, q2_t = self.critic_target(critic_in(next_obs), next_action)
+            target = reward + not_done * t.gamma * torch.min(q1_t, q2_t).float()
+
+        with self._autocast():
+            q1, q2 = self.critic(critic_in(obs), action)
+        critic_loss = F.mse_loss(q1.float(), target) + F.mse_loss(q2.float(), target)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        self.updates += 1
+        out = {"critic_loss": critic_loss.item(), "q": q1.detach().float().mean().item()}
+
+        if self.updates % t.policy_delay == 0:
+            with self._autocast():
+                pi = self.actor.normalized(*actor_in(obs))
+                actor_loss = -self.critic.q1(critic_in(obs), pi.float()).float().mean()
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_opt.step()
+            soft_update(self.actor_target, self.actor, t.tau)
+            soft_update(self.critic_target, self.critic, t.tau)
+            out["actor_loss"] = actor_loss.item()
+        self.last.update(out)
+        return out
+
+    # --------------------------------------------------------------------------------------- checkpoints
+
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+            "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.actor_target.load_state_dict(state["actor_target"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.updates = int(state["updates"])
+
+    def actor_weights(self) -> dict:
+        """CPU copy of the actor's weights, for collectors."""
+        return {k: v.detach().to("cpu", copy=True) for k, v in self.actor.state_dict().items()}
+
+
+def time_updates(agent: TD3, batch: dict, n: int = 20, warmup: int = 3) -> float:
+    """Updates per second on a fixed batch (for `dprl-train bench`)."""
+    for _ in range(warmup):
+        agent.update(batch)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        agent.update(batch)
+    return n / (time.perf_counter() - t0)

@@ -1,0 +1,314 @@
+"""The training loop around TD3: collection, updates, evaluation, logging and resumable checkpoints.
+
+A run folder holds:
+    config.toml        the resolved config
+    progress.csv       every `log_interval` env steps: speeds, recent training success and return, losses
+    eval.csv           every `eval_interval` env steps: SR / ASSE / AER on held-out worlds (and the training world)
+    tb/                the same scalars for TensorBoard
+    checkpoint.pt      written atomically every `checkpoint_interval` env steps, at the end, and on SIGINT/SIGTERM
+    buffer.npz         the replay buffer, only with train.save_buffer (otherwise a resumed run refills it with
+                       `learning_starts` transitions from the current policy before updating again)
+    summary.json       final figures
+"""
+
+from __future__ import annotations
+
+import collections
+import csv
+import dataclasses
+import json
+import math
+import os
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dprl_flight import __version__
+from dprl_flight.config import Config, ConfigError, config_hash, save_config, to_dict
+from dprl_flight.eval.metrics import evaluate_policy
+from dprl_flight.learn.buffer import ReplayBuffer
+from dprl_flight.learn.collectors import make_collector
+from dprl_flight.learn.features import buffer_fields
+from dprl_flight.learn.td3 import TD3
+from dprl_flight.sim.world import generate_worlds
+
+CHECKPOINT_VERSION = 1
+# Config groups that shape the networks or the meaning of their inputs: a checkpoint only fits a config that agrees.
+CONTRACT_KEYS = ("camera", "dynamics", "observation", "train.privileged", "train.critic_shared_encoder")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint is missing, corrupt or does not fit the config; the message says which and why."""
+
+
+def eval_worlds(cfg: Config) -> dict[str, list]:
+    """Held-out layouts (seeds never used for training) and, optionally, env 0's training layout."""
+    t = cfg.train
+    sets = {"heldout": generate_worlds(t.world_generator, [t.world_seed + 1000 + i for i in range(t.eval_worlds)],
+                                       cfg.world)}
+    if t.eval_train_world:
+        # copies of env 0's layout, so that its episodes run in parallel (each copy draws its own goals)
+        sets["train"] = generate_worlds(t.world_generator, [t.world_seed], cfg.world) * max(1, min(10, t.eval_episodes))
+    return {k: v for k, v in sets.items() if v}
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def contract_differences(a: dict, b: dict) -> list[str]:
+    fa, fb = _flat(a), _flat(b)
+    keys = sorted(k for k in set(fa) | set(fb) if any(k == c or k.startswith(c + ".") for c in CONTRACT_KEYS))
+    return [f"{k}: checkpoint {fa.get(k)!r} vs config {fb.get(k)!r}" for k in keys if fa.get(k) != fb.get(k)]
+
+
+def load_checkpoint(path: Path) -> dict:
+    if not path.exists():
+        raise CheckpointError(f"{path}: no checkpoint here (train first, or drop --resume)")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises several types for a damaged zip/pickle
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(state, dict) or state.get("format") != "dprl-flight-checkpoint":
+        raise CheckpointError(f"{path}: not a dprl-flight checkpoint")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {state.get('version')} (this dprl-flight reads "
+                              f"{CHECKPOINT_VERSION})")
+    return state
+
+
+class _Logger:
+    """CSV files plus TensorBoard (when installed); rows are flushed as written so a killed run keeps them."""
+
+    def __init__(self, out: Path):
+        self.out = out
+        self.files = {}
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(out / "tb"))
+        except ImportError:
+            self.tb = None
+
+    def row(self, name: str, row: dict, step: int) -> None:
+        path = self.out / f"{name}.csv"
+        if name not in self.files:
+            exists = path.exists() and path.stat().st_size > 0
+            f = path.open("a", newline="")
+            writer = csv.DictWriter(f, fieldnames=list(row))
+            if not exists:
+                writer.writeheader()
+            self.files[name] = (f, writer)
+        f, writer = self.files[name]
+        writer.writerow({k: row.get(k) for k in writer.fieldnames})
+        f.flush()
+        if self.tb is not None:
+            for k, v in row.items():
+                if k != "step" and isinstance(v, (int, float)) and math.isfinite(v):
+                    self.tb.add_scalar(f"{name}/{k}", v, step)
+
+    def close(self) -> None:
+        for f, _ in self.files.values():
+            f.close()
+        if self.tb is not None:
+            self.tb.close()
+
+
+class Trainer:
+    """`Trainer(cfg, out).run()` trains to `train.total_steps`; `resume=True` continues from out/checkpoint.pt."""
+
+    def __init__(self, cfg: Config, out: str | Path, resume: bool = False, progress: bool = True):
+        self.out = Path(out)
+        self.ckpt_path = self.out / "checkpoint.pt"
+        state = None
+        if resume:
+            state = load_checkpoint(self.ckpt_path)
+            diffs = contract_differences(state["config"], to_dict(cfg))
+            if diffs:
+                raise CheckpointError(f"{self.ckpt_path}: does not fit this config: " + "; ".join(diffs))
+        elif self.ckpt_path.exists():
+            raise ConfigError(f"{self.out}: already holds a run (checkpoint.pt); use --resume, or another --out")
+        self.cfg = cfg
+        self.out.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, self.out / "config.toml")
+        t = cfg.train
+        if t.torch_threads:
+            torch.set_num_threads(t.torch_threads)
+        if t.collector == "inline":
+            import numba
+
+            # A handful of envs gain nothing from numba's threads, and their OpenMP spin-waiting steals the cores
+            # from torch's own thread pool between the two libraries' parallel regions.
+            numba.set_num_threads(1)
+        torch.manual_seed(cfg.seed)
+        self.agent = TD3(cfg, t.device)
+        self.buffer = ReplayBuffer(t.buffer_size, t.num_envs, buffer_fields(cfg), seed=cfg.seed)
+        self.env_steps = 0
+        self.episodes = 0
+        self.resumes = 0
+        self.refill_until = 0
+        self.next_eval = t.eval_interval
+        self.next_ckpt = t.checkpoint_interval
+        self.next_log = t.log_interval
+        self.wall_before = 0.0
+        if state is not None:
+            self._restore(state)
+        self.progress = progress
+        self.recent = collections.deque(maxlen=50)
+        self.stop_signal = None
+
+    # ---------------------------------------------------------------------------------------- checkpoints
+
+    def _restore(self, state: dict) -> None:
+        self.agent.load_state_dict(state["agent"])
+        c = state["counters"]
+        self.env_steps, self.episodes, self.wall_before = c["env_steps"], c["episodes"], c["wall_s"]
+        self.resumes = c.get("resumes", 0) + 1
+        self.next_eval, self.next_ckpt, self.next_log = c["next_eval"], c["next_ckpt"], c["next_log"]
+        torch.set_rng_state(state["torch_rng"])
+        buffer_path = self.out / "buffer.npz"
+        if self.cfg.train.save_buffer and buffer_path.exists():
+            self.buffer = ReplayBuffer.load(buffer_path)
+        else:
+            self.refill_until = self.env_steps + self.cfg.train.learning_starts
+
+    def save_checkpoint(self) -> Path:
+        state = {
+            "format": "dprl-flight-checkpoint", "version": CHECKPOINT_VERSION, "software": __version__,
+            "config": to_dict(self.cfg), "config_hash": config_hash(self.cfg), "agent": self.agent.state_dict(),
+            "counters": {"env_steps": self.env_steps, "episodes": self.episodes, "wall_s": self.wall_s,
+                         "resumes": self.resumes, "next_eval": self.next_eval, "next_ckpt": self.next_ckpt,
+                         "next_log": self.next_log},
+            "torch_rng": torch.get_rng_state(), "saved_at": time.time(),
+        }
+        tmp = self.ckpt_path.with_suffix(".pt.tmp")
+        torch.save(state, tmp)
+        os.replace(tmp, self.ckpt_path)  # atomic: a kill mid-write leaves the previous checkpoint intact
+        if self.cfg.train.save_buffer:
+            self.buffer.save(self.out / "buffer.npz")
+        return self.ckpt_path
+
+    # ------------------------------------------------------------------------------------------- the loop
+
+    @property
+    def wall_s(self) -> float:
+        return self.wall_before + (time.perf_counter() - self._t0 if hasattr(self, "_t0") else 0.0)
+
+    def _on_signal(self, signum, frame) -> None:
+        self.stop_signal = signum
+
+    def evaluate(self) -> dict:
+        t = self.cfg.train
+        policy = lambda obs, priv: self.agent.act(obs["depth"], obs["state"])
+        row = {"step": self.env_steps, "wall_s": round(self.wall_s, 1), "updates": self.agent.updates}
+        for name, worlds in self._eval_worlds.items():
+            per_world = max(1, round(t.eval_episodes / len(worlds)))
+            m = evaluate_policy(policy, self.cfg, worlds, per_world, seed=self.cfg.seed + 12345)
+            row.update({f"{name}_{k}": v for k, v in m.items()})
+        self.agent.actor.train()
+        return row
+
+    def run(self) -> dict:
+        cfg, t = self.cfg, self.cfg.train
+        print(f"dprl-train: {self.out}: critic '{t.privileged}', {t.num_envs} envs, collector '{t.collector}', "
+              f"buffer {self.buffer.describe()}" + (f", resumed at {self.env_steps} steps" if self.resumes else ""))
+        self._eval_worlds = eval_worlds(cfg)
+        logger = _Logger(self.out)
+        collector = make_collector(dataclasses.replace(cfg, seed=cfg.seed + 100 * self.resumes), self.buffer,
+                                   seed=cfg.seed + 100 * self.resumes)
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        bar = None
+        if self.progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=t.total_steps, initial=self.env_steps, unit="step", dynamic_ncols=True, smoothing=0.05)
+        self._t0 = time.perf_counter()
+        owed = 0.0
+        speed_mark = (time.perf_counter(), self.env_steps, self.agent.updates)
+        status = "finished"
+        try:
+            while self.env_steps < t.total_steps:
+                if self.stop_signal is not None:
+                    status = "interrupted"
+                    break
+                learning = self.env_steps >= t.learning_starts and self.env_steps >= self.refill_until
+                acting = self.env_steps >= t.learning_starts  # after a resume, refill with the policy, not at random
+                got = collector.collect(self.agent, acting)
+                self.env_steps += got.transitions
+                self.episodes += len(got.episodes)
+                self.recent.extend(got.episodes)
+                if learning and len(self.buffer) >= t.batch_size:
+                    owed += got.transitions / t.num_envs * t.updates_per_step
+                    while owed >= 1.0:
+                        self.agent.update(self.buffer.sample(t.batch_size))
+                        owed -= 1.0
+                if bar is not None:
+                    bar.update(got.transitions)
+                if self.env_steps >= self.next_log:
+                    now = time.perf_counter()
+                    dt = max(now - speed_mark[0], 1e-9)
+                    row = {"step": self.env_steps, "wall_s": round(self.wall_s, 1), "updates": self.agent.updates,
+                           "env_steps_per_s": round((self.env_steps - speed_mark[1]) / dt, 1),
+                           "updates_per_s": round((self.agent.updates - speed_mark[2]) / dt, 2),
+                           "episodes": self.episodes, **self._recent_stats(),
+                           **{k: self.agent.last.get(k, float("nan")) for k in ("critic_loss", "actor_loss", "q")}}
+                    speed_mark = (now, self.env_steps, self.agent.updates)
+                    logger.row("progress", row, self.env_steps)
+                    if bar is not None:
+                        bar.set_postfix(sps=row["env_steps_per_s"], ups=row["updates_per_s"],
+                                        sr=f"{row['train_sr']:.2f}", ret=f"{row['train_return']:.1f}")
+                    self.next_log += t.log_interval
+                if self.env_steps >= self.next_eval:
+                    row = self.evaluate()
+                    logger.row("eval", row, self.env_steps)
+                    if bar is not None:
+                        bar.write(_eval_line(row))
+                    self.next_eval += t.eval_interval
+                if self.env_steps >= self.next_ckpt:
+                    self.save_checkpoint()
+                    self.next_ckpt += t.checkpoint_interval
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            collector.close()
+            if bar is not None:
+                bar.close()
+        path = self.save_checkpoint()
+        final = None
+        if status == "finished":
+            final = self.evaluate()
+            logger.row("eval", final, self.env_steps)
+            print(_eval_line(final))
+        logger.close()
+        summary = {"status": status, "env_steps": self.env_steps, "updates": self.agent.updates,
+                   "episodes": self.episodes, "wall_s": round(self.wall_s, 1), "checkpoint": str(path),
+                   "final_eval": final, "signal": self.stop_signal}
+        (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+        if status == "interrupted":
+            print(f"dprl-train: interrupted at {self.env_steps} steps; checkpoint {path}; continue with --resume")
+        return summary
+
+    def _recent_stats(self) -> dict:
+        if not self.recent:
+            return {"train_sr": float("nan"), "train_return": float("nan"), "train_length": float("nan")}
+        return {"train_sr": sum(e[0] == "success" for e in self.recent) / len(self.recent),
+                "train_return": float(np.mean([e[2] for e in self.recent])),
+                "train_length": float(np.mean([e[1] for e in self.recent]))}
+
+
+def _eval_line(row: dict) -> str:
+    parts = [f"eval @ {row['step']} steps ({row['wall_s']} s)"]
+    for name in ("heldout", "train"):
+        if f"{name}_sr" in row:
+            parts.append(f"{name}: SR {row[f'{name}_sr']:.1%} ASSE {row[f'{name}_asse']:.0f} "
+                         f"AER {row[f'{name}_aer']:.1f} ({row[f'{name}_episodes']} ep)")
+    return " | ".join(parts)
