@@ -447,6 +447,7 @@ def _check_values(cfg: Config) -> None:
     need(len(t.curriculum_levels) >= 1 and all(n >= 0 for n in t.curriculum_levels), "train.curriculum_levels",
          "need at least one level, counts >= 0")
     need(0 < t.curriculum_success <= 1, "train.curriculum_success", "must be in (0, 1]")
+    need(not t.curriculum or t.collector == "inline", "train.curriculum", "needs train.collector = 'inline'")
 
 
 # ------------------------------------------------------------------------------------------ file I/O

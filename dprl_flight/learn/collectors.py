@@ -144,12 +144,39 @@ def _split(n: int, parts: int) -> list[tuple[int, int]]:
     return [(sum(sizes[:i]), s) for i, s in enumerate(sizes)]
 
 
+class Curriculum:
+    """Obstacle-density curriculum (the official code): every env starts at the first level's obstacle count and all
+    move to the next level when the recent training success rate reaches `curriculum_success`."""
+
+    def __init__(self, cfg: Config, window: int = 50):
+        self.cfg, self.level, self.window = cfg, 0, window
+        self.recent: list[bool] = []
+
+    def worlds(self) -> list[World]:
+        t = self.cfg.train
+        world_cfg = dataclasses.replace(self.cfg.world, num_obstacles=t.curriculum_levels[self.level])
+        return generate_worlds(t.world_generator, [t.world_seed + i for i in range(t.num_envs)], world_cfg)
+
+    def observe(self, episodes: list) -> bool:
+        """Record finished episodes; True when the level went up (the caller swaps the worlds)."""
+        self.recent = (self.recent + [e[0] == "success" for e in episodes])[-self.window:]
+        t = self.cfg.train
+        if (self.level + 1 < len(t.curriculum_levels) and len(self.recent) >= self.window
+                and np.mean(self.recent) >= t.curriculum_success):
+            self.level += 1
+            self.recent = []
+            return True
+        return False
+
+
 class InlineCollector:
     """The batch env stepped in the learner's process: one step of every env per `collect` call."""
 
     def __init__(self, cfg: Config, buffer, seed: int):
         self.buffer = buffer
-        self.worker = RolloutWorker(cfg, training_worlds(cfg), 0, seed)
+        self.curriculum = Curriculum(cfg) if cfg.train.curriculum else None
+        worlds = self.curriculum.worlds() if self.curriculum else training_worlds(cfg)
+        self.worker = RolloutWorker(cfg, worlds, 0, seed)
 
     def collect(self, agent, learning: bool) -> CollectResult:
         if learning:
@@ -162,7 +189,14 @@ class InlineCollector:
         chunk = self.worker.run(1, random=not learning)
         agent.actor.train()
         chunk.ingest(self.buffer)
+        if self.curriculum is not None and self.curriculum.observe(chunk.episodes):
+            for i, world in enumerate(self.curriculum.worlds()):  # takes effect at each env's next episode
+                self.worker.env.set_world(i, world)
         return CollectResult(chunk.transitions, chunk.episodes)
+
+    @property
+    def level(self) -> int | None:
+        return None if self.curriculum is None else self.curriculum.level
 
     def close(self) -> None:
         pass

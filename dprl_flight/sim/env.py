@@ -97,6 +97,7 @@ class NavVectorEnv(VectorEnv):
         self.obstacle_bearing = np.zeros(n)
         # rays at or above the horizon cannot see the ground: the non-privileged d_o looks only there
         self._upper_norms = ray_norms(cam)[: cam.height // 2]
+        self._pending_worlds: dict[int, World] = {}
         self._seed_all(cfg.seed)
         self._needs_reset = True
 
@@ -169,16 +170,22 @@ class NavVectorEnv(VectorEnv):
         self._needs_reset = False
 
     def set_world(self, index: int, world: World) -> None:
-        """Give drone `index` another world (curricula); takes effect at its next reset."""
-        self.worlds[index] = world
-        self.camera.set_worlds([w.cylinders for w in self.worlds])
-        self.start[index] = world.start
-        self.bounds[index] = world.bounds
+        """Give drone `index` another world (curricula); takes effect at its next reset, so that no episode
+        changes its obstacles halfway."""
+        self._pending_worlds[index] = world
 
     # ------------------------------------------------------------------------------------------ internals
 
     def _reset_drones(self, idx: np.ndarray) -> None:
         cfg = self.cfg
+        swapped = [i for i in idx if i in self._pending_worlds]
+        for i in swapped:
+            world = self._pending_worlds.pop(i)
+            self.worlds[i] = world
+            self.start[i] = world.start
+            self.bounds[i] = world.bounds
+        if swapped:
+            self.camera.set_worlds([w.cylinders for w in self.worlds])
         for i in idx:
             rng = self._episode_rngs[i]
             self.goal[i] = sample_goal(self.worlds[i], rng, cfg.world.goal_circle_radius, cfg.world.goal_height,
