@@ -68,11 +68,8 @@ class RolloutWorker:
     """Steps its envs with its own actor copy (eval mode, fp32) and returns Chunks."""
 
     def __init__(self, cfg: Config, worlds: list[World], offset: int, seed: int):
-        import torch
-
         from dprl_flight.learn.td3 import action_high, make_actor
 
-        torch.set_num_threads(1)
         self.cfg, self.offset = cfg, offset
         self.env = NavVectorEnv(dataclasses.replace(cfg, seed=seed), worlds=worlds)
         self.actor = make_actor(cfg).eval()
@@ -209,8 +206,10 @@ def _worker_main(cfg_dict: dict, worlds: list[dict], offset: int, seed: int, chu
                  weights_q, chunks_q, stop) -> None:
     """Entry point of an async worker process: collect chunks until `stop` is set."""
     import numba
+    import torch
 
-    numba.set_num_threads(1)  # the learner owns the cores; a worker is one env batch
+    numba.set_num_threads(1)  # the learner owns the cores; a worker is one env batch and one small actor
+    torch.set_num_threads(1)
     cfg = from_dict(Config, cfg_dict)
     worker = RolloutWorker(cfg, [world_from_dict(w) for w in worlds], offset, seed)
     learning = False
@@ -349,8 +348,10 @@ class RayCollector:
 class _RayWorker:
     def __init__(self, cfg_dict: dict, worlds: list[dict], offset: int, seed: int):
         import numba
+        import torch
 
         numba.set_num_threads(1)
+        torch.set_num_threads(1)
         self.worker = RolloutWorker(from_dict(Config, cfg_dict), [world_from_dict(w) for w in worlds], offset, seed)
 
     def set_weights(self, weights: dict) -> None:
