@@ -1,0 +1,93 @@
+"""Autopilot dialects: the flight-mode numbers and the offboard rules of ArduPilot Copter and PX4, in one place.
+
+ArduPilot Copter: HEARTBEAT.custom_mode is the Copter mode number (GUIDED 4, LAND 9, ...). It accepts velocity
+setpoints only in GUIDED, arms once its EKF uses GPS, takes off with MAV_CMD_NAV_TAKEOFF, and stops after
+GUID_TIMEOUT (3 s) without a setpoint.
+PX4: custom_mode packs main_mode << 16 | sub_mode << 24. OFFBOARD (main 6) can only be entered while setpoints
+stream at more than 2 Hz, and PX4 fails safe after COM_OF_LOSS_T (1 s) without one.
+"""
+
+from __future__ import annotations
+
+from pymavlink import mavutil
+
+MAV = mavutil.mavlink
+
+# SET_POSITION_TARGET_LOCAL_NED.type_mask: use velocity and yaw rate, ignore position, acceleration and yaw.
+TYPE_MASK_VELOCITY_YAW_RATE = (
+    MAV.POSITION_TARGET_TYPEMASK_X_IGNORE | MAV.POSITION_TARGET_TYPEMASK_Y_IGNORE
+    | MAV.POSITION_TARGET_TYPEMASK_Z_IGNORE | MAV.POSITION_TARGET_TYPEMASK_AX_IGNORE
+    | MAV.POSITION_TARGET_TYPEMASK_AY_IGNORE | MAV.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+    | MAV.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+)
+assert TYPE_MASK_VELOCITY_YAW_RATE == 1479
+
+ARDUCOPTER_MODES = {
+    "STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "CIRCLE": 7,
+    "LAND": 9, "DRIFT": 11, "SPORT": 13, "POSHOLD": 16, "BRAKE": 17, "SMART_RTL": 21,
+}
+
+PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
+PX4_AUTO_SUB = {"READY": 1, "TAKEOFF": 2, "LOITER": 3, "MISSION": 4, "RTL": 5, "LAND": 6}
+
+
+def px4_custom_mode(main: int, sub: int = 0) -> int:
+    return (main << 16) | (sub << 24)
+
+
+PX4_MODES = {
+    "MANUAL": px4_custom_mode(1), "ALTCTL": px4_custom_mode(2), "POSCTL": px4_custom_mode(3),
+    "OFFBOARD": px4_custom_mode(6), "STABILIZED": px4_custom_mode(7),
+    **{f"AUTO.{name}": px4_custom_mode(4, sub) for name, sub in PX4_AUTO_SUB.items()},
+}
+
+
+class Dialect:
+    """What the bridge and the SITL vehicle need to know about one autopilot family."""
+
+    name: str
+    autopilot: int
+    modes: dict[str, int]
+    offboard_mode: str  # the mode in which the autopilot follows external velocity setpoints
+    land_mode: str
+    hold_mode: str
+
+    def mode_name(self, custom_mode: int) -> str:
+        for name, number in self.modes.items():
+            if number == custom_mode:
+                return name
+        return f"UNKNOWN({custom_mode})"
+
+
+class ArduPilotDialect(Dialect):
+    name = "ardupilot"
+    autopilot = MAV.MAV_AUTOPILOT_ARDUPILOTMEGA
+    modes = ARDUCOPTER_MODES
+    offboard_mode = "GUIDED"
+    land_mode = "LAND"
+    hold_mode = "BRAKE"
+    guided_timeout_s = 3.0  # GUID_TIMEOUT
+
+
+class PX4Dialect(Dialect):
+    name = "px4"
+    autopilot = MAV.MAV_AUTOPILOT_PX4
+    modes = PX4_MODES
+    offboard_mode = "OFFBOARD"
+    land_mode = "AUTO.LAND"
+    hold_mode = "AUTO.LOITER"
+    offboard_min_rate_hz = 2.0  # setpoints must stream faster than this before OFFBOARD is accepted
+    offboard_loss_s = 1.0  # COM_OF_LOSS_T
+
+
+def dialect_for(autopilot: int) -> Dialect:
+    """The dialect of a HEARTBEAT.autopilot value (ArduPilot or PX4); anything else is a ValueError."""
+    if autopilot == MAV.MAV_AUTOPILOT_ARDUPILOTMEGA:
+        return ArduPilotDialect()
+    if autopilot == MAV.MAV_AUTOPILOT_PX4:
+        return PX4Dialect()
+    raise ValueError(f"unsupported autopilot {autopilot} (HEARTBEAT.autopilot; ArduPilot is "
+                     f"{MAV.MAV_AUTOPILOT_ARDUPILOTMEGA}, PX4 is {MAV.MAV_AUTOPILOT_PX4})")
+
+
+DIALECTS = {"ardupilot": ArduPilotDialect, "px4": PX4Dialect}
