@@ -1,0 +1,102 @@
+"""dprl-export: export a trained actor to ONNX (verified against PyTorch) and inspect exported models.
+
+    dprl-export onnx runs/fast/checkpoint.pt --out actor.onnx [--opset 17] [--observations 100]
+    dprl-export onnx --random --out actor.onnx [--config cfg.toml] [--set k=v ...] [--seed S]
+    dprl-export inspect actor.onnx
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from dprl_flight.config import ConfigError
+
+EPILOG = """examples:
+  dprl-export onnx runs/fast/checkpoint.pt --out actor.onnx
+  dprl-export onnx --random --out untrained.onnx --set camera.width=64
+  dprl-export inspect actor.onnx
+
+The model is written only after onnxruntime reproduces the PyTorch actor to --atol on --observations simulator
+observations. Exit status: 0 done, 2 user error (missing or corrupt checkpoint, bad config, failed verification,
+not a dprl-flight model).
+"""
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dprl-export", description="Export dprl-flight actors to ONNX; inspect them.",
+                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True, metavar="{onnx,inspect}")
+    o = sub.add_parser("onnx", help="export a checkpoint's actor (or an untrained one) to ONNX")
+    o.add_argument("checkpoint", nargs="?", type=Path, help="dprl-train checkpoint (run folder/checkpoint.pt)")
+    o.add_argument("--random", action="store_true", help="export an untrained actor built from the config instead")
+    o.add_argument("--out", type=Path, required=True, help="ONNX file to write (atomically, after verification)")
+    o.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    o.add_argument("--observations", type=int, default=100,
+                   help="simulator observations to verify onnxruntime against PyTorch on (default 100, minimum 100)")
+    o.add_argument("--atol", type=float, default=1e-5, help="largest allowed |onnx - torch| (default 1e-5)")
+    o.add_argument("--config", help="with --random: config file (TOML/YAML/JSON)")
+    o.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="with --random: override a config field (repeatable)")
+    o.add_argument("--seed", type=int, default=0, help="with --random: torch seed of the untrained weights")
+    i = sub.add_parser("inspect", help="print an exported model's contract (JSON)")
+    i.add_argument("model", type=Path, help="ONNX file written by dprl-export onnx")
+    return p
+
+
+def _onnx(args) -> int:
+    from dprl_flight.config import config_hash, load_config
+    from dprl_flight.policy.export import actor_from_checkpoint, export_onnx
+
+    if args.random:
+        if args.checkpoint is not None:
+            raise ConfigError("give either CHECKPOINT or --random, not both")
+        import torch
+
+        from dprl_flight.learn.td3 import make_actor
+
+        cfg = load_config(args.config, args.overrides)
+        torch.manual_seed(args.seed)
+        actor = make_actor(cfg)
+        run_id = f"random-seed{args.seed}-{config_hash(cfg)}"
+    else:
+        if args.checkpoint is None:
+            raise ConfigError("give a CHECKPOINT to export, or --random for an untrained actor")
+        if args.config or args.overrides:
+            raise ConfigError("--config/--set apply to --random only; a checkpoint's actor uses the checkpoint's "
+                              "config")
+        actor, cfg, run_id = actor_from_checkpoint(args.checkpoint)
+    report = export_onnx(actor, cfg, args.out, run_id=run_id, opset=args.opset, atol=args.atol,
+                         observations=args.observations)
+    print(f"wrote {report['path']}: max |onnx - torch| {report['max_abs_diff']:.2e} over {report['observations']} "
+          f"observations, {report['bytes']} bytes, opset {report['opset']}, contract {report['contract_hash']}, "
+          f"run {run_id}")
+    return 0
+
+
+def _inspect(args) -> int:
+    from dprl_flight.policy.runtime import PolicyRuntime
+
+    rt = PolicyRuntime(args.model)
+    print(json.dumps(rt.contract, indent=2, sort_keys=False))
+    return 0
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from dprl_flight.learn.trainer import CheckpointError
+    from dprl_flight.policy.export import ExportError
+    from dprl_flight.policy.runtime import ContractError
+
+    try:
+        return _onnx(args) if args.command == "onnx" else _inspect(args)
+    except (CheckpointError, ConfigError, ExportError, ContractError, OSError) as exc:
+        msg = " ".join(str(exc).split()) or type(exc).__name__
+        print(f"dprl-export: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

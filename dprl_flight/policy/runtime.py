@@ -1,0 +1,323 @@
+"""Run an exported actor with onnxruntime, with the simulator's own preprocessing (sim and flight cannot drift).
+
+    rt = PolicyRuntime("actor.onnx", expect={"outputs.action.frame": "heading", "camera.width": 100})
+    action, depth_u8, state = rt.step(depth_m, position_enu, velocity_enu, yaw, yaw_rate, goal_enu)
+
+The model's contract (metadata ``dprl_flight.contract``, see policy.export) is checked on load against the
+session's inputs and outputs and against `expect`; any difference is a ContractError that names the key, the
+model's value and the expected one. Preprocessing calls dprl_flight.observation (encode_depth, build_state,
+depth_to_network) with the Config rebuilt from the contract: the very code the simulator runs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dprl_flight.config import Config, ConfigError, from_dict
+from dprl_flight.observation import STATE_DIM, STATE_FIELDS, build_state, depth_to_network, encode_depth, state_scales
+from dprl_flight.policy.export import CONTRACT_KEY, CONTRACT_VERSION, INPUT_NAMES, OUTPUT_NAME
+
+__all__ = ["ContractError", "PolicyRuntime", "contract_get", "contract_differences"]
+
+_REQUIRED = object()
+_MISSING = object()
+
+
+class ContractError(ValueError):
+    """The model's contract does not match what the caller needs (or the file is no dprl-flight policy);
+    the message names each differing key with the model's and the expected value."""
+
+
+# ------------------------------------------------------------------------------------- contract helpers
+
+
+def contract_get(contract: dict, key: str, default: Any = _REQUIRED) -> Any:
+    """contract['a']['b'] for key 'a.b'; `default` (or KeyError) when a part is missing."""
+    node: Any = contract
+    for part in key.split("."):
+        if isinstance(node, dict) and part in node:
+            node = node[part]
+        elif isinstance(node, list) and part.isdigit() and int(part) < len(node):
+            node = node[int(part)]
+        else:
+            if default is _REQUIRED:
+                raise KeyError(key)
+            return default
+    return node
+
+
+def _normalise(value: Any) -> Any:
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (tuple, list)):
+        return [_normalise(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _normalise(v) for k, v in value.items()}
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _dynamic(dim: Any) -> bool:
+    """A dynamic dimension as onnxruntime reports it (a symbolic name, None or -1)."""
+    return dim is None or isinstance(dim, str) or (isinstance(dim, int) and not isinstance(dim, bool) and dim < 0)
+
+
+def _batch_dim(dim: Any) -> bool:
+    """The contract's dynamic batch dimension."""
+    return dim == "N" or dim is None
+
+
+def _same(model: Any, expected: Any) -> bool:
+    """Equality for contract values: lists element-wise, numbers by value (1 == 1.0, float32 round-off allowed),
+    and a dynamic model dimension ('N') matches any expected dimension."""
+    if isinstance(model, list) and isinstance(expected, list):
+        return len(model) == len(expected) and all(
+            _batch_dim(m) or _same(m, e) for m, e in zip(model, expected))
+    if isinstance(model, dict) and isinstance(expected, dict):
+        return model.keys() == expected.keys() and all(_same(model[k], expected[k]) for k in model)
+    if isinstance(model, bool) or isinstance(expected, bool):
+        return model is expected or (isinstance(model, bool) and isinstance(expected, bool) and model == expected)
+    if isinstance(model, (int, float)) and isinstance(expected, (int, float)):
+        return math.isclose(model, expected, rel_tol=1e-6, abs_tol=1e-12)
+    return model == expected
+
+
+def contract_differences(contract: dict, expect: dict) -> list[str]:
+    """One line per `expect` entry (dotted key -> value) that the contract does not satisfy."""
+    out = []
+    for key, expected in expect.items():
+        model = contract_get(contract, key, _MISSING)
+        expected = _normalise(expected)
+        if model is _MISSING:
+            out.append(f"{key}: the model's contract has no such entry, expected {expected!r}")
+        elif not _same(model, expected):
+            out.append(f"{key}: model has {model!r}, expected {expected!r}")
+    return out
+
+
+# ------------------------------------------------------------------------------------------- runtime
+
+
+class PolicyRuntime:
+    """An exported dprl-flight actor on onnxruntime (CPU), with the contract's preprocessing."""
+
+    def __init__(self, path: str | os.PathLike, expect: dict | None = None, threads: int = 1):
+        import onnxruntime as ort
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"{self.path}: no such policy file")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = int(threads)
+        opts.inter_op_num_threads = 1
+        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        opts.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(os.fspath(self.path), sess_options=opts,
+                                                providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own pybind types for a damaged or foreign file
+            raise ContractError(f"{self.path}: not a loadable ONNX model ({type(exc).__name__}: "
+                                f"{str(exc).strip().splitlines()[0] if str(exc).strip() else ''})") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if CONTRACT_KEY not in meta:
+            raise ContractError(f"{self.path}: not a dprl-flight policy (no '{CONTRACT_KEY}' metadata; export it "
+                                f"with dprl-export onnx)")
+        try:
+            contract = json.loads(meta[CONTRACT_KEY])
+        except json.JSONDecodeError as exc:
+            raise ContractError(f"{self.path}: the '{CONTRACT_KEY}' metadata is not valid JSON ({exc})") from None
+        if not isinstance(contract, dict):
+            raise ContractError(f"{self.path}: the '{CONTRACT_KEY}' metadata is not a JSON object")
+        version = contract.get("contract_version")
+        if version != CONTRACT_VERSION:
+            raise ContractError(f"{self.path}: contract_version: model has {version!r}, expected {CONTRACT_VERSION} "
+                                f"(this dprl-flight reads contract version {CONTRACT_VERSION})")
+        self._contract = contract
+        self._cfg = self._config_from_contract()
+        diffs = self._session_differences() + self._consistency_differences()
+        if diffs:
+            raise ContractError(f"{self.path}: the model does not match its own contract: " + "; ".join(diffs))
+        if expect:
+            diffs = contract_differences(contract, dict(expect))
+            if diffs:
+                raise ContractError(f"{self.path}: the model's contract differs from what is expected: "
+                                    + "; ".join(diffs))
+        c = self._cfg.camera
+        self.height, self.width, self.max_range = int(c.height), int(c.width), float(c.max_range)
+        action = contract["outputs"]["action"]
+        self._low = np.asarray(action["low"], dtype=np.float32)
+        self._high = np.asarray(action["high"], dtype=np.float32)
+        self._output = [OUTPUT_NAME]
+        self.nan_pixels = 0
+        """NaN (invalid) depth pixels of the last observe() call, mapped to max_range (no return)."""
+        self.nan_pixels_total = 0
+        """NaN depth pixels over every observe() call."""
+
+    # ------------------------------------------------------------------------------------- checks
+
+    def _config_from_contract(self) -> Config:
+        data = self._contract.get("config")
+        if not isinstance(data, dict):
+            raise ContractError(f"{self.path}: the contract has no 'config' table")
+        try:
+            return from_dict(Config, data).validate()
+        except ConfigError as exc:
+            raise ContractError(f"{self.path}: the contract's config does not load in this dprl-flight: {exc}") from None
+
+    def _session_differences(self) -> list[str]:
+        """The session's input/output names, types and shapes against the contract."""
+        c = self._contract
+        diffs = []
+        inputs = {i.name: i for i in self.session.get_inputs()}
+        outputs = {o.name: o for o in self.session.get_outputs()}
+        if sorted(inputs) != sorted(INPUT_NAMES):
+            diffs.append(f"graph inputs: model has {sorted(inputs)}, expected {sorted(INPUT_NAMES)}")
+        if OUTPUT_NAME not in outputs:
+            diffs.append(f"graph outputs: model has {sorted(outputs)}, expected [{OUTPUT_NAME!r}]")
+        for name, node, key in [(n, inputs.get(n), f"inputs.{n}.shape") for n in INPUT_NAMES] + [
+                (OUTPUT_NAME, outputs.get(OUTPUT_NAME), f"outputs.{OUTPUT_NAME}.shape")]:
+            if node is None:
+                continue
+            if node.type != "tensor(float)":
+                diffs.append(f"graph {name} type: model has {node.type}, expected tensor(float)")
+            want = contract_get(c, key, None)
+            if not isinstance(want, list):
+                diffs.append(f"{key}: missing from the contract")
+                continue
+            shape = list(node.shape)
+            if len(shape) != len(want) or any(
+                    not (_dynamic(s) or _dynamic(w) or s == w) for s, w in zip(shape, want)):
+                diffs.append(f"graph {name} shape: model has {shape}, contract {key} says {want}")
+        return diffs
+
+    def _consistency_differences(self) -> list[str]:
+        """The contract's summary entries against its own config (the runtime preprocesses with the config)."""
+        cfg, c = self._cfg, self._contract
+        cam, d = cfg.camera, cfg.dynamics
+        high = [d.vxy_max, d.vxy_max, d.vz_max, d.yaw_rate_max]
+        wanted = {
+            "inputs.depth.shape": ["N", 1, cam.height, cam.width],
+            "inputs.depth.max_range_m": cam.max_range,
+            "inputs.state.shape": ["N", STATE_DIM],
+            "inputs.state.fields": list(STATE_FIELDS),
+            "inputs.state.scales": state_scales(cfg).tolist(),
+            "inputs.state.frame": d.action_frame,
+            "outputs.action.shape": ["N", 4],
+            "outputs.action.frame": d.action_frame,
+            "outputs.action.high": high,
+            "outputs.action.low": [-h for h in high],
+            "camera.width": cam.width,
+            "camera.height": cam.height,
+            "camera.max_range": cam.max_range,
+            "camera.hfov_deg": cam.hfov_deg,
+        }
+        return contract_differences(c, wanted)
+
+    # ------------------------------------------------------------------------------------ properties
+
+    @property
+    def contract(self) -> dict:
+        return self._contract
+
+    @property
+    def cfg(self) -> Config:
+        return self._cfg
+
+    @property
+    def action_frame(self) -> str:
+        return self._contract["outputs"]["action"]["frame"]
+
+    @property
+    def action_low(self) -> np.ndarray:
+        return self._low.copy()
+
+    @property
+    def action_high(self) -> np.ndarray:
+        return self._high.copy()
+
+    def __repr__(self) -> str:
+        return (f"PolicyRuntime({str(self.path)!r}, {self.width}x{self.height}, frame={self.action_frame!r}, "
+                f"run_id={self._contract.get('run_id', '')!r})")
+
+    # ---------------------------------------------------------------------------------------- ticks
+
+    def observe(self, depth_m, position_enu, velocity_enu, yaw, yaw_rate, goal_enu) -> tuple[np.ndarray, np.ndarray]:
+        """(depth_u8 (1, 1, H, W) uint8, state (1, 8) float32) exactly as the simulator builds its clean observation.
+
+        depth_m: (H, W) planar depth in metres; NaN pixels (invalid returns) become max_range (no return) and are
+        counted in `nan_pixels`. Vehicle state in the world frame (ENU, z up, radians, counter-clockwise yaw);
+        NaN or inf there is a ValueError."""
+        depth = np.asarray(depth_m)
+        if depth.shape != (self.height, self.width):
+            raise ContractError(f"depth image has shape {depth.shape}, the model needs (H, W) = "
+                                f"({self.height}, {self.width})")
+        if depth.dtype != np.float32:
+            depth = depth.astype(np.float32)
+        nan = np.isnan(depth)
+        n_nan = int(np.count_nonzero(nan))
+        if n_nan:
+            depth = np.where(nan, np.float32(self.max_range), depth)
+        self.nan_pixels = n_nan
+        self.nan_pixels_total += n_nan
+        position = self._vector(position_enu, "position_enu")
+        velocity = self._vector(velocity_enu, "velocity_enu")
+        goal = self._vector(goal_enu, "goal_enu")
+        yaw = self._scalar(yaw, "yaw")
+        yaw_rate = self._scalar(yaw_rate, "yaw_rate")
+        depth_u8 = encode_depth(depth, self.max_range).reshape(1, 1, self.height, self.width)
+        state = build_state(position, velocity, yaw, yaw_rate, goal, self._cfg)
+        return depth_u8, state
+
+    def act(self, depth_u8, state) -> np.ndarray:
+        """Physical action (4,) float32 [vx, vy, vz, yaw_rate] in `action_frame` for one observation.
+
+        depth_u8: (1, 1, H, W) or (H, W) uint8; state: (1, 8) or (8,). Non-finite outputs are returned as they
+        are: the safety layer downstream decides what to do with them."""
+        depth_u8 = np.asarray(depth_u8)
+        if depth_u8.dtype != np.uint8:
+            raise ValueError(f"depth_u8 must be uint8 (observe()'s output), got {depth_u8.dtype}")
+        if depth_u8.shape == (self.height, self.width):
+            depth_u8 = depth_u8.reshape(1, 1, self.height, self.width)
+        elif depth_u8.shape != (1, 1, self.height, self.width):
+            raise ContractError(f"depth_u8 has shape {depth_u8.shape}, the model needs (1, 1, {self.height}, "
+                                f"{self.width})")
+        state = np.asarray(state, dtype=np.float32)
+        if state.shape == (STATE_DIM,):
+            state = state.reshape(1, STATE_DIM)
+        elif state.shape != (1, STATE_DIM):
+            raise ContractError(f"state has shape {state.shape}, the model needs (1, {STATE_DIM})")
+        out = self.session.run(self._output, {"depth": depth_to_network(depth_u8), "state": state})[0]
+        return np.asarray(out[0], dtype=np.float32)
+
+    def step(self, depth_m, position_enu, velocity_enu, yaw, yaw_rate, goal_enu):
+        """observe + act: (action (4,), depth_u8 (1, 1, H, W), state (1, 8))."""
+        depth_u8, state = self.observe(depth_m, position_enu, velocity_enu, yaw, yaw_rate, goal_enu)
+        return self.act(depth_u8, state), depth_u8, state
+
+    # --------------------------------------------------------------------------------------- inputs
+
+    @staticmethod
+    def _vector(value, name: str) -> np.ndarray:
+        v = np.asarray(value, dtype=np.float64)
+        if v.shape != (3,):
+            raise ValueError(f"{name} must be a 3-vector (x, y, z), got shape {v.shape}")
+        if not np.isfinite(v).all():
+            raise ValueError(f"{name} is not finite: {v.tolist()} (NaN or inf in the vehicle state)")
+        return v
+
+    @staticmethod
+    def _scalar(value, name: str) -> float:
+        v = np.asarray(value, dtype=np.float64)
+        if v.size != 1:
+            raise ValueError(f"{name} must be a scalar, got shape {v.shape}")
+        v = float(v.reshape(()))
+        if not math.isfinite(v):
+            raise ValueError(f"{name} is not finite: {v} (NaN or inf in the vehicle state)")
+        return v
