@@ -1,0 +1,314 @@
+"""Flight logs: MCAP writer -> reader round trip, truncated (killed) logs, replay metrics, policy re-run, CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dprl_flight.cli.replay import main as replay_main
+from dprl_flight.flightlog.reader import FlightLogError, read_flight_log
+from dprl_flight.flightlog.replay import flight_metrics, rerun_policy
+from dprl_flight.flightlog.writer import FlightLogWriter
+from dprl_flight.sim.world import World, save_world
+
+REPO = Path(__file__).resolve().parents[2]
+N_TICKS = 50
+DT_NS = 100_000_000  # 0.1 s
+T0_NS = 1_700_000_000_000_000_000  # a unix-epoch-sized start time
+SPEED = 3.0  # m/s along +x
+
+
+def make_world() -> World:
+    return World(cylinders=[[9.0, 4.0, 2.5, 15.0], [25.0, -6.0, 1.0, 8.0]],
+                 bounds=[[-85, 85], [-85, 85], [0.2, 15]], start=[0.0, 0.0, 5.0], goal=[40.0, 0.0, 5.0],
+                 name="two-pillars")
+
+
+def fake_act(depth_u8: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """A deterministic stand-in for the actor: float32 all the way, like the ONNX runtime."""
+    feat = np.float32(depth_u8.astype(np.float32).mean() / np.float32(255.0))
+    return np.tanh(state.reshape(-1)[:4].astype(np.float32) + feat).astype(np.float32)
+
+
+class ReproducingPolicy:
+    def act(self, depth_u8, state):
+        return fake_act(depth_u8, state)
+
+
+class PerturbedPolicy:
+    def act(self, depth_u8, state):
+        return fake_act(depth_u8, state) + np.float32(1e-3)
+
+
+def tick_inputs(i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(i)
+    depth_m = rng.uniform(0.5, 50.0, (80, 100)).astype(np.float32)
+    depth_u8 = rng.integers(0, 256, (1, 1, 80, 100), dtype=np.uint8)
+    state = rng.uniform(-1, 1, (1, 8)).astype(np.float32)
+    return depth_m, depth_u8, state
+
+
+def write_flight(path: Path, world: World | None = None, chunk_size: int = 256 * 1024) -> dict:
+    """A straight flight along +x at SPEED, one tick every 0.1 s; returns what was written."""
+    world = make_world() if world is None else world
+    written = {"depth_m": [], "depth_u8": [], "state": [], "action": []}
+    meta = {"policy": {"name": "fake", "sha256": "00" * 32}, "config": {"dt": 0.1, "frame": "heading"},
+            "software": {"dprl_flight": "0.1.0"}}
+    with FlightLogWriter(path, metadata=meta, chunk_size=chunk_size) as log:
+        log.obstacles(T0_NS, world)
+        log.event(T0_NS, "arming", "armed", armed=True)
+        log.event(T0_NS, "mode", "OFFBOARD", mode="OFFBOARD")
+        for i in range(N_TICKS):
+            t = T0_NS + i * DT_NS
+            pos = [SPEED * i * 0.1, 0.0, 5.0]
+            depth_m, depth_u8, state = tick_inputs(i)
+            action = fake_act(depth_u8, state)
+            log.depth(t, depth_m)
+            log.pose(t, pos, 0.0)
+            log.vehicle_state(t, {"position_enu": pos, "velocity_enu": [SPEED, 0.0, 0.0], "yaw": 0.0,
+                                  "yaw_rate": 0.0, "mode": "OFFBOARD", "armed": True})
+            log.policy_tick(t, depth_u8, state, action, extra={"i": i})
+            source = "safety" if i in (20, 21) else "policy"
+            log.setpoint(t, {"frame": 8, "vx": float(action[0]), "vy": float(action[1]), "vz": float(action[2]),
+                             "yaw_rate": float(action[3]), "type_mask": 1479, "source": source})
+            log.mavlink(t, "out", "SET_POSITION_TARGET_LOCAL_NED", {"type_mask": 1479}, b"\xfd\x01\x02")
+            log.mavlink(t, "in", "HEARTBEAT", {"base_mode": 157, "custom_mode": 6}, None)
+            if i == 20:
+                log.event(t, "safety", "obstacle too close: braking", distance=3.5)
+            for k, v in zip(written, (depth_m, depth_u8, state, action)):
+                written[k].append(v)
+        log.event(T0_NS + (N_TICKS - 1) * DT_NS, "end", "goal reached", reason="success")
+        log.close()
+        log.close()  # idempotent
+    return written
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    path = tmp_path_factory.mktemp("flight") / "flight.mcap"
+    written = write_flight(path)
+    return path, written, read_flight_log(path)
+
+
+def test_channels_and_schemas(flight):
+    _, _, log = flight
+    assert log.complete and log.truncation is None
+    expected = {
+        "/camera/depth": "foxglove.RawImage",
+        "/tf": "foxglove.FrameTransform",
+        "/pose": "foxglove.PoseInFrame",
+        "/trajectory": "foxglove.PosesInFrame",
+        "/world/obstacles": "foxglove.SceneUpdate",
+    }
+    for topic, schema in expected.items():
+        assert log.schemas[topic] == schema, topic
+        assert log.messages(topic), topic
+    for topic in ("/vehicle/state", "/policy/tick", "/mavlink/setpoint", "/mavlink/in", "/mavlink/out", "/events"):
+        assert log.messages(topic), topic
+    assert len(log.messages("/camera/depth")) == N_TICKS
+    assert len(log.messages("/tf")) == N_TICKS
+    # at most one /trajectory per second of log time (4.9 s -> t = 0..4 s), plus the final one at close
+    traj = log.messages("/trajectory")
+    assert len(traj) == 6
+    assert len(traj[-1][1]["poses"]) == N_TICKS
+    tf = log.messages("/tf")[3][1]
+    assert tf["parent_frame_id"] == "world" and tf["child_frame_id"] == "base_link"
+    assert tf["timestamp"] == T0_NS + 3 * DT_NS and log.messages("/tf")[3][0] == T0_NS + 3 * DT_NS
+    state = log.messages("/vehicle/state")[1][1]
+    assert state["position_ned"] == pytest.approx([0.0, 0.3, -5.0])
+    assert state["velocity_ned"] == pytest.approx([0.0, SPEED, 0.0])
+    out = log.messages("/mavlink/out")[0][1]
+    assert out["type"] == "SET_POSITION_TARGET_LOCAL_NED" and out["raw"] == "/QEC"
+
+
+def test_depth_and_ticks_exact(flight):
+    _, written, log = flight
+    depth = log.messages("/camera/depth")
+    for i in (0, 17, N_TICKS - 1):
+        msg = depth[i][1]
+        assert msg["encoding"] == "32FC1" and msg["step"] == 4 * 100 and msg["frame_id"] == "camera"
+        assert msg["data"].dtype == np.float32
+        np.testing.assert_array_equal(msg["data"], written["depth_m"][i])
+    ticks = log.ticks()
+    assert len(ticks) == N_TICKS
+    for i, tick in enumerate(ticks):
+        assert tick["depth_u8"].dtype == np.uint8 and tick["depth_u8"].shape == (1, 1, 80, 100)
+        assert tick["state"].dtype == np.float32 and tick["state"].shape == (1, 8)
+        assert tick["action"].dtype == np.float32 and tick["action"].shape == (4,)
+        assert tick["depth_u8"].tobytes() == written["depth_u8"][i].tobytes()
+        assert tick["state"].tobytes() == written["state"][i].tobytes()
+        assert tick["action"].tobytes() == written["action"][i].tobytes()
+        assert tick["extra"] == {"i": i}
+    raw = log.messages("/policy/tick")[0][1]
+    assert len(raw["state_values"]) == 8 and len(raw["action_values"]) == 4
+
+
+def test_metadata_and_world(flight):
+    _, _, log = flight
+    assert log.metadata["policy"]["name"] == "fake"
+    assert json.loads(log.metadata["config"]["dt"]) == 0.1  # non-strings are JSON-encoded
+    assert log.metadata["software"] == {"dprl_flight": "0.1.0"}
+    assert log.metadata["flightlog"]["world_frame"].startswith("world")
+    assert log.world() == make_world()
+    np.testing.assert_array_equal(log.goal(), [40.0, 0.0, 5.0])
+
+
+def test_metrics_straight_line(flight):
+    _, _, log = flight
+    m = flight_metrics(log)
+    length = SPEED * (N_TICKS - 1) * 0.1
+    assert m["duration_s"] == pytest.approx((N_TICKS - 1) * 0.1)
+    assert m["ticks"] == N_TICKS
+    assert m["path_length_m"] == pytest.approx(length)
+    assert m["mean_speed_mps"] == pytest.approx(SPEED)
+    assert m["max_speed_mps"] == pytest.approx(SPEED)
+    assert m["end_reason"] == "success"
+    assert m["safety_interventions"] == 1 and m["safety_setpoints"] == 2
+    # closest approach along y = 0, z = 5 to the pillar at (9, 4) r 2.5: 1.5 m; the other (25, -6) lies beyond 14.7 m
+    assert m["min_obstacle_distance_m"] == pytest.approx(1.5)
+    assert flight_metrics(log, make_world())["min_obstacle_distance_m"] == pytest.approx(1.5)
+    poses = log.poses()
+    assert poses.shape == (N_TICKS, 4)
+    assert poses[-1, 1] == pytest.approx(length)
+
+
+def test_rerun_policy(flight):
+    _, _, log = flight
+    same = rerun_policy(log, ReproducingPolicy())
+    assert same["ticks"] == N_TICKS and same["identical"] and same["max_abs_diff"] == 0.0
+    diff = rerun_policy(log, PerturbedPolicy())
+    assert not diff["identical"] and diff["mismatched_ticks"] == N_TICKS
+    assert diff["max_abs_diff"] == pytest.approx(1e-3, rel=1e-2)
+
+
+def test_truncated_copies(flight, tmp_path):
+    path, _, full = flight
+    data = path.read_bytes()
+    counts = []
+    for frac in (0.02, 0.3, 0.55, 0.97):
+        cut = tmp_path / f"cut{frac}.mcap"
+        cut.write_bytes(data[: int(len(data) * frac)])
+        log = read_flight_log(cut)
+        assert not log.complete and log.truncation
+        ticks = log.ticks()
+        for i, tick in enumerate(ticks):  # a prefix of the flight, bit-exact
+            assert tick["extra"] == {"i": i}
+            assert tick["action"].tobytes() == full.ticks()[i]["action"].tobytes()
+        counts.append(len(ticks))
+    assert counts == sorted(counts) and counts[-1] > 0
+
+
+KILLED_WRITER = r"""
+import sys, time
+import numpy as np
+from dprl_flight.flightlog.writer import FlightLogWriter
+log = FlightLogWriter(sys.argv[1], metadata={"software": {"who": "killed"}}, chunk_size=64 * 1024)
+rng = np.random.default_rng(0)
+i = 0
+while True:
+    t = i * 100_000_000
+    depth = rng.uniform(0.5, 50.0, (80, 100)).astype(np.float32)
+    log.depth(t, depth)
+    log.pose(t, [0.3 * i, 0.0, 5.0], 0.0)
+    d8 = np.full((1, 1, 80, 100), i % 256, dtype=np.uint8)
+    s = np.full((1, 8), i, dtype=np.float32)
+    log.policy_tick(t, d8, s, np.full(4, -i, dtype=np.float32), extra={"i": i})
+    i += 1
+    time.sleep(0.002)
+"""
+
+
+def test_killed_writer(tmp_path):
+    path = tmp_path / "killed.mcap"
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_WRITER, str(path)], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 20.0
+        while time.monotonic() < deadline:
+            if path.exists() and path.stat().st_size > 4 * 64 * 1024:
+                break
+            if proc.poll() is not None:
+                pytest.fail(f"the writer exited early: {proc.stderr.read().decode(errors='replace')}")
+            time.sleep(0.02)
+        else:
+            pytest.fail("the killed-writer log never grew past 4 chunks in 20 s")
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        proc.stderr.close()
+    size = path.stat().st_size
+    log = read_flight_log(path)
+    assert not log.complete
+    assert log.metadata["software"] == {"who": "killed"}
+    ticks = log.ticks()
+    assert len(ticks) >= 3  # >= 4 chunks of ~48 KB per tick-triple on disk
+    for i, tick in enumerate(ticks):
+        assert tick["extra"] == {"i": i}
+        assert tick["depth_u8"].tobytes() == np.full((1, 1, 80, 100), i % 256, dtype=np.uint8).tobytes()
+        assert tick["state"].tobytes() == np.full((1, 8), i, dtype=np.float32).tobytes()
+        assert tick["action"].tobytes() == np.full(4, -i, dtype=np.float32).tobytes()
+    assert len(log.messages("/camera/depth")) >= len(ticks) - 1
+    # only the chunk that was being written (and at most one more being flushed) is lost
+    assert size - log.bytes_read < 3 * 64 * 1024
+    m = flight_metrics(log)
+    assert m["complete"] is False and m["ticks"] == len(ticks)
+
+
+def test_garbage_and_missing(tmp_path):
+    bad = tmp_path / "garbage.mcap"
+    bad.write_bytes(b"this is not an mcap file at all" * 10)
+    with pytest.raises(ValueError, match="garbage.mcap"):
+        read_flight_log(bad)
+    with pytest.raises(FlightLogError, match="not an MCAP"):
+        read_flight_log(bad)
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    with pytest.raises(FlightLogError, match="empty.mcap"):
+        read_flight_log(empty)
+    with pytest.raises(FileNotFoundError, match="nope.mcap"):
+        read_flight_log(tmp_path / "nope.mcap")
+
+
+def test_cli(flight, tmp_path, capsys, monkeypatch):
+    path, _, _ = flight
+    world_file = save_world(make_world(), tmp_path / "world.json")
+    out_json, out_png = tmp_path / "m.json", tmp_path / "top.png"
+    assert replay_main([str(path), "--world", str(world_file), "--json", str(out_json), "--png", str(out_png)]) == 0
+    text = capsys.readouterr().out
+    assert "path length" in text and "14.70 m" in text and "success" in text and "complete" in text
+    metrics = json.loads(out_json.read_text())["metrics"]
+    assert metrics["ticks"] == N_TICKS and metrics["path_length_m"] == pytest.approx(14.7)
+    assert out_png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # --policy through a stand-in runtime module (the real one loads actor.onnx)
+    fake_module = types.ModuleType("dprl_flight.policy.runtime")
+
+    class FakeRuntime(ReproducingPolicy):
+        def __init__(self, path):
+            self.path = path
+
+    fake_module.PolicyRuntime = FakeRuntime
+    monkeypatch.setitem(sys.modules, "dprl_flight.policy.runtime", fake_module)
+    actor = tmp_path / "actor.onnx"
+    actor.write_bytes(b"stand-in")
+    assert replay_main([str(path), "--policy", str(actor)]) == 0
+    assert "identical" in capsys.readouterr().out
+
+    assert replay_main([str(tmp_path / "missing.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dprl-replay: error:") and "missing.mcap" in err
+    garbage = tmp_path / "g.mcap"
+    garbage.write_bytes(b"\x00" * 100)
+    assert replay_main([str(garbage)]) == 2
+    assert "not an MCAP file" in capsys.readouterr().err
