@@ -145,8 +145,8 @@ class Curriculum:
     """Obstacle-density curriculum (the official code): every env starts at the first level's obstacle count and all
     move to the next level when the recent training success rate reaches `curriculum_success`."""
 
-    def __init__(self, cfg: Config, window: int = 50):
-        self.cfg, self.level, self.window = cfg, 0, window
+    def __init__(self, cfg: Config, window: int = 50, level: int = 0):
+        self.cfg, self.level, self.window = cfg, level, window
         self.recent: list[bool] = []
 
     def worlds(self) -> list[World]:
@@ -169,9 +169,9 @@ class Curriculum:
 class InlineCollector:
     """The batch env stepped in the learner's process: one step of every env per `collect` call."""
 
-    def __init__(self, cfg: Config, buffer, seed: int):
+    def __init__(self, cfg: Config, buffer, seed: int, curriculum_level: int = 0):
         self.buffer = buffer
-        self.curriculum = Curriculum(cfg) if cfg.train.curriculum else None
+        self.curriculum = Curriculum(cfg, level=curriculum_level) if cfg.train.curriculum else None
         worlds = self.curriculum.worlds() if self.curriculum else training_worlds(cfg)
         self.worker = RolloutWorker(cfg, worlds, 0, seed)
 
@@ -361,10 +361,10 @@ class _RayWorker:
         return self.worker.run(steps, random)
 
 
-def make_collector(cfg: Config, buffer, seed: int):
+def make_collector(cfg: Config, buffer, seed: int, curriculum_level: int = 0):
     kind = cfg.train.collector
     if kind == "inline":
-        return InlineCollector(cfg, buffer, seed)
+        return InlineCollector(cfg, buffer, seed, curriculum_level)
     if kind == "async":
         return AsyncCollector(cfg, buffer, seed)
     return RayCollector(cfg, buffer, seed)

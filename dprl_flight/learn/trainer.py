@@ -160,6 +160,8 @@ class Trainer:
         self.next_ckpt = t.checkpoint_interval
         self.next_log = t.log_interval
         self.wall_before = 0.0
+        self.curriculum_level = 0
+        self.collector = None
         if state is not None:
             self._restore(state)
         self.progress = progress
@@ -173,6 +175,7 @@ class Trainer:
         c = state["counters"]
         self.env_steps, self.episodes, self.wall_before = c["env_steps"], c["episodes"], c["wall_s"]
         self.resumes = c.get("resumes", 0) + 1
+        self.curriculum_level = c.get("curriculum_level") or 0
         self.next_eval, self.next_ckpt, self.next_log = c["next_eval"], c["next_ckpt"], c["next_log"]
         torch.set_rng_state(state["torch_rng"])
         buffer_path = self.out / "buffer.npz"
@@ -187,7 +190,8 @@ class Trainer:
             "config": to_dict(self.cfg), "config_hash": config_hash(self.cfg), "agent": self.agent.state_dict(),
             "counters": {"env_steps": self.env_steps, "episodes": self.episodes, "wall_s": self.wall_s,
                          "resumes": self.resumes, "next_eval": self.next_eval, "next_ckpt": self.next_ckpt,
-                         "next_log": self.next_log},
+                         "next_log": self.next_log,
+                         "curriculum_level": getattr(self.collector, "level", None)},
             "torch_rng": torch.get_rng_state(), "saved_at": time.time(),
         }
         tmp = self.ckpt_path.with_suffix(".pt.tmp")
@@ -224,7 +228,8 @@ class Trainer:
         self._eval_worlds = eval_worlds(cfg)
         logger = _Logger(self.out)
         collector = make_collector(dataclasses.replace(cfg, seed=cfg.seed + 100 * self.resumes), self.buffer,
-                                   seed=cfg.seed + 100 * self.resumes)
+                                   seed=cfg.seed + 100 * self.resumes, curriculum_level=self.curriculum_level)
+        self.collector = collector
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         bar = None
         if self.progress:
@@ -260,7 +265,8 @@ class Trainer:
                            "env_steps_per_s": round((self.env_steps - speed_mark[1]) / dt, 1),
                            "updates_per_s": round((self.agent.updates - speed_mark[2]) / dt, 2),
                            "episodes": self.episodes, **self._recent_stats(),
-                           **{k: self.agent.last.get(k, float("nan")) for k in ("critic_loss", "actor_loss", "q")}}
+                           **{k: self.agent.last.get(k, float("nan")) for k in ("critic_loss", "actor_loss", "q")},
+                           "curriculum_level": getattr(collector, "level", None)}
                     speed_mark = (now, self.env_steps, self.agent.updates)
                     logger.row("progress", row, self.env_steps)
                     if bar is not None:
