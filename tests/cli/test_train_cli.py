@@ -1,0 +1,104 @@
+"""`dprl-train` in-process: user errors are exit 2 with one line on stderr; bench prints JSON; plot draws a run."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from dprl_flight.cli.train import main
+from dprl_flight.learn.presets import PRESETS
+
+TINY = [
+    "world.num_obstacles=0", "world.goal_circle_radius=12", "episode.max_steps=60",
+    "camera.width=20", "camera.height=16", "camera.capture_width=40", "camera.capture_height=32",
+    "train.privileged=compact", "train.num_envs=4", "train.learning_starts=400",
+    "train.batch_size=64", "train.buffer_size=4000", "train.eval_interval=100000", "train.eval_episodes=4",
+    "train.eval_worlds=2", "train.eval_train_world=false", "train.checkpoint_interval=100000",
+    "train.log_interval=400", "train.updates_per_step=2", "train.bf16=false", "train.torch_threads=1",
+]
+
+
+def _sets(*overrides: str) -> list[str]:
+    return [a for o in overrides for a in ("--set", o)]
+
+
+def _one_line_error(capsys, *needles: str) -> str:
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("dprl-train"), err
+    assert "error" in lines[0] and "Traceback" not in err
+    for needle in needles:
+        assert needle in lines[0], (needle, err)
+    return lines[0]
+
+
+@pytest.fixture(autouse=True)
+def _restore_torch_threads():
+    import torch
+
+    n = torch.get_num_threads()
+    yield
+    torch.set_num_threads(n)
+
+
+def test_unknown_preset_is_exit_2_listing_the_presets(tmp_path, capsys):
+    assert main(["--preset", "nosuch", "--out", str(tmp_path / "run")]) == 2
+    line = _one_line_error(capsys, "nosuch", *PRESETS)
+    assert "unknown" in line
+    assert not (tmp_path / "run").exists()
+
+
+def test_unknown_set_key_is_exit_2_naming_it(tmp_path, capsys):
+    assert main(["--preset", "smoke", "--out", str(tmp_path / "run"), "--set", "train.bogus_key=1"]) == 2
+    _one_line_error(capsys, "train.bogus_key")
+    assert not (tmp_path / "run").exists()
+
+
+def test_resume_without_checkpoint_is_exit_2(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["--preset", "smoke", "--out", str(out), "--resume", "--no-progress", *_sets(*TINY)]) == 2
+    _one_line_error(capsys, str(out / "checkpoint.pt"), "no checkpoint")
+
+
+def test_bench_prints_json_with_updates_per_s(capsys):
+    code = main(["bench", "--modes", "compact", "--updates", "2", "--batch", "16",
+                 *_sets("camera.width=20", "camera.height=16", "camera.capture_width=40", "camera.capture_height=32")])
+    assert code == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["batch_size"] == 16
+    assert set(result["updates_per_s"]) == {"compact"} and result["updates_per_s"]["compact"] > 0
+    assert result["collection_env_steps_per_s_inline_random"] > 0
+
+
+def test_bench_bad_set_is_exit_2(capsys):
+    assert main(["bench", "--set", "train.nope=1"]) == 2
+    _one_line_error(capsys, "train.nope")
+
+
+def test_plot_draws_a_tiny_training_run(tmp_path, capsys):
+    run = tmp_path / "tiny"
+    assert main(["--preset", "smoke", "--out", str(run), "--no-progress",
+                 *_sets(*TINY, "train.total_steps=480")]) == 0
+    assert (run / "eval.csv").exists() and (run / "checkpoint.pt").exists()
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["status"] == "finished" and summary["env_steps"] >= 480
+    capsys.readouterr()
+
+    png = tmp_path / "plots" / "curves.png"
+    assert main(["plot", str(run), "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5_000
+    assert str(png) in capsys.readouterr().out
+
+    # a second run over the same folder without --resume is refused
+    assert main(["--preset", "smoke", "--out", str(run), "--no-progress", *_sets(*TINY)]) == 2
+    _one_line_error(capsys, "already holds a run")
+
+
+def test_plot_without_eval_csv_is_exit_2(tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["plot", str(empty), "--out", str(tmp_path / "x.png")]) == 2
+    _one_line_error(capsys, "eval.csv")
+    assert not (tmp_path / "x.png").exists()

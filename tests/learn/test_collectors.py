@@ -1,0 +1,147 @@
+"""Collectors: async worker processes and Ray actors fill every stream of the central buffer and take weights;
+RolloutWorker + Chunk.ingest store each env's transitions in order without crossing episode boundaries."""
+
+from __future__ import annotations
+
+import copy
+import time
+
+import numpy as np
+import pytest
+
+from dprl_flight.learn.buffer import ReplayBuffer
+from dprl_flight.learn.collectors import AsyncCollector, RolloutWorker, training_worlds
+from dprl_flight.learn.features import buffer_fields
+from dprl_flight.learn.td3 import TD3
+from tests.learn.conftest import tiny_config
+
+
+def _streams_in(buffer: ReplayBuffer) -> set[int]:
+    idx = buffer.sample(4096)["index"]
+    return set((idx // (buffer.capacity // buffer.num_streams)).tolist())
+
+
+def _check_batch(buffer: ReplayBuffer, cfg) -> None:
+    b = buffer.sample(256)
+    assert set(b["obs"]) == set(buffer_fields(cfg))
+    assert b["obs"]["depth"].dtype == np.uint8 and b["obs"]["depth"].shape[1:] == (1, 16, 20)
+    assert np.isfinite(b["reward"]).all() and np.abs(b["obs"]["state"]).max() <= 1.0
+
+
+def test_async_collector_fills_every_stream_and_takes_weights():
+    cfg = tiny_config("train.collector=async", "train.workers=2")
+    buffer = ReplayBuffer(cfg.train.buffer_size, cfg.train.num_envs, buffer_fields(cfg), seed=0)
+    agent = TD3(cfg)
+    collector = AsyncCollector(cfg, buffer, seed=0, chunk_steps=8)
+    procs = list(collector.procs)
+    try:
+        assert len(procs) == 2 and all(p.is_alive() for p in procs)
+        deadline = time.monotonic() + 90
+        total = 0
+        while set(collector.chunks_from) != {0, 2} and time.monotonic() < deadline:
+            total += collector.collect(agent, learning=False).transitions
+        assert set(collector.chunks_from) == {0, 2}, collector.chunks_from
+        assert total > 0 and len(buffer) > 0
+        assert total == len(buffer)  # no transition lost between chunks (the rings have not wrapped yet)
+        assert _streams_in(buffer) == {0, 1, 2, 3}
+        _check_batch(buffer, cfg)
+        assert collector.sent_updates == -1
+        got = collector.collect(agent, learning=True)
+        assert got.transitions > 0
+        assert collector.sent_updates == agent.updates  # weights broadcast
+    finally:
+        collector.close()
+    assert not any(p.is_alive() for p in procs)
+
+
+def test_ray_collector_on_a_local_ray():
+    ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'dprl-flight[ray]')")
+    from dprl_flight.learn.collectors import RayCollector
+
+    if ray.is_initialized():
+        pytest.skip("a Ray instance is already running in this process")
+    cfg = tiny_config("train.collector=ray", "train.workers=2")
+    buffer = ReplayBuffer(cfg.train.buffer_size, cfg.train.num_envs, buffer_fields(cfg), seed=0)
+    agent = TD3(cfg)
+    t0 = time.monotonic()
+    collector = RayCollector(cfg, buffer, seed=0, chunk_steps=8)
+    try:
+        assert collector.started_ray and ray.is_initialized()
+        total = 0
+        while (len(buffer) == 0 or _streams_in(buffer) != {0, 1, 2, 3}) and time.monotonic() - t0 < 120:
+            total += collector.collect(agent, learning=False).transitions
+        assert _streams_in(buffer) == {0, 1, 2, 3}
+        assert total == len(buffer) > 0
+        _check_batch(buffer, cfg)
+        got = collector.collect(agent, learning=True)
+        assert got.transitions > 0 and collector.sent_updates == agent.updates and collector.learning
+    finally:
+        collector.close()
+    assert not ray.is_initialized()
+
+
+# ------------------------------------------------------------------------------------ episode boundaries
+
+
+def test_rollout_worker_chunks_keep_episode_boundaries():
+    """20 steps in two chunks, max_steps 5: the buffer holds exactly the env's transitions, in order, with the final
+    observation (not the next episode's first) as the next observation of every ended episode."""
+    cfg = tiny_config("episode.max_steps=5", "train.num_envs=3")
+    n = cfg.train.num_envs
+    worker = RolloutWorker(cfg, training_worlds(cfg), 0, seed=3)
+    log = {"reset": None, "steps": []}
+    env_reset, env_step = worker.env.reset, worker.env.step
+
+    def reset(**kw):
+        out = env_reset(**kw)
+        log["reset"] = copy.deepcopy(out)
+        return out
+
+    def step(action):
+        out = env_step(action)
+        log["steps"].append(copy.deepcopy(out))
+        return out
+
+    worker.env.reset, worker.env.step = reset, step
+    buffer = ReplayBuffer(400, n, buffer_fields(cfg), seed=0)  # 133 slots per stream: no wrap-around
+    chunks = [worker.run(10, random=True), worker.run(10, random=True)]
+    for c in chunks:
+        c.ingest(buffer)
+    assert sum(c.transitions for c in chunks) == 20 * n == len(buffer)
+
+    # what the env produced, per stream: (state, clean state, next state, next clean state, terminated, truncated)
+    obs0, info0 = log["reset"]
+    expected = [[] for _ in range(n)]
+    prev_state, prev_clean = obs0["state"].copy(), info0["privileged"]["state"].copy()
+    ended = 0
+    for obs, reward, term, trunc, info in log["steps"]:
+        done = term | trunc
+        for i in range(n):
+            nxt = info["final_obs"]["state"][i] if done[i] else obs["state"][i]
+            nxt_clean = info["final_privileged"]["state"][i] if done[i] else info["privileged"]["state"][i]
+            expected[i].append((prev_state[i], prev_clean[i], nxt, nxt_clean, bool(term[i]), bool(trunc[i])))
+        ended += int(done.sum())
+        prev_state, prev_clean = obs["state"].copy(), info["privileged"]["state"].copy()
+    assert ended >= n * 3  # every env ended at least 3 episodes (max_steps 5), so boundaries are exercised
+    assert sum(len(c.episodes) for c in chunks) == ended
+
+    ring = buffer.ring
+    truncated_seen = 0
+    for s in range(n):
+        slots = [s * ring + j for j in range(buffer.head[s]) if buffer.valid[s * ring + j]]
+        assert len(slots) == 20
+        # slots: one per step plus one unsampleable slot per ended episode (its final observation)
+        assert buffer.head[s] == 20 + sum(e[4] or e[5] for e in expected[s]) + 1
+        for slot, (st, cl, nst, ncl, term, trunc) in zip(slots, expected[s]):
+            nxt = buffer.next_index(np.array([slot]))[0]
+            np.testing.assert_array_equal(buffer.obs["state"][slot], st)
+            np.testing.assert_array_equal(buffer.obs["clean_state"][slot], cl)
+            np.testing.assert_array_equal(buffer.obs["state"][nxt], nst)
+            np.testing.assert_array_equal(buffer.obs["clean_state"][nxt], ncl)
+            assert bool(buffer.terminated[slot]) == term
+            if term or trunc:
+                assert not buffer.valid[nxt]  # the final observation is never a transition's start
+            truncated_seen += trunc and not term
+    assert truncated_seen > 0  # timeouts were stored as non-terminal (they bootstrap)
+    batch = buffer.sample(512)
+    assert set(np.unique(batch["terminated"]).tolist()) <= {0.0, 1.0}

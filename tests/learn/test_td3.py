@@ -1,0 +1,184 @@
+"""TD3 with a privileged critic: it learns, each network gets exactly the inputs its mode names, terminal
+transitions do not bootstrap, and target networks stay in eval mode with copied BatchNorm statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dprl_flight.eval.metrics import evaluate_policy
+from dprl_flight.learn.td3 import TD3
+from dprl_flight.learn.trainer import Trainer, eval_worlds
+from tests.learn.conftest import hand_batch, tiny_config
+
+# ------------------------------------------------------------------------------------------------ learning
+
+
+def test_td3_learns_the_tiny_task(tmp_path):
+    cfg = tiny_config()
+    worlds = eval_worlds(cfg)["heldout"]
+    per_world = max(1, round(cfg.train.eval_episodes / len(worlds)))  # as Trainer.evaluate
+    torch.manual_seed(cfg.seed)
+    fresh = TD3(cfg)
+    before = evaluate_policy(lambda obs, priv: fresh.act(obs["depth"], obs["state"]), cfg, worlds, per_world,
+                             seed=cfg.seed + 12345)
+    assert before["episodes"] == cfg.train.eval_episodes
+    assert before["sr"] <= 0.2, before
+
+    summary = Trainer(cfg, tmp_path / "run", progress=False).run()
+    assert summary["status"] == "finished"
+    assert summary["env_steps"] >= cfg.train.total_steps
+    final = summary["final_eval"]
+    assert final["heldout_episodes"] == before["episodes"]  # the same evaluation protocol as `before`
+    assert final["heldout_sr"] >= 0.8, final
+    assert final["heldout_sr"] - before["sr"] >= 0.6
+    assert final["heldout_aer"] > before["aer"]
+
+
+# ------------------------------------------------------------------------------------------------- routing
+
+NOISY = {"depth": 0.0, "state": -0.5}
+EXPECTED_CRITIC = {
+    "none": {"depth": 0.0, "state": -0.5},
+    "clean": {"clean_depth": 1.0, "clean_state": 0.5},
+    "clean+noisy": {"depth": 0.0, "state": -0.5, "clean_depth": 1.0, "clean_state": 0.5},
+    "compact": {"clean_state": 0.5, "priv": 0.25},
+}
+
+
+def _values(t: torch.Tensor) -> list[float]:
+    return sorted(set(np.round(t.detach().float().cpu().numpy().ravel(), 6).tolist()))
+
+
+def _record_critic(monkeypatch, module, name: str, calls: list, tag: str):
+    orig = getattr(module, name)
+
+    def wrapper(inputs, action):
+        calls.append((tag, {k: _values(v) for k, v in inputs.items()}, tuple(action.shape)))
+        return orig(inputs, action)
+
+    monkeypatch.setattr(module, name, wrapper)
+
+
+def _record_actor(monkeypatch, module, calls: list, tag: str):
+    orig = module.normalized
+
+    def wrapper(depth, state):
+        calls.append((tag, {"depth": _values(depth), "state": _values(state)}))
+        return orig(depth, state)
+
+    monkeypatch.setattr(module, "normalized", wrapper)
+
+
+@pytest.mark.parametrize("mode", ["clean", "none", "compact", "clean+noisy"])
+def test_update_routes_clean_inputs_to_the_critic_and_noisy_ones_to_the_actor(monkeypatch, mode):
+    cfg = tiny_config(f"train.privileged={mode}")
+    torch.manual_seed(0)
+    agent = TD3(cfg)
+    critic_calls, actor_calls = [], []
+    _record_critic(monkeypatch, agent.critic, "forward", critic_calls, "critic")
+    _record_critic(monkeypatch, agent.critic, "q1", critic_calls, "critic.q1")
+    _record_critic(monkeypatch, agent.critic_target, "forward", critic_calls, "critic_target")
+    _record_actor(monkeypatch, agent.actor, actor_calls, "actor")
+    _record_actor(monkeypatch, agent.actor_target, actor_calls, "actor_target")
+
+    batch = hand_batch(cfg, n=8)  # noisy depth 0 / state -0.5; clean depth 255 / state +0.5; priv 0.25
+    assert cfg.train.policy_delay == 2
+    for _ in range(2):  # the second update runs the delayed actor update
+        out = agent.update(batch)
+    assert "actor_loss" in out and np.isfinite(out["actor_loss"]) and np.isfinite(out["critic_loss"])
+
+    tags = [c[0] for c in critic_calls]
+    assert sorted(tags) == sorted(["critic", "critic", "critic_target", "critic_target", "critic.q1"])
+    want = {k: [v] for k, v in EXPECTED_CRITIC[mode].items()}
+    for tag, seen, action_shape in critic_calls:
+        assert seen == want, (mode, tag, seen)
+        assert action_shape == (8, 4)
+    assert sorted(c[0] for c in actor_calls) == ["actor", "actor_target", "actor_target"]
+    for tag, seen in actor_calls:
+        assert seen == {k: [v] for k, v in NOISY.items()}, (mode, tag, seen)
+
+
+# --------------------------------------------------------------------------------- terminal vs truncated
+
+
+def test_terminated_transitions_do_not_bootstrap(monkeypatch):
+    """target = r + (1 - terminated) * gamma * min(Q1', Q2'): with Q' = (C, C + 5) the target is exact."""
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    agent = TD3(cfg)
+    C = 1000.0
+
+    def fake_target(inputs, action):
+        n = action.shape[0]
+        return torch.full((n, 1), C), torch.full((n, 1), C + 5.0)
+
+    monkeypatch.setattr(agent.critic_target, "forward", fake_target)
+    seen_q = []
+    orig = agent.critic.forward
+
+    def record(inputs, action):
+        q1, q2 = orig(inputs, action)
+        seen_q.append((q1.detach().clone(), q2.detach().clone()))
+        return q1, q2
+
+    monkeypatch.setattr(agent.critic, "forward", record)
+    reward = np.array([1.0, -2.0, 0.5, 3.0], np.float32)
+    terminated = np.array([1.0, 0.0, 1.0, 0.0], np.float32)  # truncation is terminated = 0 in the buffer
+    batch = hand_batch(cfg, n=4, reward=reward, terminated=terminated)
+    out = agent.update(batch)
+
+    target = torch.from_numpy(reward + (1.0 - terminated) * cfg.train.gamma * C).unsqueeze(1)
+    q1, q2 = seen_q[0]
+    expected = (((q1 - target) ** 2).mean() + ((q2 - target) ** 2).mean()).item()
+    assert out["critic_loss"] == pytest.approx(expected, rel=1e-5)
+    # without the terminal mask every row would bootstrap: a very different loss
+    all_boot = torch.from_numpy(reward + cfg.train.gamma * C).unsqueeze(1)
+    wrong = (((q1 - all_boot) ** 2).mean() + ((q2 - all_boot) ** 2).mean()).item()
+    assert abs(out["critic_loss"] - wrong) > 1e5
+
+
+# --------------------------------------------------------------------------------------- target networks
+
+
+def _bn_buffers(module):
+    return {k: v.clone() for k, v in module.state_dict().items() if "running" in k or "num_batches" in k}
+
+
+def test_target_networks_stay_in_eval_mode_and_soft_update_copies_batchnorm_buffers():
+    cfg = tiny_config("train.privileged=clean")
+    torch.manual_seed(0)
+    agent = TD3(cfg)
+    rng = np.random.default_rng(1)
+    batch = hand_batch(cfg, n=16)
+    for part in ("obs", "next_obs"):  # varied inputs so BatchNorm statistics are non-trivial
+        for k, v in batch[part].items():
+            batch[part][k] = (rng.integers(0, 256, v.shape).astype(np.uint8) if v.dtype == np.uint8
+                              else rng.uniform(-1, 1, v.shape).astype(np.float32))
+
+    agent.update(batch)  # critic only (policy_delay 2)
+    target_before = {k: v.clone() for k, v in agent.actor_target.state_dict().items()}
+    critic_target_before = {k: v.clone() for k, v in agent.critic_target.state_dict().items()}
+    agent.update(batch)  # critic + actor + soft updates
+
+    for net in (agent.actor_target, agent.critic_target):
+        assert not any(m.training for m in net.modules()), "a target network left eval mode"
+    assert agent.actor.training and agent.critic.training
+
+    for online, target, before in ((agent.actor, agent.actor_target, target_before),
+                                   (agent.critic, agent.critic_target, critic_target_before)):
+        src, dst = _bn_buffers(online), _bn_buffers(target)
+        assert src and set(src) == set(dst)
+        for k in src:
+            assert torch.equal(src[k], dst[k]), k  # copied, not averaged
+        assert any(not torch.equal(dst[k], before[k]) for k in dst)  # and they did change
+        # parameters: Polyak averaging with tau
+        tau = cfg.train.tau
+        online_p = dict(online.named_parameters())
+        for name, p in target.named_parameters():
+            expected = (1 - tau) * before[name] + tau * online_p[name].detach()
+            torch.testing.assert_close(p, expected, rtol=1e-5, atol=1e-7)
+    running_mean = [k for k in _bn_buffers(agent.actor) if k.endswith("running_mean")]
+    assert running_mean and torch.equal(agent.actor_target.state_dict()[running_mean[0]],
+                                        agent.actor.state_dict()[running_mean[0]])

@@ -1,0 +1,196 @@
+"""The training loop: resumable checkpoints (round trip, counters, logs), checkpoint errors, the run folder's
+config.toml, and a SIGTERM'd `dprl-train` process that checkpoints, exits 143 and resumes."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from dprl_flight.config import ConfigError, load_config
+from dprl_flight.learn.trainer import CheckpointError, Trainer
+from tests.learn.conftest import TINY, tiny_config
+
+REPO = Path(__file__).resolve().parents[2]
+SHORT = ("train.eval_episodes=4", "train.checkpoint_interval=400")
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+# --------------------------------------------------------------------------------------- resume round trip
+
+
+def test_checkpoint_round_trip_and_resume_continue_the_run(tmp_path):
+    out = tmp_path / "run"
+    cfg800 = tiny_config(*SHORT, "train.total_steps=800")
+    first = Trainer(cfg800, out, progress=False).run()
+    assert first["status"] == "finished" and first["env_steps"] == 800
+    # learning from step 400: 100 batch steps of 4 envs x updates_per_step 2
+    assert first["updates"] == 200
+    ckpt = out / "checkpoint.pt"
+    assert ckpt.exists() and not (out / "checkpoint.pt.tmp").exists()
+
+    saved = torch.load(ckpt, map_location="cpu", weights_only=False)
+    assert saved["counters"]["env_steps"] == 800
+    assert saved["agent"]["updates"] == 200
+
+    # a resumed Trainer holds exactly the saved weights, optimiser step counts and counters
+    again = Trainer(cfg800, out, resume=True, progress=False)
+    assert again.env_steps == 800 and again.agent.updates == 200 and again.resumes == 1
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        live = getattr(again.agent, name).state_dict()
+        assert set(live) == set(saved["agent"][name])
+        for k, v in saved["agent"][name].items():
+            assert torch.equal(live[k], v), (name, k)
+    assert again.agent.actor_opt.state_dict()["state"][0]["step"] == saved["agent"]["actor_opt"]["state"][0]["step"]
+    del again
+
+    # continue to 1600: the resumed run refills learning_starts=400 transitions with the policy (no updates), then
+    # learns from 1200; the updates counter continues from 200 instead of restarting at 0
+    cfg1600 = tiny_config(*SHORT, "train.total_steps=1600")
+    second = Trainer(cfg1600, out, resume=True, progress=False).run()
+    assert second["status"] == "finished"
+    assert second["env_steps"] >= 1600
+    assert second["updates"] == 200 + 200
+
+    progress = _rows(out / "progress.csv")
+    assert [int(r["step"]) for r in progress] == [400, 800, 1200, 1600]  # one header, rows appended in order
+    upd = {int(r["step"]): int(r["updates"]) for r in progress}
+    assert upd[400] == 0 and upd[800] == 200 and upd[1200] == 200 and upd[1600] == 400
+    evals = _rows(out / "eval.csv")
+    assert [int(r["step"]) for r in evals] == [800, 1600]
+    assert all(0.0 <= float(r["heldout_sr"]) <= 1.0 for r in evals)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["env_steps"] == second["env_steps"] and summary["status"] == "finished"
+
+
+# --------------------------------------------------------------------------------------------- errors
+
+
+def test_corrupt_checkpoint_is_a_checkpoint_error_naming_the_path(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "checkpoint.pt").write_bytes(b"\x00garbage, not a torch zip\xff" * 10)
+    with pytest.raises(CheckpointError) as e:
+        Trainer(tiny_config(), out, resume=True, progress=False)
+    assert str(out / "checkpoint.pt") in str(e.value)
+    assert "not a readable checkpoint" in str(e.value)
+
+
+def test_foreign_and_wrong_version_checkpoints_are_rejected(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    torch.save({"weights": torch.zeros(3)}, out / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="not a dprl-flight checkpoint"):
+        Trainer(tiny_config(), out, resume=True, progress=False)
+    torch.save({"format": "dprl-flight-checkpoint", "version": 999}, out / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="version 999"):
+        Trainer(tiny_config(), out, resume=True, progress=False)
+
+
+def test_incompatible_checkpoint_names_the_differing_key(tmp_path):
+    out = tmp_path / "run"
+    trainer = Trainer(tiny_config(), out, progress=False)  # compact critic
+    trainer.save_checkpoint()
+    with pytest.raises(CheckpointError) as e:
+        Trainer(tiny_config("train.privileged=clean"), out, resume=True, progress=False)
+    msg = str(e.value)
+    assert "train.privileged" in msg and "'compact'" in msg and "'clean'" in msg
+    with pytest.raises(CheckpointError, match="camera.width"):
+        Trainer(tiny_config("camera.width=24"), out, resume=True, progress=False)
+    # non-contract keys may change on resume
+    resumed = Trainer(tiny_config("train.total_steps=5000", "train.learning_rate=1e-4"), out, resume=True,
+                      progress=False)
+    assert resumed.resumes == 1
+
+
+def test_resume_without_checkpoint_and_fresh_run_over_a_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        Trainer(tiny_config(), out, resume=True, progress=False)
+    Trainer(tiny_config(), out, progress=False).save_checkpoint()
+    with pytest.raises(ConfigError, match="already holds a run"):
+        Trainer(tiny_config(), out, progress=False)
+
+
+def test_config_toml_in_the_run_folder_loads_back_equal(tmp_path):
+    cfg = tiny_config("seed=7", "reward.eta_r=3.5")
+    out = tmp_path / "run"
+    Trainer(cfg, out, progress=False)
+    assert (out / "config.toml").exists()
+    assert load_config(out / "config.toml") == cfg
+
+
+# ------------------------------------------------------------------------------------------------ SIGTERM
+
+
+def _cli(out: Path, *extra: str) -> list[str]:
+    sets = [a for o in [*TINY, "train.eval_episodes=4", *extra] for a in ("--set", o)]
+    return [sys.executable, "-m", "dprl_flight.cli.train", "--preset", "smoke", "--out", str(out), "--no-progress",
+            *sets]
+
+
+def _wait(proc: subprocess.Popen, timeout: float) -> int:
+    try:
+        return proc.wait(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+def test_sigterm_checkpoints_exits_143_and_resumes(tmp_path):
+    out = tmp_path / "run"
+    log = (tmp_path / "train.log").open("w")
+    proc = subprocess.Popen(_cli(out, "train.total_steps=100000"), cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 90
+        learned = False
+        while time.monotonic() < deadline and proc.poll() is None:
+            progress = out / "progress.csv"
+            if progress.exists():
+                rows = _rows(progress)
+                if any(int(r["updates"] or 0) > 0 for r in rows):  # a row after learning started
+                    learned = True
+                    break
+            time.sleep(0.5)
+        assert proc.poll() is None, (tmp_path / "train.log").read_text()
+        assert learned, "no progress row with updates within 90 s"
+        proc.send_signal(signal.SIGTERM)
+        code = _wait(proc, 60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+        log.close()
+    text = (tmp_path / "train.log").read_text()
+    assert code == 128 + signal.SIGTERM == 143, text
+    assert "interrupted at" in text and "Traceback" not in text
+    assert (out / "checkpoint.pt").exists()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["signal"] == signal.SIGTERM
+    assert summary["final_eval"] is None
+    saved_steps = summary["env_steps"]
+    assert 800 <= saved_steps < 100000
+
+    with (tmp_path / "resume.log").open("w") as log2:
+        proc2 = subprocess.Popen(_cli(out, f"train.total_steps={saved_steps + 40}") + ["--resume"], cwd=REPO,
+                                 stdout=log2, stderr=subprocess.STDOUT)
+        code2 = _wait(proc2, 120)
+    text2 = (tmp_path / "resume.log").read_text()
+    assert code2 == 0, text2
+    assert f"resumed at {saved_steps} steps" in text2
+    summary2 = json.loads((out / "summary.json").read_text())
+    assert summary2["status"] == "finished" and summary2["env_steps"] >= saved_steps + 40
+    assert summary2["updates"] >= summary["updates"]
