@@ -1,0 +1,100 @@
+"""`dprl-sitl`: a MAVLink vehicle (ArduCopter- or PX4-like) flying the project's light multirotor model.
+
+    dprl-sitl --mavlink udpin:0.0.0.0:14550                        # a GCS / the bridge connects with udpout:HOST:14550
+    dprl-sitl --mavlink udpout:127.0.0.1:14550 --autopilot px4     # sends to a GCS listening on 14550
+    dprl-sitl --mavlink tcpin:0.0.0.0:5760 --world sim/worlds/paper_train.json --speedup 2 --verbose
+
+The vehicle starts landed and disarmed at the world's start (x, y) on the ground (or the origin without --world).
+Timing rules (EKF delay, GUID_TIMEOUT, COM_OF_LOSS_T, streams) run on simulated time (--speedup times the wall clock).
+SIGINT / SIGTERM stop it cleanly (exit 0). A user mistake prints ``dprl-sitl: error: <message>`` and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+from typing import Sequence
+
+PROG = "dprl-sitl"
+
+
+class UsageError(Exception):
+    """A user mistake reported in one line (exit status 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # type: ignore[override]
+        raise UsageError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--mavlink", required=True, metavar="URL",
+                   help="pymavlink connection string: udpin:HOST:PORT, udpout:HOST:PORT, tcpin:HOST:PORT, ...")
+    p.add_argument("--world", metavar="FILE.json", help="world file: start position, obstacles and bounds (crashes)")
+    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot", help="MAVLink dialect")
+    p.add_argument("--home-alt", type=float, default=0.0, help="AMSL altitude of the ground at home (m)")
+    p.add_argument("--heading", type=float, default=0.0, metavar="DEG",
+                   help="initial compass heading (degrees, 0 north, clockwise)")
+    p.add_argument("--rate", type=float, default=100.0, help="physics rate (Hz)")
+    p.add_argument("--ekf-delay", type=float, default=3.0, metavar="S",
+                   help="simulated seconds until a local position is valid (ArduCopter SITL needs ~40 s)")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulated time / wall time")
+    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id of the vehicle")
+    p.add_argument("--max-time", type=float, default=None, metavar="S", help="stop after S wall-clock seconds")
+    p.add_argument("--verbose", action="store_true", help="one status line per simulated second")
+    g = p.add_argument_group("configuration")
+    g.add_argument("--config", metavar="CFG", help="config file (.toml, .yaml or .json): dynamics, crash distance")
+    g.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="override one config field, e.g. --set dynamics.max_acceleration=3 (repeatable)")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    # MAVLink 2 on the wire, as both autopilots send it (pymavlink GCSs switch to it automatically).
+    os.environ.setdefault("MAVLINK20", "1")
+    from dprl_flight.config import ConfigError, load_config
+    from dprl_flight.fly.sitl import SitlVehicle
+    from dprl_flight.sim.world import WorldError, load_world
+
+    try:
+        args = build_parser().parse_args(argv)
+        for name in ("rate", "speedup"):
+            if not getattr(args, name) > 0:
+                raise UsageError(f"--{name} must be > 0, got {getattr(args, name)}")
+        if args.ekf_delay < 0:
+            raise UsageError(f"--ekf-delay must be >= 0, got {args.ekf_delay}")
+        if not 1 <= args.sysid <= 255:
+            raise UsageError(f"--sysid must be in 1..255, got {args.sysid}")
+        if args.max_time is not None and args.max_time <= 0:
+            raise UsageError(f"--max-time must be > 0, got {args.max_time}")
+        cfg = load_config(args.config, args.overrides)
+        world = load_world(args.world) if args.world else None
+        try:
+            vehicle = SitlVehicle(cfg, world, args.autopilot, args.mavlink, home_alt=args.home_alt, rate=args.rate,
+                                  ekf_delay=args.ekf_delay, speedup=args.speedup, sysid=args.sysid,
+                                  heading_deg=args.heading, verbose=args.verbose)
+        except OSError as exc:
+            raise UsageError(f"--mavlink {args.mavlink}: {exc.strerror or exc}") from None
+    except (UsageError, ConfigError, WorldError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+    def _stop(signum, _frame):
+        vehicle.log(f"signal {signal.Signals(signum).name}: stopping")
+        vehicle.stop()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        vehicle.run(args.max_time)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        vehicle.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

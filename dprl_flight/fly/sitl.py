@@ -1,0 +1,1136 @@
+"""A software-in-the-loop MAVLink vehicle: the project's light multirotor model behind an ArduCopter- or PX4-like
+MAVLink interface, so that the flight bridge (and any standard GCS library) can be tested without a real autopilot.
+
+Frames. Inside, everything is the simulator's world frame (ENU, z up, yaw from +x counter-clockwise). On the wire
+everything is MAVLink NED. The conversions are the ones in `dprl_flight.frames` and nowhere else. The local NED frame's
+origin is the world origin (so NED = frames.enu_to_ned(world position)); home is the start point on the ground.
+
+Time. Every timing rule (EKF delay, GUID_TIMEOUT, COM_OF_LOSS_T, the PX4 > 2 Hz setpoint check, stream intervals, auto
+disarm) runs on *simulated* time, which advances `speedup` times faster than the wall clock.
+
+The autopilot rules live in two small strategy classes, `ArduPilotDialect` and `PX4Dialect`: mode numbers, which modes
+can arm, which honour SET_POSITION_TARGET_LOCAL_NED, what the refusals answer, the setpoint timeouts and the default
+streams. `SitlVehicle` holds the explicit state (mode, armed, landed, crashed, ekf_ready, failsafe), logs every change on
+stdout, and turns the current mode's behaviour into a world-frame [vx, vy, vz, yaw_rate] command for MultirotorModel.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from dprl_flight import frames
+from dprl_flight.config import Config
+from dprl_flight.sim.dynamics import MultirotorModel
+from dprl_flight.sim.world import World
+
+__all__ = [
+    "ArduPilotDialect",
+    "PX4Dialect",
+    "DIALECTS",
+    "SitlVehicle",
+    "VehicleState",
+    "TYPE_MASK_VELOCITY_YAW_RATE",
+    "TYPE_MASK_POSITION",
+    "HOME_LAT",
+    "HOME_LON",
+]
+
+# ------------------------------------------------------------------------------------------ MAVLink numbers
+# Plain numbers (identical in every pymavlink dialect and wire version), so the rules below read on their own.
+MAV_TYPE_QUADROTOR = 2
+MAV_TYPE_GCS = 6
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_AUTOPILOT_PX4 = 12
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_AUTO_ENABLED = 4
+MAV_MODE_FLAG_GUIDED_ENABLED = 8
+MAV_MODE_FLAG_STABILIZE_ENABLED = 16
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL, MAV_STATE_EMERGENCY = 3, 4, 5, 6
+MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_DENIED = 0, 1, 2
+MAV_RESULT_UNSUPPORTED, MAV_RESULT_FAILED = 3, 4
+MAV_SEVERITY_CRITICAL, MAV_SEVERITY_WARNING, MAV_SEVERITY_NOTICE, MAV_SEVERITY_INFO = 2, 4, 5, 6
+MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED = 1, 7, 8, 9
+MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR, MAV_LANDED_STATE_TAKEOFF, MAV_LANDED_STATE_LANDING = 1, 2, 3, 4
+MAV_PARAM_TYPE_REAL32 = 9
+
+CMD_NAV_RETURN_TO_LAUNCH = 20
+CMD_NAV_LAND = 21
+CMD_NAV_TAKEOFF = 22
+CMD_DO_SET_MODE = 176
+CMD_COMPONENT_ARM_DISARM = 400
+CMD_GET_MESSAGE_INTERVAL = 510
+CMD_SET_MESSAGE_INTERVAL = 511
+CMD_REQUEST_MESSAGE = 512
+CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+FORCE_MAGIC = 21196  # param2 of ARM_DISARM that skips the checks (both autopilots)
+
+MSG_HEARTBEAT, MSG_SYS_STATUS, MSG_SET_MODE = 0, 1, 11
+MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT = 30, 32, 33
+MSG_VFR_HUD, MSG_AUTOPILOT_VERSION, MSG_HOME_POSITION, MSG_EXTENDED_SYS_STATE = 74, 148, 242, 245
+KNOWN_MESSAGES = (MSG_HEARTBEAT, MSG_SYS_STATUS, MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT,
+                  MSG_VFR_HUD, MSG_AUTOPILOT_VERSION, MSG_HOME_POSITION, MSG_EXTENDED_SYS_STATE)
+
+# SET_POSITION_TARGET_LOCAL_NED type_mask bits (a set bit means "ignore this field").
+IGNORE_POS, IGNORE_VEL, IGNORE_ACC = 0b111, 0b111 << 3, 0b111 << 6
+IGNORE_YAW, IGNORE_YAW_RATE = 1 << 10, 1 << 11
+TYPE_MASK_VELOCITY_YAW_RATE = 1479  # position, acceleration and yaw ignored: velocity + yaw rate (DESIGN.md 4)
+TYPE_MASK_POSITION = 3576  # velocity, acceleration, yaw and yaw rate ignored: position only
+
+# The local NED origin (= the world origin); PX4 SITL's default location.
+HOME_LAT, HOME_LON = 47.397742, 8.545594
+EARTH_RADIUS = 6378137.0
+GRAVITY = 9.80665
+
+# Limits of the simulated vehicle (not of the policy): a setpoint is clipped to these, then the model's lag and
+# acceleration limit (cfg.dynamics) shape the response.
+MAX_SPEED_XY = 10.0
+MAX_SPEED_Z = 3.0
+MAX_YAW_RATE = 1.5
+POSITION_GAIN = 1.0  # (m/s) per metre of position error in hold / position control
+HOLD_MAX_SPEED = 3.0
+YAW_GAIN = 2.0  # (rad/s) per radian of heading error
+FALL_SPEED = 10.0  # disarmed in the air: the command the model gets (it falls under its acceleration limit)
+
+
+# ------------------------------------------------------------------------------------------------ state
+
+
+@dataclass
+class VehicleState:
+    """The explicit vehicle state; SitlVehicle logs every change of it."""
+
+    mode: str
+    armed: bool = False
+    landed: bool = True
+    crashed: bool = False
+    ekf_ready: bool = False
+    failsafe: bool = False
+
+
+# ---------------------------------------------------------------------------------------------- dialects
+
+
+class _Dialect:
+    """What differs between the autopilots. Subclasses fill in the tables and the few rules."""
+
+    name = ""
+    autopilot = 0
+    modes: dict[str, int] = {}  # mode name -> custom_mode as it appears in HEARTBEAT.custom_mode
+    initial_mode = ""
+    behaviours: dict[str, str] = {}  # mode -> hold | guided | offboard | takeoff | land | rtl
+    armable_modes: frozenset = frozenset()
+    position_modes: frozenset = frozenset()  # modes that need a position estimate (EKF ready) to enter
+    setpoint_modes: frozenset = frozenset()  # modes that honour SET_POSITION_TARGET_LOCAL_NED
+    setpoint_frames: frozenset = frozenset()
+    default_streams: dict[int, float] = {}  # message id -> Hz, besides HEARTBEAT and SYS_STATUS at 1 Hz
+    set_mode_ack_command = CMD_DO_SET_MODE  # the `command` of the COMMAND_ACK that answers a SET_MODE message
+    rejected = MAV_RESULT_FAILED  # result of a refused arm / mode change / takeoff
+    params: dict[str, float] = {}
+    takeoff_climb_rate = 1.0
+
+    def __init__(self) -> None:
+        self.params = dict(type(self).params)  # per-vehicle copy: PARAM_SET changes it
+        self._mode_by_number = {v: k for k, v in self.modes.items()}
+
+    # modes
+    def custom_mode(self, mode: str) -> int:
+        return self.modes[mode]
+
+    def mode_from_custom(self, custom_mode: int) -> str | None:
+        return self._mode_by_number.get(int(custom_mode))
+
+    def mode_from_do_set_mode(self, p1: float, p2: float, p3: float) -> str | None:
+        raise NotImplementedError
+
+    def base_mode_flags(self, mode: str) -> int:
+        return MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+
+    def check_mode(self, v: "SitlVehicle", mode: str) -> tuple[int, str | None]:
+        """(MAV_RESULT, STATUSTEXT or None) for a request to enter `mode`."""
+        if v.state.crashed:
+            return self.rejected, None
+        if mode in self.position_modes and not v.state.ekf_ready:
+            return self.rejected, f"Mode change to {mode} failed: requires position"
+        return MAV_RESULT_ACCEPTED, None
+
+    def check_arm(self, v: "SitlVehicle") -> tuple[int, str | None]:
+        raise NotImplementedError
+
+    def takeoff(self, v: "SitlVehicle", param7: float) -> tuple[int, str | None]:
+        raise NotImplementedError
+
+    def can_lift_off(self, v: "SitlVehicle") -> bool:
+        """May the current control lift a landed, armed vehicle off the ground?"""
+        return v.control == "takeoff"
+
+    def on_takeoff_complete(self, v: "SitlVehicle") -> None:
+        v.start_hold()
+
+    def supervise(self, v: "SitlVehicle") -> None:
+        """Called every physics step: setpoint timeouts and failsafes."""
+
+    def auto_disarm_delay(self, v: "SitlVehicle") -> float | None:
+        return None
+
+    def land_speed(self, height: float) -> float:
+        raise NotImplementedError
+
+    rtl_speed = 3.0
+    ekf_ready_text: str | None = None
+    disarm_text = "Disarming motors"
+
+
+class ArduPilotDialect(_Dialect):
+    """ArduCopter 4.x as it behaves on SITL, for the messages the bridge uses.
+
+    - Modes (HEARTBEAT.custom_mode = the mode number): STABILIZE 0, ALT_HOLD 2, AUTO 3, GUIDED 4, LOITER 5, RTL 6,
+      LAND 9, POSHOLD 16, BRAKE 17. Without RC input the manual modes hold position. AUTO is refused (no mission).
+      GUIDED, LOITER, RTL, POSHOLD and BRAKE need the EKF (a position estimate) to be entered.
+    - Arming (ARM_DISARM param1=1): refused with MAV_RESULT_FAILED and STATUSTEXT "PreArm: ..." before the EKF is ready,
+      "Arm: Mode not armable" outside STABILIZE / ALT_HOLD / GUIDED / LOITER / POSHOLD. param2=21196 forces.
+    - NAV_TAKEOFF param7 = metres above home; only in GUIDED, armed and landed (else FAILED); climbs at ~1 m/s and
+      holds. Velocity / position setpoints do not lift a landed vehicle (like ArduCopter: take off first).
+    - SET_POSITION_TARGET_LOCAL_NED honoured only in GUIDED, silently ignored otherwise; frames LOCAL_NED (1),
+      LOCAL_OFFSET_NED (7), BODY_NED (8), BODY_OFFSET_NED (9) (both body frames rotated by the heading only).
+    - GUID_TIMEOUT (3 s): a velocity setpoint older than that is replaced by zero velocity (the vehicle stops).
+    - No telemetry stream beyond HEARTBEAT and SYS_STATUS until requested (SET_MESSAGE_INTERVAL or
+      REQUEST_DATA_STREAM); LOCAL_POSITION_NED / GLOBAL_POSITION_INT / HOME_POSITION only once the EKF is ready.
+    - SET_MODE messages are answered by a COMMAND_ACK whose command is 11 (the message id), as ArduPilot does.
+    - LAND: 1 m/s above LAND_ALT_LOW, LAND_SPEED 0.5 m/s below; disarms on touchdown. DISARM_DELAY 10 s auto disarm
+      when landed and armed.
+    """
+
+    name = "ardupilot"
+    autopilot = MAV_AUTOPILOT_ARDUPILOTMEGA
+    modes = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9,
+             "POSHOLD": 16, "BRAKE": 17}
+    initial_mode = "STABILIZE"
+    behaviours = {"STABILIZE": "hold", "ALT_HOLD": "hold", "AUTO": "hold", "GUIDED": "guided", "LOITER": "hold",
+                  "RTL": "rtl", "LAND": "land", "POSHOLD": "hold", "BRAKE": "hold"}
+    armable_modes = frozenset({"STABILIZE", "ALT_HOLD", "GUIDED", "LOITER", "POSHOLD"})
+    position_modes = frozenset({"GUIDED", "LOITER", "RTL", "POSHOLD", "BRAKE", "AUTO"})
+    setpoint_modes = frozenset({"GUIDED"})
+    setpoint_frames = frozenset({MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_OFFSET_NED, MAV_FRAME_BODY_NED,
+                                 MAV_FRAME_BODY_OFFSET_NED})
+    default_streams: dict[int, float] = {}
+    set_mode_ack_command = MSG_SET_MODE
+    rejected = MAV_RESULT_FAILED
+    params = {"GUID_TIMEOUT": 3.0, "DISARM_DELAY": 10.0, "LAND_SPEED": 50.0, "LAND_SPEED_HIGH": 100.0,
+              "LAND_ALT_LOW": 1000.0, "WPNAV_SPEED_UP": 100.0, "RTL_SPEED": 300.0}
+    ekf_ready_text = "EKF3 IMU0 is using GPS"
+
+    @property
+    def takeoff_climb_rate(self) -> float:  # type: ignore[override]
+        return self.params["WPNAV_SPEED_UP"] / 100.0
+
+    @property
+    def rtl_speed(self) -> float:  # type: ignore[override]
+        return self.params["RTL_SPEED"] / 100.0
+
+    def base_mode_flags(self, mode: str) -> int:
+        flags = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
+        if mode in ("GUIDED", "AUTO", "RTL"):
+            flags |= MAV_MODE_FLAG_GUIDED_ENABLED
+        return flags
+
+    def mode_from_do_set_mode(self, p1, p2, p3):
+        if not int(p1) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        return self.mode_from_custom(int(p2))
+
+    def check_mode(self, v, mode):
+        if mode == "AUTO":
+            return MAV_RESULT_FAILED, "Mode change to AUTO failed: no mission"
+        return super().check_mode(v, mode)
+
+    def check_arm(self, v):
+        if v.state.crashed:
+            return MAV_RESULT_FAILED, "PreArm: vehicle crashed (restart the SITL)"
+        if not v.state.ekf_ready:
+            return MAV_RESULT_FAILED, "PreArm: EKF3 still initialising (no position estimate)"
+        if v.state.mode not in self.armable_modes:
+            return MAV_RESULT_FAILED, "Arm: Mode not armable"
+        return MAV_RESULT_ACCEPTED, None
+
+    def takeoff(self, v, param7):
+        if v.state.mode != "GUIDED":
+            return MAV_RESULT_FAILED, None
+        if not v.state.armed or not v.state.landed:
+            return MAV_RESULT_FAILED, None
+        if not math.isfinite(param7) or param7 <= 0:
+            return MAV_RESULT_FAILED, None
+        v.start_takeoff(v.home[2] + float(param7))
+        return MAV_RESULT_ACCEPTED, None
+
+    def supervise(self, v):
+        timeout = self.params["GUID_TIMEOUT"]
+        if (v.state.mode == "GUIDED" and v.control == "velocity" and not v.setpoint_timed_out
+                and v.time - v.last_velocity_setpoint_time > timeout):
+            v.setpoint_timed_out = True
+            v.velocity_command[:] = 0.0
+            v.yaw_target = None
+            v.log(f"GUID_TIMEOUT: no velocity setpoint for {timeout:g} s, stopping")
+
+    def auto_disarm_delay(self, v):
+        d = self.params["DISARM_DELAY"]
+        return d if d > 0 else None
+
+    def land_speed(self, height):
+        if height > self.params["LAND_ALT_LOW"] / 100.0:
+            return self.params["LAND_SPEED_HIGH"] / 100.0
+        return self.params["LAND_SPEED"] / 100.0
+
+
+def _px4(main: int, sub: int = 0) -> int:
+    """PX4 custom_mode: main mode in bits 16-23, sub mode in bits 24-31."""
+    return (main << 16) | (sub << 24)
+
+
+class PX4Dialect(_Dialect):
+    """PX4 (v1.13-1.15) as it behaves on SITL, for the messages the bridge uses.
+
+    - Modes: custom_mode = main << 16 | sub << 24; MANUAL 1, ALTCTL 2, POSCTL 3, AUTO 4 (TAKEOFF 2, LOITER 3, MISSION 4,
+      RTL 5, LAND 6), ACRO 5, OFFBOARD 6, STABILIZED 7. DO_SET_MODE: param1 base mode (CUSTOM_MODE_ENABLED),
+      param2 main mode, param3 sub mode (what pymavlink's set_mode sends). Starts in AUTO.LOITER (Hold).
+    - OFFBOARD can only be entered (and armed in) while setpoints arrive at > 2 Hz (>= 3 in the last second, the
+      newest < 0.5 s old); otherwise COMMAND_ACK TEMPORARILY_REJECTED (PX4's answer to any denied transition).
+    - Arming: refused (TEMPORARILY_REJECTED + STATUSTEXT "Arming denied: ...") before the position estimate is valid
+      and in AUTO.LAND / AUTO.RTL / AUTO.MISSION.
+    - NAV_TAKEOFF: param7 is an AMSL altitude (NaN, or not above home: MIS_TAKEOFF_ALT 2.5 m above home); switches
+      to AUTO.TAKEOFF (armed: climbs at MPC_TKO_SPEED; disarmed: climbs once armed), then AUTO.LOITER.
+    - SET_POSITION_TARGET_LOCAL_NED: counted for the stream in any mode, honoured only in OFFBOARD; frames 1, 8, 9.
+      A climbing setpoint lifts a landed vehicle in OFFBOARD.
+    - COM_OF_LOSS_T (1 s) without a setpoint in OFFBOARD while armed: failsafe to AUTO.LOITER, STATUSTEXT
+      "Failsafe: offboard lost", system_status CRITICAL until the next commanded mode change.
+    - Streams ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT at 10 Hz and EXTENDED_SYS_STATE at 1 Hz from boot
+      (the position messages once the estimate is valid); SET_MESSAGE_INTERVAL changes them.
+    - AUTO.LAND at MPC_LAND_SPEED 0.7 m/s, disarms on touchdown; auto disarm COM_DISARM_PRELAND 10 s after arming
+      if it never took off, COM_DISARM_LAND 2 s after landing.
+    """
+
+    name = "px4"
+    autopilot = MAV_AUTOPILOT_PX4
+    modes = {"MANUAL": _px4(1), "ALTCTL": _px4(2), "POSCTL": _px4(3), "AUTO.TAKEOFF": _px4(4, 2),
+             "AUTO.LOITER": _px4(4, 3), "AUTO.MISSION": _px4(4, 4), "AUTO.RTL": _px4(4, 5), "AUTO.LAND": _px4(4, 6),
+             "ACRO": _px4(5), "OFFBOARD": _px4(6), "STABILIZED": _px4(7)}
+    initial_mode = "AUTO.LOITER"
+    behaviours = {"MANUAL": "hold", "ALTCTL": "hold", "POSCTL": "hold", "AUTO.TAKEOFF": "takeoff",
+                  "AUTO.LOITER": "hold", "AUTO.MISSION": "hold", "AUTO.RTL": "rtl", "AUTO.LAND": "land",
+                  "ACRO": "hold", "OFFBOARD": "offboard", "STABILIZED": "hold"}
+    armable_modes = frozenset({"MANUAL", "ALTCTL", "POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "ACRO", "OFFBOARD",
+                               "STABILIZED"})
+    position_modes = frozenset({"POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION", "AUTO.RTL", "OFFBOARD"})
+    setpoint_modes = frozenset({"OFFBOARD"})
+    setpoint_frames = frozenset({MAV_FRAME_LOCAL_NED, MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED})
+    default_streams = {MSG_ATTITUDE: 10.0, MSG_LOCAL_POSITION_NED: 10.0, MSG_GLOBAL_POSITION_INT: 10.0,
+                       MSG_EXTENDED_SYS_STATE: 1.0}
+    set_mode_ack_command = CMD_DO_SET_MODE
+    rejected = MAV_RESULT_TEMPORARILY_REJECTED
+    params = {"COM_OF_LOSS_T": 1.0, "MIS_TAKEOFF_ALT": 2.5, "MPC_TKO_SPEED": 1.5, "MPC_LAND_SPEED": 0.7,
+              "COM_DISARM_LAND": 2.0, "COM_DISARM_PRELAND": 10.0, "RTL_SPEED": 3.0}
+    disarm_text = "Disarmed by auto disarm"
+    stream_min_count = 3  # setpoints within the last second: "> 2 Hz"
+    stream_max_age = 0.5
+
+    @property
+    def takeoff_climb_rate(self) -> float:  # type: ignore[override]
+        return self.params["MPC_TKO_SPEED"]
+
+    @property
+    def rtl_speed(self) -> float:  # type: ignore[override]
+        return self.params["RTL_SPEED"]
+
+    def base_mode_flags(self, mode):
+        flags = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
+        if mode.startswith("AUTO.") or mode == "OFFBOARD":
+            flags |= MAV_MODE_FLAG_AUTO_ENABLED | MAV_MODE_FLAG_GUIDED_ENABLED
+        return flags
+
+    def mode_from_do_set_mode(self, p1, p2, p3):
+        if not int(p1) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return None
+        main, sub = int(p2), int(p3)
+        if main != 4:
+            sub = 0
+        return self.mode_from_custom(_px4(main, sub))
+
+    def stream_ok(self, v: "SitlVehicle") -> bool:
+        t = v.time
+        recent = sum(1 for s in v.setpoint_times if t - s <= 1.0)
+        return recent >= self.stream_min_count and t - v.last_setpoint_time <= self.stream_max_age
+
+    def check_mode(self, v, mode):
+        if mode == "AUTO.MISSION":
+            return self.rejected, "Mode change rejected: no valid mission"
+        result, text = super().check_mode(v, mode)
+        if result != MAV_RESULT_ACCEPTED:
+            return result, text
+        if mode == "OFFBOARD" and not self.stream_ok(v):
+            return self.rejected, "Offboard rejected: no setpoint stream (> 2 Hz)"
+        return MAV_RESULT_ACCEPTED, None
+
+    def check_arm(self, v):
+        if v.state.crashed:
+            return self.rejected, "Arming denied: vehicle crashed"
+        if not v.state.ekf_ready:
+            return self.rejected, "Arming denied: no valid position estimate"
+        if v.state.mode not in self.armable_modes:
+            return self.rejected, f"Arming denied: not possible in {v.state.mode}"
+        if v.state.mode == "OFFBOARD" and not self.stream_ok(v):
+            return self.rejected, "Arming denied: offboard signal lost"
+        return MAV_RESULT_ACCEPTED, None
+
+    def takeoff(self, v, param7):
+        if v.state.crashed or not v.state.ekf_ready:
+            return self.rejected, "Takeoff denied: no valid position estimate"
+        rel = float(param7) - v.home_alt if math.isfinite(param7) else float("nan")
+        if not math.isfinite(rel) or rel <= 0.5:
+            rel = self.params["MIS_TAKEOFF_ALT"]
+        v.takeoff_altitude = v.home[2] + rel
+        v.set_mode("AUTO.TAKEOFF", "NAV_TAKEOFF")
+        return MAV_RESULT_ACCEPTED, None
+
+    def can_lift_off(self, v):
+        if v.control == "takeoff":
+            return True
+        return v.state.mode == "OFFBOARD" and v.control in ("velocity", "position")
+
+    def on_takeoff_complete(self, v):
+        v.set_mode("AUTO.LOITER", "takeoff complete")
+
+    def supervise(self, v):
+        timeout = self.params["COM_OF_LOSS_T"]
+        if v.state.mode == "OFFBOARD" and v.state.armed and v.time - v.last_setpoint_time > timeout:
+            v.set_mode("AUTO.LOITER", "offboard lost")
+            v.set_state(failsafe=True)
+            v.statustext(MAV_SEVERITY_CRITICAL, "Failsafe: offboard lost")
+
+    def auto_disarm_delay(self, v):
+        d = self.params["COM_DISARM_LAND"] if v.flown_since_arm else self.params["COM_DISARM_PRELAND"]
+        return d if d > 0 else None
+
+    def land_speed(self, height):
+        return self.params["MPC_LAND_SPEED"]
+
+
+DIALECTS: dict[str, type[_Dialect]] = {"ardupilot": ArduPilotDialect, "px4": PX4Dialect}
+
+# ArduPilot REQUEST_DATA_STREAM groups -> the messages this SITL has in them.
+_STREAM_GROUPS = {
+    0: (MSG_SYS_STATUS, MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT, MSG_VFR_HUD),  # ALL
+    2: (MSG_SYS_STATUS,),  # EXTENDED_STATUS
+    6: (MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT),  # POSITION
+    10: (MSG_ATTITUDE,),  # EXTRA1
+    11: (MSG_VFR_HUD,),  # EXTRA2
+}
+
+
+# ------------------------------------------------------------------------------------------------ vehicle
+
+
+class SitlVehicle:
+    """One simulated multirotor behind a MAVLink endpoint.
+
+    `step(dt)` advances the simulation (rules, control, physics, collisions, telemetry), `handle(msg)` applies one
+    received pymavlink message, `poll()` receives and handles everything pending, `run(max_time)` is the real-time
+    loop. With `connection_string=None` there is no link: outgoing messages are appended to `self.sent` (tests).
+    """
+
+    def __init__(self, cfg: Config, world: World | None = None, autopilot: str = "ardupilot",
+                 connection_string: str | None = None, *, home_alt: float = 0.0, rate: float = 100.0,
+                 ekf_delay: float = 3.0, speedup: float = 1.0, sysid: int = 1, heading_deg: float = 0.0,
+                 verbose: bool = False, out: Callable[[str], None] | None = None, connection=None):
+        if autopilot not in DIALECTS:
+            raise ValueError(f"autopilot: unknown {autopilot!r} (choices: {', '.join(DIALECTS)})")
+        if not rate > 0:
+            raise ValueError(f"rate: must be > 0, got {rate}")
+        if not speedup > 0:
+            raise ValueError(f"speedup: must be > 0, got {speedup}")
+        if not 1 <= sysid <= 255:
+            raise ValueError(f"sysid: must be in 1..255, got {sysid}")
+        self.cfg = cfg
+        self.world = world
+        self.dialect: _Dialect = DIALECTS[autopilot]()
+        self.rate = float(rate)
+        self.dt = 1.0 / self.rate
+        self.ekf_delay = float(ekf_delay)
+        self.speedup = float(speedup)
+        self.sysid = int(sysid)
+        self.home_alt = float(home_alt)
+        self.verbose = verbose
+        self._out = out or (lambda line: print(line, flush=True))
+        self.crash_distance = float(cfg.reward.crash_distance)
+
+        dyn = dataclasses.replace(cfg.dynamics, action_frame="world", dt=self.dt,
+                                  substeps=max(1, math.ceil(self.dt / 0.01 - 1e-9)), latency=0.0)
+        self.model = MultirotorModel(dyn, 1)
+        start_xy = (0.0, 0.0) if world is None else (float(world.start[0]), float(world.start[1]))
+        self.home = np.array([start_xy[0], start_xy[1], 0.0])
+        yaw0 = float(frames.yaw_ned_to_enu(math.radians(heading_deg)))
+        self.model.reset(slice(0, 1), self.home[None, :], np.array([yaw0]))
+
+        self.time = 0.0
+        self.state = VehicleState(mode=self.dialect.initial_mode)
+        # control
+        self.control = "idle"  # idle | hold | velocity | position | takeoff | land | rtl
+        self.hold_position = self.home.copy()
+        self.hold_yaw: float | None = None
+        self.velocity_command = np.zeros(4)  # world frame ENU [vx, vy, vz, yaw_rate]
+        self.position_target = self.home.copy()
+        self.position_feedforward = np.zeros(3)
+        self.yaw_target: float | None = None
+        self.takeoff_altitude = 0.0
+        self.setpoint_times: deque[float] = deque(maxlen=64)
+        self.last_setpoint_time = -math.inf
+        self.last_velocity_setpoint_time = -math.inf
+        self.setpoint_timed_out = False
+        self.flown_since_arm = False
+        self._landed_since = 0.0
+        self._acc_filtered = np.zeros(3)
+        self._ignored_setpoints = 0
+        self._next_status_line = 1.0
+        self._stop = False
+        self.gcs_sysid: int | None = None
+        # telemetry: message id -> interval (s), and when each is next due
+        self.streams: dict[int, float] = {MSG_HEARTBEAT: 1.0, MSG_SYS_STATUS: 1.0}
+        for mid, hz in self.dialect.default_streams.items():
+            self.streams[mid] = 1.0 / hz
+        self._next_due: dict[int, float] = {mid: 0.0 for mid in self.streams}
+
+        self.sent: list = []
+        self.conn = connection
+        if self.conn is None and connection_string is not None:
+            from pymavlink import mavutil
+
+            self.conn = mavutil.mavlink_connection(connection_string, source_system=self.sysid,
+                                                   source_component=1, dialect="ardupilotmega")
+        if self.conn is not None:
+            self.mav = self.conn.mav
+        else:
+            from pymavlink import mavutil
+
+            self.mav = mavutil.mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=1)
+        self.log(f"{self.dialect.name} SITL sysid {self.sysid} on {connection_string or '<no link>'}; "
+                 f"start ENU {self.position.round(2).tolist()} heading {heading_deg:g} deg; "
+                 f"rate {self.rate:g} Hz, speedup {self.speedup:g}, EKF ready after {self.ekf_delay:g} s"
+                 + (f"; world {world.name!r} ({len(world.cylinders)} cylinders)" if world is not None else ""))
+        self.log(f"state: {self._state_text()}")
+
+    # ---------------------------------------------------------------------------------------------- views
+    @property
+    def position(self) -> np.ndarray:
+        return self.model.position[0]
+
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.model.velocity[0]
+
+    @property
+    def yaw(self) -> float:
+        return float(self.model.yaw[0])
+
+    @property
+    def yaw_rate(self) -> float:
+        return float(self.model.yaw_rate[0])
+
+    @property
+    def custom_mode(self) -> int:
+        return self.dialect.custom_mode(self.state.mode)
+
+    # ---------------------------------------------------------------------------------------------- logging
+    def log(self, text: str) -> None:
+        self._out(f"[sitl {self.time:8.2f}] {text}")
+
+    def _state_text(self) -> str:
+        s = self.state
+        return (f"mode={s.mode} armed={s.armed} landed={s.landed} crashed={s.crashed} ekf_ready={s.ekf_ready}"
+                f" failsafe={s.failsafe}")
+
+    def set_state(self, **changes) -> None:
+        """Change fields of the explicit state, logging each change."""
+        for key, value in changes.items():
+            old = getattr(self.state, key)
+            if old != value:
+                setattr(self.state, key, value)
+                self.log(f"state: {key} {old} -> {value}")
+
+    def statustext(self, severity: int, text: str) -> None:
+        self.log(f"STATUSTEXT[{severity}] {text}")
+        self._send(self.mav.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
+
+    # ---------------------------------------------------------------------------------------------- control
+    def start_hold(self, position: np.ndarray | None = None) -> None:
+        self.control = "hold"
+        self.hold_position = (self.position if position is None else np.asarray(position, float)).copy()
+        self.hold_yaw = self.yaw
+
+    def start_takeoff(self, altitude: float) -> None:
+        self.takeoff_altitude = float(altitude)
+        self.control = "takeoff"
+        self.hold_position = self.position.copy()
+        self.hold_yaw = self.yaw
+
+    def set_mode(self, mode: str, reason: str) -> None:
+        """Enter `mode` (already checked) and start its behaviour."""
+        if mode != self.state.mode:
+            self.log(f"mode {self.state.mode} -> {mode} ({reason})")
+        self.set_state(mode=mode)
+        behaviour = self.dialect.behaviours[mode]
+        if behaviour in ("hold", "guided"):
+            self.start_hold()
+        elif behaviour == "offboard":
+            if self.control not in ("velocity", "position"):
+                self.start_hold()
+        elif behaviour == "takeoff":
+            if self.takeoff_altitude <= self.position[2] and self.state.landed:
+                self.takeoff_altitude = self.home[2] + self.dialect.params.get("MIS_TAKEOFF_ALT", 2.5)
+            self.start_takeoff(self.takeoff_altitude)
+        elif behaviour == "land":
+            self.control = "land"
+            self.hold_position = self.position.copy()
+            self.hold_yaw = self.yaw
+        elif behaviour == "rtl":
+            self.control = "rtl"
+            self.hold_position = self.position.copy()
+            self.hold_yaw = self.yaw
+
+    def _request_mode(self, mode: str | None, reason: str) -> int:
+        if mode is None:  # a mode number this dialect does not have
+            self.log(f"mode change refused: unknown mode ({reason})")
+            return self.dialect.rejected
+        result, text = self.dialect.check_mode(self, mode)
+        if text:
+            self.statustext(MAV_SEVERITY_WARNING if result else MAV_SEVERITY_INFO, text)
+        if result == MAV_RESULT_ACCEPTED:
+            self.set_mode(mode, reason)
+            self.set_state(failsafe=False)
+        else:
+            self.log(f"mode change to {mode} refused ({reason})")
+        return result
+
+    def arm(self, force: bool = False) -> int:
+        if self.state.armed:
+            return MAV_RESULT_ACCEPTED
+        if not force:
+            result, text = self.dialect.check_arm(self)
+            if result != MAV_RESULT_ACCEPTED:
+                if text:
+                    self.statustext(MAV_SEVERITY_CRITICAL, text)
+                self.log("arming refused")
+                return result
+        self.set_state(armed=True)
+        self.flown_since_arm = not self.state.landed
+        self._landed_since = self.time
+        self.set_mode(self.state.mode, "armed")  # restart the mode's behaviour from here
+        return MAV_RESULT_ACCEPTED
+
+    def disarm(self, reason: str, force: bool = False) -> int:
+        if not self.state.armed:
+            return MAV_RESULT_ACCEPTED
+        if not self.state.landed and not force:
+            self.statustext(MAV_SEVERITY_CRITICAL, "Disarm refused: vehicle is flying")
+            return self.dialect.rejected
+        self.set_state(armed=False)
+        self.log(f"disarmed ({reason})")
+        return MAV_RESULT_ACCEPTED
+
+    def _goto(self, target: np.ndarray, max_xy: float, max_z: float) -> np.ndarray:
+        err = np.asarray(target, float) - self.position
+        v = POSITION_GAIN * err
+        n = math.hypot(v[0], v[1])
+        if n > max_xy:
+            v[:2] *= max_xy / n
+        v[2] = min(max(v[2], -max_z), max_z)
+        return v
+
+    def _yaw_rate_to(self, target: float | None) -> float:
+        if target is None:
+            return 0.0
+        err = float(frames.wrap_angle(target - self.yaw))
+        return min(max(YAW_GAIN * err, -MAX_YAW_RATE), MAX_YAW_RATE)
+
+    def _command(self) -> np.ndarray:
+        """The world-frame [vx, vy, vz, yaw_rate] the current state asks of the model."""
+        cmd = np.zeros(4)
+        if not self.state.armed:
+            if not self.state.landed:
+                cmd[2] = -FALL_SPEED
+            return cmd
+        if self.control == "hold":
+            cmd[:3] = self._goto(self.hold_position, HOLD_MAX_SPEED, MAX_SPEED_Z)
+            cmd[3] = self._yaw_rate_to(self.hold_yaw)
+        elif self.control == "velocity":
+            cmd[:] = self.velocity_command
+            if self.yaw_target is not None:
+                cmd[3] = self._yaw_rate_to(self.yaw_target)
+        elif self.control == "position":
+            cmd[:3] = self._goto(self.position_target, MAX_SPEED_XY, MAX_SPEED_Z) + self.position_feedforward
+            cmd[3] = self._yaw_rate_to(self.yaw_target) if self.yaw_target is not None else self.velocity_command[3]
+        elif self.control == "takeoff":
+            target = np.array([self.hold_position[0], self.hold_position[1], self.takeoff_altitude])
+            climb = self.dialect.takeoff_climb_rate
+            cmd[:3] = self._goto(target, HOLD_MAX_SPEED, climb)
+            cmd[3] = self._yaw_rate_to(self.hold_yaw)
+            if abs(self.takeoff_altitude - self.position[2]) < 0.05 and not self.state.landed:
+                self.log(f"takeoff complete at {self.position[2]:.2f} m")
+                self.dialect.on_takeoff_complete(self)
+                if self.control == "hold":  # hold the commanded altitude, not where the check fired
+                    self.hold_position[2] = self.takeoff_altitude
+        elif self.control == "land":
+            cmd[:2] = self._goto(self.hold_position, HOLD_MAX_SPEED, 0.0)[:2]
+            cmd[2] = -self.dialect.land_speed(self.position[2] - self.home[2])
+            cmd[3] = self._yaw_rate_to(self.hold_yaw)
+        elif self.control == "rtl":
+            target = np.array([self.home[0], self.home[1], self.hold_position[2]])
+            cmd[:3] = self._goto(target, self.dialect.rtl_speed, MAX_SPEED_Z)
+            cmd[3] = self._yaw_rate_to(self.hold_yaw)
+            if math.hypot(*(self.position[:2] - self.home[:2])) < 0.3:
+                self.log("RTL: home reached, landing")
+                self.control = "land"
+                self.hold_position = np.array([self.home[0], self.home[1], self.position[2]])
+        n = math.hypot(cmd[0], cmd[1])
+        if n > MAX_SPEED_XY:
+            cmd[:2] *= MAX_SPEED_XY / n
+        cmd[2] = min(max(cmd[2], -MAX_SPEED_Z), MAX_SPEED_Z)
+        cmd[3] = min(max(cmd[3], -MAX_YAW_RATE), MAX_YAW_RATE)
+        return cmd
+
+    # ---------------------------------------------------------------------------------------------- stepping
+    def step(self, dt: float | None = None) -> None:
+        """Advance the simulation by `dt` seconds (default: one physics period) and send what is due."""
+        dt = self.dt if dt is None else float(dt)
+        if dt != self.model.cfg.dt:
+            self.model.cfg = dataclasses.replace(self.model.cfg, dt=dt, substeps=max(1, math.ceil(dt / 0.01 - 1e-9)))
+        self.time += dt
+        if not self.state.ekf_ready and self.time >= self.ekf_delay:
+            self.set_state(ekf_ready=True)
+            if self.dialect.ekf_ready_text:
+                self.statustext(MAV_SEVERITY_INFO, self.dialect.ekf_ready_text)
+        if not self.state.crashed:
+            self.dialect.supervise(self)
+            self._physics(dt)
+        self._send_due()
+        if self.verbose and self.time >= self._next_status_line:
+            self._next_status_line += 1.0
+            p, v = self.position, self.velocity
+            self.log(f"{self.state.mode:<12} armed={int(self.state.armed)} pos ENU [{p[0]:7.2f} {p[1]:7.2f} "
+                     f"{p[2]:6.2f}] vel [{v[0]:5.2f} {v[1]:5.2f} {v[2]:5.2f}] "
+                     f"heading {math.degrees(frames.yaw_enu_to_ned(self.yaw)) % 360:5.1f} deg")
+
+    def _physics(self, dt: float) -> None:
+        s = self.state
+        cmd = self._command()
+        if s.landed:
+            if s.armed and self.control == "land":  # LAND (or RTL's final descent) on the ground: done
+                self._touchdown(on_land=True)
+                return
+            lifting = s.armed and cmd[2] > 0.05 and self.dialect.can_lift_off(self)
+            if not lifting:
+                self.model.velocity[0] = 0.0
+                self.model.yaw_rate[0] = 0.0
+                self.model.command_world[0] = 0.0
+                self._auto_disarm()
+                return
+            self.set_state(landed=False)
+            self.flown_since_arm = True
+            self.log("lift-off")
+        v_before = self.velocity.copy()
+        self.model.step(cmd[None, :])
+        if self.position[2] < self.home[2]:
+            self.model.position[0, 2] = self.home[2]
+            self.model.velocity[0, 2] = max(0.0, self.model.velocity[0, 2])
+            if cmd[2] <= 0.0:
+                self.model.velocity[0] = 0.0
+                self.model.yaw_rate[0] = 0.0
+                self._touchdown(on_land=self.control == "land")
+        acc = (self.velocity - v_before) / dt
+        alpha = min(1.0, dt / 0.1)
+        self._acc_filtered += alpha * (acc - self._acc_filtered)
+        self._check_crash()
+
+    def _touchdown(self, on_land: bool) -> None:
+        if not self.state.landed:
+            self.set_state(landed=True)
+            self._landed_since = self.time
+        if on_land and self.state.armed:
+            self.statustext(MAV_SEVERITY_INFO, "Landed")
+            self.disarm("landed")
+
+    def _auto_disarm(self) -> None:
+        if not self.state.armed:
+            return
+        delay = self.dialect.auto_disarm_delay(self)
+        if delay is not None and self.time - self._landed_since >= delay:
+            self.statustext(MAV_SEVERITY_INFO, self.dialect.disarm_text)
+            self.disarm("auto disarm on the ground")
+
+    def _check_crash(self) -> None:
+        if self.world is None:
+            return
+        p = self.position
+        dist, idx = self.world.nearest_obstacle(p[None, :])
+        b = self.world.bounds
+        reason = None
+        if dist[0] < self.crash_distance:
+            c = self.world.cylinders[int(idx[0])]
+            reason = f"obstacle {int(idx[0])} at {dist[0]:.2f} m"
+            detail = f"cylinder {int(idx[0])} {c.tolist()} surface {dist[0]:.2f} m < {self.crash_distance:g} m"
+        elif not (b[0, 0] <= p[0] <= b[0, 1] and b[1, 0] <= p[1] <= b[1, 1] and p[2] <= b[2, 1]):
+            reason = "left the flight area"
+            detail = f"bounds {b.tolist()}"
+        if reason is None:
+            return
+        self.statustext(MAV_SEVERITY_CRITICAL, f"Crash: {reason}")
+        self._out(f"CRASH at t={self.time:.2f} s ENU {p.round(2).tolist()}: {reason} ({detail})")
+        self.model.velocity[0] = 0.0
+        self.model.yaw_rate[0] = 0.0
+        self.model.command_world[0] = 0.0
+        self.control = "idle"
+        self.set_state(crashed=True, armed=False)
+
+    # ---------------------------------------------------------------------------------------------- receiving
+    def poll(self, max_messages: int = 500) -> int:
+        """Receive and handle every pending message (non-blocking); returns how many were handled."""
+        if self.conn is None:
+            return 0
+        n = 0
+        for _ in range(max_messages):
+            try:
+                msg = self.conn.recv_match(blocking=False)
+            except Exception as exc:  # a malformed datagram must never stop the vehicle
+                self.log(f"receive error ignored: {exc!r}")
+                continue
+            if msg is None:
+                break
+            try:
+                self.handle(msg)
+            except Exception as exc:
+                self.log(f"error handling {msg.get_type()} ignored: {exc!r}")
+            n += 1
+        return n
+
+    def _for_us(self, msg) -> bool:
+        target = getattr(msg, "target_system", 0)
+        return target in (0, self.sysid)
+
+    def handle(self, msg) -> None:
+        """Apply one received pymavlink message."""
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            return
+        if kind == "HEARTBEAT":
+            if msg.type == MAV_TYPE_GCS and self.gcs_sysid is None:
+                self.gcs_sysid = msg.get_srcSystem()
+                self.log(f"GCS sysid {self.gcs_sysid} connected")
+            return
+        if not self._for_us(msg):
+            return
+        if kind == "COMMAND_LONG":
+            self._command_ack(msg.command, self._handle_command(
+                msg.command, msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7))
+        elif kind == "COMMAND_INT":
+            self._command_ack(msg.command, self._handle_command(
+                msg.command, msg.param1, msg.param2, msg.param3, msg.param4, msg.x / 1e7, msg.y / 1e7, msg.z))
+        elif kind == "SET_MODE":
+            mode = self.dialect.mode_from_custom(msg.custom_mode) if msg.base_mode & 1 else None
+            result = self._request_mode(mode, "SET_MODE")
+            self._command_ack(self.dialect.set_mode_ack_command, result)
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._handle_setpoint(msg)
+        elif kind == "REQUEST_DATA_STREAM":
+            group = _STREAM_GROUPS.get(msg.req_stream_id, ())
+            for mid in group:
+                self._set_interval(mid, 1.0 / msg.req_message_rate if msg.start_stop and msg.req_message_rate > 0
+                                   else None)
+        elif kind == "PARAM_REQUEST_LIST":
+            for i, name in enumerate(self.dialect.params):
+                self._send_param(name, i)
+        elif kind == "PARAM_REQUEST_READ":
+            name = _text(msg.param_id)
+            names = list(self.dialect.params)
+            if name not in self.dialect.params and 0 <= msg.param_index < len(names):
+                name = names[msg.param_index]
+            if name in self.dialect.params:
+                self._send_param(name, names.index(name))
+        elif kind == "PARAM_SET":
+            name = _text(msg.param_id)
+            if name in self.dialect.params and math.isfinite(msg.param_value):
+                self.dialect.params[name] = float(msg.param_value)
+                self.log(f"param {name} = {msg.param_value:g}")
+                self._send_param(name, list(self.dialect.params).index(name))
+
+    def _handle_command(self, command, p1, p2, p3, p4, p5, p6, p7) -> int:
+        d = self.dialect
+        if command == CMD_COMPONENT_ARM_DISARM:
+            force = int(round(p2)) == FORCE_MAGIC
+            if int(round(p1)) == 1:
+                return self.arm(force)
+            if int(round(p1)) == 0:
+                return self.disarm("command", force)
+            return MAV_RESULT_DENIED
+        if command == CMD_DO_SET_MODE:
+            return self._request_mode(d.mode_from_do_set_mode(p1, p2, p3), "DO_SET_MODE")
+        if command == CMD_NAV_TAKEOFF:
+            result, text = d.takeoff(self, p7)
+            if text:
+                self.statustext(MAV_SEVERITY_CRITICAL, text)
+            if result == MAV_RESULT_ACCEPTED:
+                self._landed_since = self.time
+                self.log(f"takeoff to {self.takeoff_altitude:.2f} m")
+            else:
+                self.log("takeoff refused")
+            return result
+        if command == CMD_NAV_LAND:
+            return self._request_mode("LAND" if d.name == "ardupilot" else "AUTO.LAND", "NAV_LAND")
+        if command == CMD_NAV_RETURN_TO_LAUNCH:
+            return self._request_mode("RTL" if d.name == "ardupilot" else "AUTO.RTL", "NAV_RETURN_TO_LAUNCH")
+        if command == CMD_SET_MESSAGE_INTERVAL:
+            mid, interval_us = int(p1), p2
+            if mid not in KNOWN_MESSAGES:
+                return MAV_RESULT_FAILED
+            if interval_us < 0:
+                self._set_interval(mid, None)
+            elif interval_us == 0:
+                hz = {MSG_HEARTBEAT: 1.0, MSG_SYS_STATUS: 1.0, **d.default_streams}.get(mid, 4.0)
+                self._set_interval(mid, 1.0 / hz)
+            else:
+                self._set_interval(mid, max(interval_us / 1e6, self.dt))
+            return MAV_RESULT_ACCEPTED
+        if command == CMD_GET_MESSAGE_INTERVAL:
+            mid = int(p1)
+            interval = self.streams.get(mid)
+            self._send(self.mav.message_interval_encode(mid, -1 if interval is None else int(interval * 1e6)))
+            return MAV_RESULT_ACCEPTED
+        if command in (CMD_REQUEST_MESSAGE, CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+            mid = MSG_AUTOPILOT_VERSION if command == CMD_REQUEST_AUTOPILOT_CAPABILITIES else int(p1)
+            msg = self._build(mid) if mid in KNOWN_MESSAGES else None
+            if msg is None:
+                return MAV_RESULT_FAILED
+            self._send(msg)
+            return MAV_RESULT_ACCEPTED
+        return MAV_RESULT_UNSUPPORTED
+
+    def _handle_setpoint(self, msg) -> None:
+        t = self.time
+        self.setpoint_times.append(t)
+        self.last_setpoint_time = t
+        s, d = self.state, self.dialect
+        if s.mode not in d.setpoint_modes or s.crashed:
+            self._ignored_setpoints += 1
+            if self._ignored_setpoints in (1, 10, 100) or self._ignored_setpoints % 1000 == 0:
+                self.log(f"setpoint ignored in {s.mode} ({self._ignored_setpoints} so far)")
+            return
+        frame, mask = msg.coordinate_frame, msg.type_mask
+        if frame not in d.setpoint_frames:
+            self.log(f"setpoint ignored: frame {frame} unsupported")
+            return
+        use_pos = (mask & IGNORE_POS) != IGNORE_POS
+        use_vel = (mask & IGNORE_VEL) != IGNORE_VEL
+        use_yaw = not mask & IGNORE_YAW
+        use_rate = not mask & IGNORE_YAW_RATE
+        if not use_pos and not use_vel:
+            self.log(f"setpoint ignored: type_mask {mask} has neither position nor velocity")
+            return
+        yaw = self.yaw
+        body = frame in (MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED)
+
+        def to_world(ned) -> np.ndarray:  # a NED vector in the setpoint's frame -> world ENU
+            if body:  # heading-rotated (gravity-aligned) body frame, as measured on ArduCopter
+                return frames.heading_to_world(frames.body_ned_to_heading(ned), yaw)
+            return frames.ned_to_enu(ned)
+
+        vel = to_world([msg.vx, msg.vy, msg.vz]) if use_vel else np.zeros(3)
+        if not np.all(np.isfinite(vel)):
+            return
+        self.yaw_target = None
+        if use_yaw and math.isfinite(msg.yaw):
+            if frame == MAV_FRAME_BODY_OFFSET_NED:  # yaw relative to the current heading (NED: clockwise)
+                self.yaw_target = float(frames.wrap_angle(yaw + frames.yaw_rate_ned_to_enu(msg.yaw)))
+            else:
+                self.yaw_target = float(frames.yaw_ned_to_enu(msg.yaw))
+        rate = float(frames.yaw_rate_ned_to_enu(msg.yaw_rate)) if use_rate and math.isfinite(msg.yaw_rate) else 0.0
+        self.velocity_command[:] = [vel[0], vel[1], vel[2], rate]
+        n = math.hypot(vel[0], vel[1])
+        if n > MAX_SPEED_XY:
+            self.velocity_command[:2] *= MAX_SPEED_XY / n
+        self.velocity_command[2] = min(max(vel[2], -MAX_SPEED_Z), MAX_SPEED_Z)
+        self.velocity_command[3] = min(max(rate, -MAX_YAW_RATE), MAX_YAW_RATE)
+        if use_pos:
+            xyz = [msg.x, msg.y, msg.z]
+            if frame == MAV_FRAME_LOCAL_NED:
+                target = frames.ned_to_enu(xyz)
+            else:  # offsets from the current position
+                target = self.position + to_world(xyz)
+            if not np.all(np.isfinite(target)):
+                return
+            self.position_target = target
+            self.position_feedforward = self.velocity_command[:3].copy() if use_vel else np.zeros(3)
+            self.control = "position"
+        else:
+            self.control = "velocity"
+            self.last_velocity_setpoint_time = t
+            self.setpoint_timed_out = False
+
+    # ---------------------------------------------------------------------------------------------- sending
+    def _send(self, msg) -> None:
+        if self.conn is None:
+            self.sent.append(msg)
+            if len(self.sent) > 10_000:
+                del self.sent[:5_000]
+            return
+        try:
+            self.conn.mav.send(msg)
+        except OSError:
+            pass  # no peer yet / unreachable: UDP semantics, keep flying
+
+    def _command_ack(self, command: int, result: int) -> None:
+        self._send(self.mav.command_ack_encode(command, result))
+
+    def _send_param(self, name: str, index: int) -> None:
+        params = self.dialect.params
+        self._send(self.mav.param_value_encode(name.encode()[:16], float(params[name]), MAV_PARAM_TYPE_REAL32,
+                                               len(params), index))
+
+    def _set_interval(self, mid: int, interval: float | None) -> None:
+        if interval is None:
+            self.streams.pop(mid, None)
+            self._next_due.pop(mid, None)
+        else:
+            self.streams[mid] = float(interval)
+            self._next_due[mid] = self.time
+        self.log(f"stream {mid}: " + ("off" if interval is None else f"{1.0 / interval:g} Hz"))
+
+    def _send_due(self) -> None:
+        for mid, interval in list(self.streams.items()):
+            due = self._next_due.get(mid, self.time)
+            if self.time + 1e-9 >= due:
+                self._next_due[mid] = due + interval if self.time - due < interval else self.time + interval
+                msg = self._build(mid)
+                if msg is not None:
+                    self._send(msg)
+
+    def _system_status(self) -> int:
+        if self.state.crashed:
+            return MAV_STATE_EMERGENCY
+        if self.state.failsafe:
+            return MAV_STATE_CRITICAL
+        return MAV_STATE_ACTIVE if self.state.armed else MAV_STATE_STANDBY
+
+    def _build(self, mid: int):
+        """The message `mid` as of now, or None when it is not available (position before the EKF is ready)."""
+        mav, s = self.mav, self.state
+        boot_ms = int(self.time * 1000) & 0xFFFFFFFF
+        ned = frames.enu_to_ned(self.position)
+        vned = frames.enu_to_ned(self.velocity)
+        yaw_ned = float(frames.yaw_enu_to_ned(self.yaw))
+        if mid == MSG_HEARTBEAT:
+            base = self.dialect.base_mode_flags(s.mode) | (MAV_MODE_FLAG_SAFETY_ARMED if s.armed else 0)
+            return mav.heartbeat_encode(MAV_TYPE_QUADROTOR, self.dialect.autopilot, base, self.custom_mode,
+                                        self._system_status(), 3)
+        if mid == MSG_SYS_STATUS:
+            present = 1 | 2 | 4 | 8 | 32 | 1024 | 2048 | 4096 | 8192 | 16384 | 32768
+            health = present if s.ekf_ready else present & ~32 & ~16384
+            return mav.sys_status_encode(present, present, health, 100, 12600, -1, -1, 0, 0, 0, 0, 0, 0)
+        if mid == MSG_ATTITUDE:
+            a_h = frames.world_to_heading(self._acc_filtered, self.yaw)
+            pitch = math.atan2(-a_h[0], GRAVITY)
+            roll = math.atan2(-a_h[1], GRAVITY)
+            return mav.attitude_encode(boot_ms, roll, pitch, yaw_ned, 0.0, 0.0,
+                                       float(frames.yaw_rate_enu_to_ned(self.yaw_rate)))
+        if mid == MSG_EXTENDED_SYS_STATE:
+            if s.landed:
+                landed_state = MAV_LANDED_STATE_ON_GROUND
+            elif self.control == "land":
+                landed_state = MAV_LANDED_STATE_LANDING
+            elif self.control == "takeoff":
+                landed_state = MAV_LANDED_STATE_TAKEOFF
+            else:
+                landed_state = MAV_LANDED_STATE_IN_AIR
+            return mav.extended_sys_state_encode(0, landed_state)
+        if mid == MSG_AUTOPILOT_VERSION:
+            caps = 2 | 8 | 128 | 256 | 8192  # PARAM_FLOAT, COMMAND_INT, SET_POSITION_TARGET_LOCAL_NED, ..., MAVLINK2
+            return mav.autopilot_version_encode(caps, 0, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.sysid)
+        if not s.ekf_ready:
+            return None  # no position estimate yet
+        lat, lon = self.latlon(ned)
+        if mid == MSG_LOCAL_POSITION_NED:
+            return mav.local_position_ned_encode(boot_ms, *map(float, ned), *map(float, vned))
+        if mid == MSG_GLOBAL_POSITION_INT:
+            hdg = int(round(math.degrees(yaw_ned) % 360.0 * 100)) % 36000
+            return mav.global_position_int_encode(
+                boot_ms, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                int(round((self.home_alt + self.position[2]) * 1000)),
+                int(round((self.position[2] - self.home[2]) * 1000)),
+                *(int(round(x * 100)) for x in vned), hdg)
+        if mid == MSG_VFR_HUD:
+            hdg = int(round(math.degrees(yaw_ned) % 360.0)) % 360
+            speed = float(math.hypot(vned[0], vned[1]))
+            return mav.vfr_hud_encode(speed, speed, hdg, 50 if s.armed and not s.landed else 0,
+                                      float(self.home_alt + self.position[2]), float(-vned[2]))
+        if mid == MSG_HOME_POSITION:
+            h_ned = frames.enu_to_ned(self.home)
+            hlat, hlon = self.latlon(h_ned)
+            return mav.home_position_encode(int(round(hlat * 1e7)), int(round(hlon * 1e7)),
+                                            int(round(self.home_alt * 1000)), *map(float, h_ned),
+                                            [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0)
+        return None
+
+    @staticmethod
+    def latlon(ned) -> tuple[float, float]:
+        """Flat-earth latitude / longitude (degrees) of a local NED point; the origin is (HOME_LAT, HOME_LON)."""
+        lat = HOME_LAT + math.degrees(float(ned[0]) / EARTH_RADIUS)
+        lon = HOME_LON + math.degrees(float(ned[1]) / (EARTH_RADIUS * math.cos(math.radians(HOME_LAT))))
+        return lat, lon
+
+    # ---------------------------------------------------------------------------------------------- main loop
+    def stop(self) -> None:
+        """Ask run() to return after the current step (signal-handler safe)."""
+        self._stop = True
+
+    def run(self, max_time: float | None = None) -> None:
+        """Fixed-rate loop: receive, step, send, sleep to keep simulated time = wall time * speedup.
+
+        `max_time`: wall-clock seconds after which it returns (None: until stop())."""
+        wall_dt = self.dt / self.speedup
+        t0 = time.monotonic()
+        n = 0
+        while not self._stop:
+            self.poll()
+            self.step(self.dt)
+            n += 1
+            now = time.monotonic()
+            if max_time is not None and now - t0 >= max_time:
+                self.log(f"max time {max_time:g} s reached")
+                break
+            delay = t0 + n * wall_dt - now
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.5:  # far behind (machine busy): resynchronise instead of racing to catch up
+                t0 = now - n * wall_dt
+        self.log(f"stopped: {self._state_text()}")
+
+    def close(self) -> None:
+        if self.conn is not None:
+            try:
+                self.conn.close()
+            except Exception:
+                pass
+
+
+def _text(value) -> str:
+    if isinstance(value, bytes):
+        value = value.decode("ascii", "replace")
+    return str(value).split("\x00", 1)[0]
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit("use `python -m dprl_flight.cli.sitl`")
