@@ -37,7 +37,7 @@ def px4_custom_mode(main: int, sub: int = 0) -> int:
 
 PX4_MODES = {
     "MANUAL": px4_custom_mode(1), "ALTCTL": px4_custom_mode(2), "POSCTL": px4_custom_mode(3),
-    "OFFBOARD": px4_custom_mode(6), "STABILIZED": px4_custom_mode(7),
+    "ACRO": px4_custom_mode(5), "OFFBOARD": px4_custom_mode(6), "STABILIZED": px4_custom_mode(7),
     **{f"AUTO.{name}": px4_custom_mode(4, sub) for name, sub in PX4_AUTO_SUB.items()},
 }
 

@@ -28,6 +28,7 @@ import numpy as np
 
 from dprl_flight import frames
 from dprl_flight.config import Config
+from dprl_flight.fly.dialects import ARDUCOPTER_MODES, PX4_MODES, TYPE_MASK_VELOCITY_YAW_RATE, px4_custom_mode
 from dprl_flight.sim.dynamics import MultirotorModel
 from dprl_flight.sim.world import World
 
@@ -82,7 +83,6 @@ KNOWN_MESSAGES = (MSG_HEARTBEAT, MSG_SYS_STATUS, MSG_ATTITUDE, MSG_LOCAL_POSITIO
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits (a set bit means "ignore this field").
 IGNORE_POS, IGNORE_VEL, IGNORE_ACC = 0b111, 0b111 << 3, 0b111 << 6
 IGNORE_YAW, IGNORE_YAW_RATE = 1 << 10, 1 << 11
-TYPE_MASK_VELOCITY_YAW_RATE = 1479  # position, acceleration and yaw ignored: velocity + yaw rate (DESIGN.md 4)
 TYPE_MASK_POSITION = 3576  # velocity, acceleration, yaw and yaw rate ignored: position only
 
 # The local NED origin (= the world origin); PX4 SITL's default location.
@@ -211,8 +211,9 @@ class ArduPilotDialect(_Dialect):
 
     name = "ardupilot"
     autopilot = MAV_AUTOPILOT_ARDUPILOTMEGA
-    modes = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9,
-             "POSHOLD": 16, "BRAKE": 17}
+    # the numbers come from the bridge's table (fly/dialects.py); these are the modes this vehicle simulates
+    modes = {m: ARDUCOPTER_MODES[m] for m in ("STABILIZE", "ALT_HOLD", "AUTO", "GUIDED", "LOITER", "RTL", "LAND",
+                                             "POSHOLD", "BRAKE")}
     initial_mode = "STABILIZE"
     behaviours = {"STABILIZE": "hold", "ALT_HOLD": "hold", "AUTO": "hold", "GUIDED": "guided", "LOITER": "hold",
                   "RTL": "rtl", "LAND": "land", "POSHOLD": "hold", "BRAKE": "hold"}
@@ -290,9 +291,7 @@ class ArduPilotDialect(_Dialect):
         return self.params["LAND_SPEED"] / 100.0
 
 
-def _px4(main: int, sub: int = 0) -> int:
-    """PX4 custom_mode: main mode in bits 16-23, sub mode in bits 24-31."""
-    return (main << 16) | (sub << 24)
+_px4 = px4_custom_mode  # main mode in bits 16-23, sub mode in bits 24-31
 
 
 class PX4Dialect(_Dialect):
@@ -319,9 +318,8 @@ class PX4Dialect(_Dialect):
 
     name = "px4"
     autopilot = MAV_AUTOPILOT_PX4
-    modes = {"MANUAL": _px4(1), "ALTCTL": _px4(2), "POSCTL": _px4(3), "AUTO.TAKEOFF": _px4(4, 2),
-             "AUTO.LOITER": _px4(4, 3), "AUTO.MISSION": _px4(4, 4), "AUTO.RTL": _px4(4, 5), "AUTO.LAND": _px4(4, 6),
-             "ACRO": _px4(5), "OFFBOARD": _px4(6), "STABILIZED": _px4(7)}
+    modes = {m: PX4_MODES[m] for m in ("MANUAL", "ALTCTL", "POSCTL", "AUTO.TAKEOFF", "AUTO.LOITER", "AUTO.MISSION",
+                                       "AUTO.RTL", "AUTO.LAND", "ACRO", "OFFBOARD", "STABILIZED")}
     initial_mode = "AUTO.LOITER"
     behaviours = {"MANUAL": "hold", "ALTCTL": "hold", "POSCTL": "hold", "AUTO.TAKEOFF": "takeoff",
                   "AUTO.LOITER": "hold", "AUTO.MISSION": "hold", "AUTO.RTL": "rtl", "AUTO.LAND": "land",
