@@ -1,8 +1,12 @@
-"""The end-to-end demo (`make demo`): the paper's training world, one scripted flight, pictures under logs/demo/.
+"""The end-to-end demo (`make demo`): simulator -> training -> ONNX -> MAVLink flight -> MCAP log -> replay.
 
-Steps: generate the paper's training world (seed 2024, as sim/worlds/paper_train.json) -> fly one episode in the
-embedded simulator with the map-based scripted controller -> write a top-down trajectory PNG, a clean-vs-noisy depth
-PNG, the resolved config and a JSON summary. Later stages (train -> export -> fly over MAVLink -> replay) extend it.
+1. generate the paper's training world (seed 2024, as sim/worlds/paper_train.json) and fly one episode in the
+   embedded simulator with the map-based scripted controller: trajectory PNG, clean-vs-noisy depth PNG;
+2. train the `smoke` preset (about a minute; it does not fly well yet: that takes `dprl-train --preset fast`);
+3. export its actor with `dprl-export onnx` (verified against PyTorch);
+4. start `dprl-sitl` (ArduPilot dialect) and fly the policy through it with `dprl-fly` on loopback, logging MCAP;
+5. replay the log: flight metrics, the re-run of the policy on the recorded observations, a trajectory PNG.
+Outputs under logs/demo/ (or --out); `--quick` stops after step 1.
 """
 
 from __future__ import annotations
@@ -71,6 +75,68 @@ def run_demo(out: Path, config: str | None = None, overrides=(), seed: int = 0, 
     return summary
 
 
+def run_pipeline(out: Path, seed: int = 0, fly_time: float = 20.0) -> dict:
+    """Steps 2-5: smoke training, export, SITL flight over MAVLink, replay. Returns a summary dict."""
+    import socket
+    import subprocess
+
+    from dprl_flight.flightlog.reader import read_flight_log
+    from dprl_flight.flightlog.replay import flight_metrics, rerun_policy
+    from dprl_flight.learn.presets import preset_overrides
+    from dprl_flight.learn.trainer import Trainer
+    from dprl_flight.policy.export import actor_from_checkpoint, export_onnx
+    from dprl_flight.policy.runtime import PolicyRuntime
+
+    run_dir = out / "smoke-run"
+    print(f"demo: 2/5 training the smoke preset into {run_dir} ...", flush=True)
+    cfg = load_config(None, [f"seed={seed}"], base_overrides=preset_overrides("smoke"))
+    train = Trainer(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists(), progress=False).run()
+    print("demo: 3/5 exporting the actor to ONNX ...", flush=True)
+    actor, acfg, run_id = actor_from_checkpoint(run_dir / "checkpoint.pt")
+    report = export_onnx(actor, acfg, out / "actor.onnx", run_id=run_id)
+    world_path = out / "world.json"
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # a free loopback port for the MAVLink link
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    log_path = out / "flight.mcap"
+    print(f"demo: 4/5 flying it through dprl-sitl on udp 127.0.0.1:{port} (ArduPilot dialect) ...", flush=True)
+    sitl = subprocess.Popen([sys.executable, "-m", "dprl_flight.cli.sitl", "--mavlink", f"udpin:127.0.0.1:{port}",
+                             "--world", str(world_path), "--ekf-delay", "2", "--max-time", str(fly_time + 90)],
+                            stdout=open(out / "sitl.log", "w"), stderr=subprocess.STDOUT)
+    try:
+        goal = (25.0, 0.0, 5.0)  # north, east, up: 25 m north of the start
+        fly = subprocess.run([sys.executable, "-m", "dprl_flight.cli.fly", "--mavlink", f"udpout:127.0.0.1:{port}",
+                              "--policy", str(out / "actor.onnx"), "--goal", *map(str, goal), "--world",
+                              str(world_path), "--log", str(log_path), "--max-time", str(fly_time)],
+                             capture_output=True, text=True, timeout=fly_time + 150)
+    finally:
+        sitl.terminate()
+        try:
+            sitl.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            sitl.kill()
+    (out / "fly.log").write_text(fly.stdout + fly.stderr)
+    print("demo: 5/5 replaying the flight log ...", flush=True)
+    log = read_flight_log(log_path)
+    metrics = flight_metrics(log)
+    rerun = rerun_policy(log, PolicyRuntime(out / "actor.onnx"))
+    from dprl_flight.eval.plots import plot_world
+    from dprl_flight.sim.world import load_world
+
+    poses = log.poses()
+    plot_world(load_world(world_path), out / "flight.png", trajectories=[(poses[:, 1:4], metrics["end_reason"] or "")],
+               title=f"dprl-fly through dprl-sitl: {metrics['end_reason']}")
+    return {"training": {"env_steps": train["env_steps"], "updates": train["updates"], "wall_s": train["wall_s"],
+                         "final_eval": train["final_eval"]},
+            "export": {k: report[k] for k in ("max_abs_diff", "observations", "bytes")},
+            "flight": {"exit_code": fly.returncode, "last_line": (fly.stdout.strip().splitlines() or ["?"])[-1],
+                       "duration_s": metrics["duration_s"], "ticks": metrics["ticks"],
+                       "path_length_m": metrics["path_length_m"], "end_reason": metrics["end_reason"]},
+            "replay": {"identical": rerun["identical"], "ticks": rerun["ticks"], "max_abs_diff": rerun["max_abs_diff"]},
+            "outputs": {name: str(out / name) for name in ("actor.onnx", "flight.mcap", "flight.png", "fly.log",
+                                                           "sitl.log", "smoke-run")}}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="dprl-demo", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -79,16 +145,35 @@ def main(argv=None) -> int:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override one config field, e.g. --set noise.gaussian_sigma=5 (repeatable)")
     parser.add_argument("--seed", type=int, default=0, help="episode seed (goal bearing, noise)")
+    parser.add_argument("--quick", action="store_true", help="only step 1 (the scripted flight in the simulator)")
     args = parser.parse_args(argv)
     try:
         summary = run_demo(args.out, args.config, args.overrides, args.seed)
+        print(f"demo: 1/5 {summary['world']}: scripted flight -> {summary['outcome']} in {summary['steps']} steps "
+              f"({summary['flight_time_s']} s simulated, {summary['path_length_m']} m, return {summary['return']})")
+        if not args.quick:
+            pipeline = run_pipeline(args.out, args.seed)
+            summary["pipeline"] = pipeline
+            (args.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
     except (ConfigError, WorldError, OSError) as exc:
         print(f"dprl-demo: error: {exc}", file=sys.stderr)
         return 2
-    print(f"demo: {summary['world']}: scripted flight -> {summary['outcome']} in {summary['steps']} steps "
-          f"({summary['flight_time_s']} s simulated, {summary['path_length_m']} m, return {summary['return']})")
     for name, path in summary["outputs"].items():
         print(f"  {name:15s} {path}")
+    if not args.quick:
+        p = summary["pipeline"]
+        ev = p["training"]["final_eval"] or {}
+        print(f"demo: training {p['training']['env_steps']} steps / {p['training']['updates']} updates in "
+              f"{p['training']['wall_s']} s (held-out SR {ev.get('heldout_sr', float('nan')):.0%}); export max diff "
+              f"{p['export']['max_abs_diff']:.1e} over {p['export']['observations']} observations")
+        print(f"demo: flight over MAVLink: exit {p['flight']['exit_code']}, {p['flight']['ticks']} policy ticks, "
+              f"{p['flight']['duration_s']:.1f} s, {p['flight']['path_length_m']:.1f} m, end: {p['flight']['end_reason']}")
+        print(f"demo: replay: policy re-run on the recorded observations "
+              f"{'identical' if p['replay']['identical'] else 'DIFFERENT'} over {p['replay']['ticks']} ticks")
+        for name, path in p["outputs"].items():
+            print(f"  {name:15s} {path}")
+        # a one-minute policy may well crash: the demo checks that every stage ran and the replay is exact
+        return 0 if p["flight"]["exit_code"] in (0, 3) and p["replay"]["identical"] else 1
     return 0
 
 

@@ -14,9 +14,9 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
     "fast": ("DPRL tuned for a 2-core CPU: compact privileged MLP critic, 8 envs, 1 update per 4 transitions",
              ["train.privileged=compact", "train.num_envs=8", "train.updates_per_step=2",
               "train.total_steps=200000", "train.eval_interval=10000", "train.eval_episodes=50"]),
-    "smoke": ("a one-minute run for tests and the demo (fast preset, 3 000 steps)",
-              ["train.privileged=compact", "train.num_envs=4", "train.updates_per_step=1", "train.total_steps=3000",
-               "train.learning_starts=500", "train.batch_size=64", "train.eval_interval=3000",
+    "smoke": ("a one-minute run for tests and the demo (compact critic, 2 000 steps)",
+              ["train.privileged=compact", "train.num_envs=4", "train.updates_per_step=1", "train.total_steps=2000",
+               "train.learning_starts=500", "train.batch_size=64", "train.eval_interval=2000",
                "train.eval_episodes=4", "train.eval_worlds=2", "train.checkpoint_interval=1000",
                "train.log_interval=500", "train.buffer_size=5000"]),
 }
