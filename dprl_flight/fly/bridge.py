@@ -22,6 +22,7 @@ import hashlib
 import json
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -137,7 +138,9 @@ class Bridge:
     # ------------------------------------------------------------------------------------------ the run
 
     def run(self) -> FlightSummary:
-        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        # signal handlers can only be installed from the main thread; elsewhere callers set `stop_signal`
+        in_main = threading.current_thread() is threading.main_thread()
+        old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
         try:
             code, reason = self._run()
         finally:
