@@ -1,5 +1,8 @@
 """Shared tiny training config for the learner tests: an obstacle-free task with a 20x16 camera that the compact
-critic learns to 100 % held-out success in ~2 400 env steps (~10 s on an idle 2-core machine)."""
+critic learns to 100 % held-out success in ~2 400 env steps (~10 s on an idle 2-core machine) at seed 0 with one
+torch thread, which makes the run deterministic. TD3 on so small a budget is seed-sensitive (measured: about half of
+the seeds reach 100 % by 3 000 steps, some collapse again), so the learning test pins the seed rather than
+pretending the method learns this in 1 000 updates every time."""
 
 from __future__ import annotations
 
