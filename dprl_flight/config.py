@@ -138,6 +138,11 @@ class DynamicsConfig:
     latency: float = 0.0
     """Command latency (seconds, < dt): the previous command holds for this long into each action."""
 
+    @property
+    def action_high(self) -> tuple[float, float, float, float]:
+        """Upper bounds of [vx, vy, vz, yaw_rate]; the ranges are symmetric."""
+        return (self.vxy_max, self.vxy_max, self.vz_max, self.yaw_rate_max)
+
 
 @dataclass
 class RewardConfig:

@@ -42,7 +42,8 @@ def depth_to_network(depth_u8) -> np.ndarray:
 def state_scales(cfg: Config) -> np.ndarray:
     """Divisors that map the physical self-state to [-1, 1] (before saturation)."""
     d, o = cfg.dynamics, cfg.observation
-    return np.array([*o.goal_scale, d.vxy_max, d.vxy_max, d.vz_max, o.yaw_deviation_scale, d.yaw_rate_max],
+    vxy, _, vz, yaw_rate = d.action_high
+    return np.array([*o.goal_scale, vxy, vxy, vz, o.yaw_deviation_scale, yaw_rate],
                     dtype=np.float64)
 
 

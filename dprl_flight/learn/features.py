@@ -15,14 +15,10 @@ from __future__ import annotations
 import numpy as np
 
 from dprl_flight.config import Config
+from dprl_flight.learn.networks import CRITIC_INPUTS
 
 ACTOR_FIELDS = ("depth", "state")
-CRITIC_FIELDS = {
-    "none": ("depth", "state"),
-    "clean": ("clean_depth", "clean_state"),
-    "clean+noisy": ("depth", "state", "clean_depth", "clean_state"),
-    "compact": ("clean_state", "priv"),
-}
+CRITIC_FIELDS = CRITIC_INPUTS  # what each critic mode reads, as the networks define it
 
 
 def priv_dim(cfg: Config) -> int:

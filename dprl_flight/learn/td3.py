@@ -27,7 +27,7 @@ from dprl_flight.learn.networks import Actor, TwinCritic, soft_update
 
 def action_high(cfg: Config) -> np.ndarray:
     d = cfg.dynamics
-    return np.array([d.vxy_max, d.vxy_max, d.vz_max, d.yaw_rate_max], dtype=np.float32)
+    return np.array(d.action_high, dtype=np.float32)
 
 
 def make_actor(cfg: Config) -> Actor:

@@ -52,8 +52,7 @@ class ExportError(RuntimeError):
 
 
 def _action_high(cfg: Config) -> list[float]:
-    d = cfg.dynamics
-    return [float(d.vxy_max), float(d.vxy_max), float(d.vz_max), float(d.yaw_rate_max)]
+    return [float(v) for v in cfg.dynamics.action_high]
 
 
 def policy_contract(cfg: Config, run_id: str = "", noise_free_inputs: bool = False, opset: int = 17) -> dict:

@@ -201,7 +201,7 @@ class PolicyRuntime:
         """The contract's summary entries against its own config (the runtime preprocesses with the config)."""
         cfg, c = self._cfg, self._contract
         cam, d = cfg.camera, cfg.dynamics
-        high = [d.vxy_max, d.vxy_max, d.vz_max, d.yaw_rate_max]
+        high = list(d.action_high)
         wanted = {
             "inputs.depth.shape": ["N", 1, cam.height, cam.width],
             "inputs.depth.max_range_m": cam.max_range,

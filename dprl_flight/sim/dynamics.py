@@ -66,7 +66,7 @@ class MultirotorModel:
     @property
     def action_low(self) -> np.ndarray:
         c = self.cfg
-        return -np.array([c.vxy_max, c.vxy_max, c.vz_max, c.yaw_rate_max])
+        return -np.array(c.action_high)
 
     @property
     def action_high(self) -> np.ndarray:

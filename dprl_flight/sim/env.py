@@ -47,7 +47,7 @@ def observation_space(cfg: Config) -> gym.spaces.Dict:
 def action_space(cfg: Config) -> gym.spaces.Box:
     """The single-drone action space, physical units: [vx, vy, vz (m/s), yaw_rate (rad/s)]."""
     d = cfg.dynamics
-    high = np.array([d.vxy_max, d.vxy_max, d.vz_max, d.yaw_rate_max], dtype=np.float32)
+    high = np.array(d.action_high, dtype=np.float32)
     return gym.spaces.Box(-high, high, dtype=np.float32)
 
 
