@@ -325,8 +325,8 @@ class Bridge:
                 time.sleep(min(0.005, next_tick - now))
                 continue
             next_tick += period
-            if now - next_tick > 1.0:
-                next_tick = now + period  # fell far behind (a stall): do not burst-send old ticks
+            if next_tick < now:
+                next_tick = now + period  # fell behind: skip the missed ticks rather than burst-send them
 
             pose = st.pose()
             frame = self.depth_source.latest(pose)
