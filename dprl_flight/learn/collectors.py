@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing as mp
 import queue
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,16 +82,12 @@ class RolloutWorker:
         self.has_weights = True
 
     def _policy(self, obs, random: bool) -> np.ndarray:
-        import torch
+        from dprl_flight.learn.td3 import policy_actions
 
-        n = self.env.num_envs
         if random or not self.has_weights:
-            return self.rng.uniform(-1.0, 1.0, (n, 4)) * self.high
-        with torch.no_grad():
-            depth = torch.from_numpy(obs["depth"]).float().div_(255.0)
-            a = self.actor.normalized(depth, torch.from_numpy(obs["state"])).numpy()
-        a = np.clip(a + self.rng.normal(0.0, self.cfg.train.exploration_noise, a.shape), -1.0, 1.0)
-        return a * self.high
+            return self.rng.uniform(-1.0, 1.0, (self.env.num_envs, 4)) * self.high
+        return policy_actions(self.actor, obs["depth"], obs["state"], self.high, self.cfg.train.exploration_noise,
+                              self.rng)
 
     def run(self, steps: int, random: bool) -> Chunk:
         chunk = Chunk(self.offset)

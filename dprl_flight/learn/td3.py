@@ -43,6 +43,22 @@ def to_tensors(fields: dict[str, np.ndarray], device) -> dict[str, torch.Tensor]
     return out
 
 
+@torch.no_grad()
+def policy_actions(actor: Actor, depth_u8: np.ndarray, state: np.ndarray, high: np.ndarray, noise: float = 0.0,
+                   rng: np.random.Generator | None = None) -> np.ndarray:
+    """Physical actions (N, 4) of `actor` (run in eval mode) for the actor's observation, plus Gaussian exploration
+    noise of std `noise` on the normalised scale; the one acting path of training, collection and evaluation."""
+    was_training = actor.training
+    actor.eval()
+    device = next(actor.parameters()).device
+    x = to_tensors({"depth": depth_u8, "state": state}, device)
+    a = actor.normalized(x["depth"], x["state"]).float().cpu().numpy()
+    actor.train(was_training)
+    if noise > 0:
+        a = np.clip(a + (rng or np.random.default_rng()).normal(0.0, noise, a.shape), -1.0, 1.0)
+    return a * high
+
+
 class TD3:
     """Networks, optimisers and the update step; `act` for collection, `state_dict` for checkpoints."""
 
@@ -69,17 +85,9 @@ class TD3:
 
     # ------------------------------------------------------------------------------------------- acting
 
-    @torch.no_grad()
     def act(self, depth_u8: np.ndarray, state: np.ndarray, noise: float = 0.0, rng: np.random.Generator | None = None):
         """Physical actions (N, 4) for the actor's observation; Gaussian exploration noise as a fraction of the range."""
-        was_training = self.actor.training
-        self.actor.eval()
-        x = to_tensors({"depth": depth_u8, "state": state}, self.device)
-        a = self.actor.normalized(x["depth"], x["state"]).float().cpu().numpy()
-        self.actor.train(was_training)
-        if noise > 0:
-            a = np.clip(a + (rng or np.random.default_rng()).normal(0.0, noise, a.shape), -1.0, 1.0)
-        return a * action_high(self.cfg)
+        return policy_actions(self.actor, depth_u8, state, action_high(self.cfg), noise, rng)
 
     # ------------------------------------------------------------------------------------------ learning
 
