@@ -211,12 +211,14 @@ class NavVectorEnv(VectorEnv):
         state = build_state(m.position[idx], m.velocity[idx], m.yaw[idx], m.yaw_rate[idx], self.goal[idx], self.cfg)
         self.clean_state[idx] = state
         self.state[idx] = self.noise.apply_state(state, idx)
-        self.obstacle_distance[:], self.obstacle_bearing[:] = self._nearest_obstacles()
+        sel = slice(None) if len(idx) == self.num_envs else idx  # every step: no fancy-index copies
+        self.obstacle_distance[sel], self.obstacle_bearing[sel] = self._nearest_obstacles(sel)
 
-    def _nearest_obstacles(self) -> tuple[np.ndarray, np.ndarray]:
-        """Distance to the nearest cylinder surface (finite solids) and its bearing in the heading frame."""
-        cyl, ncyl = self.camera.cyl, self.camera.ncyl
-        pos = self.model.position
+    def _nearest_obstacles(self, sel=slice(None)) -> tuple[np.ndarray, np.ndarray]:
+        """Distance to the nearest cylinder surface (finite solids) and its bearing in the heading frame, for the
+        drones `sel` (an index array or a slice; default all)."""
+        cyl, ncyl = self.camera.cyl[sel], self.camera.ncyl[sel]
+        pos = self.model.position[sel]
         dx = cyl[:, :, 0] - pos[:, None, 0]
         dy = cyl[:, :, 1] - pos[:, None, 1]
         dxy = np.maximum(np.hypot(dx, dy) - cyl[:, :, 2], 0.0)
@@ -225,9 +227,9 @@ class NavVectorEnv(VectorEnv):
         dist = np.sqrt(dxy**2 + dz**2)
         dist[np.arange(cyl.shape[1])[None, :] >= ncyl[:, None]] = np.inf
         k = np.argmin(dist, axis=1)
-        rows = np.arange(self.num_envs)
+        rows = np.arange(len(pos))
         d = dist[rows, k]
-        bearing = np.arctan2(dy[rows, k], dx[rows, k]) - self.model.yaw
+        bearing = np.arctan2(dy[rows, k], dx[rows, k]) - self.model.yaw[sel]
         bearing = (bearing + np.pi) % (2 * np.pi) - np.pi
         return np.where(np.isfinite(d), d, self.cfg.camera.max_range), np.where(np.isfinite(d), bearing, 0.0)
 
