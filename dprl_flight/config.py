@@ -137,6 +137,10 @@ class DynamicsConfig:
     """Limit on the yaw acceleration (rad/s^2)."""
     latency: float = 0.0
     """Command latency (seconds, < dt): the previous command holds for this long into each action."""
+    action_space: Literal["velocity", "forward"] = "velocity"
+    """The policy's action: `velocity` is the paper's 4-D [vx, vy, vz, yaw_rate]; `forward` its 3-D ablation
+    [forward speed along the heading in [0, vxy_max], vz, yaw_rate] (no lateral motion; needs action_frame
+    `heading`). Either way the vehicle receives a 4-D velocity + yaw-rate command (observation.action_to_command)."""
 
     @property
     def action_high(self) -> tuple[float, float, float, float]:
@@ -196,12 +200,16 @@ class EpisodeConfig:
 
 @dataclass
 class ObservationConfig:
-    """Normalisation of the 8-dim self-state [dx, dy, dz, vx, vy, vz, yaw deviation, yaw rate] to [-1, 1]."""
+    """The self-state the policy sees and its normalisation to [-1, 1]."""
 
     goal_scale: tuple[float, float, float] = (65.0, 65.0, 5.0)
     """The goal offset (dx, dy, dz) is divided by these (metres); velocities by the action ranges."""
     yaw_deviation_scale: float = math.pi / 2
     """The yaw deviation to the goal bearing is divided by this and saturates at +-1 (radians)."""
+    state_layout: Literal["paper8", "planar6"] = "paper8"
+    """`paper8`: the paper's 8-dim self-state [dx, dy, dz, vx, vy, vz, yaw deviation, yaw rate]; `planar6`: its
+    ablation's 6-dim state [horizontal goal distance, dz, horizontal speed, vz, yaw deviation, yaw rate] (the
+    "31-dim" state: 25 CNN features + 6)."""
 
 
 @dataclass
@@ -438,6 +446,8 @@ def _check_values(cfg: Config) -> None:
     need(e.max_steps >= 1, "episode.max_steps", "must be >= 1")
     need(e.accept_radius > 0, "episode.accept_radius", "must be positive")
     need(all(s > 0 for s in cfg.observation.goal_scale), "observation.goal_scale", "must be positive")
+    need(d.action_space != "forward" or d.action_frame == "heading", "dynamics.action_space",
+         "'forward' (speed along the heading) needs dynamics.action_frame = 'heading'")
     t = cfg.train
     for key in ("num_envs", "total_steps", "buffer_size", "batch_size", "policy_delay", "workers",
                 "weight_sync_interval", "eval_interval", "eval_episodes", "checkpoint_interval", "log_interval"):

@@ -112,3 +112,46 @@ def test_build_state_batch():
 
 def test_state_fields():
     assert ob.STATE_DIM == 8 == len(ob.STATE_FIELDS)
+
+
+# ------------------------------------------------------------------------ the 3-D action ablation's layouts
+
+
+def _ablation_cfg() -> Config:
+    cfg = Config()
+    cfg.dynamics.action_space = "forward"
+    cfg.observation.state_layout = "planar6"
+    return cfg.validate()
+
+
+def test_planar6_state_hand_case():
+    cfg = _ablation_cfg()
+    s = ob.build_state([0.0, 0.0, 5.0], [1.0, 2.0, -0.5], 0.3, 0.1, [30.0, 40.0, 7.0], cfg)
+    want = [50 / 65, 2 / 5, math.sqrt(5) / 3, -0.25, (math.atan2(40, 30) - 0.3) / (math.pi / 2), 0.1 / 0.3]
+    assert s.shape == (1, 6) and ob.state_dim(cfg) == 6 and len(ob.state_fields(cfg)) == 6
+    np.testing.assert_allclose(s[0], want, rtol=1e-6)
+    # scalars only: the same whatever the action frame
+    cfg.dynamics.action_frame = "world"
+    np.testing.assert_array_equal(ob.build_state([0.0, 0.0, 5.0], [1.0, 2.0, -0.5], 0.3, 0.1, [30.0, 40.0, 7.0], cfg), s)
+
+
+def test_forward_action_bounds_and_expansion():
+    cfg = _ablation_cfg()
+    low, high = ob.action_bounds(cfg)
+    np.testing.assert_array_equal(low, [0.0, -2.0, -0.3])
+    np.testing.assert_array_equal(high, [3.0, 2.0, 0.3])
+    clow, chigh = ob.command_bounds(cfg)
+    np.testing.assert_array_equal(clow, [0.0, 0.0, -2.0, -0.3])
+    np.testing.assert_array_equal(chigh, [3.0, 0.0, 2.0, 0.3])
+    np.testing.assert_array_equal(ob.action_to_command([[1.5, -0.5, 0.2]], cfg), [[1.5, 0.0, -0.5, 0.2]])
+    assert ob.action_fields(cfg) == ("forward_speed", "vz", "yaw_rate") and ob.action_dim(cfg) == 3
+
+
+def test_velocity_action_space_is_the_identity():
+    cfg = Config()
+    a = np.array([[1.0, -2.0, 0.5, 0.1]])
+    np.testing.assert_array_equal(ob.action_to_command(a, cfg), a)
+    low, high = ob.action_bounds(cfg)
+    np.testing.assert_array_equal(high, [3, 3, 2, 0.3])
+    np.testing.assert_array_equal(low, -high)
+    assert ob.state_dim(cfg) == 8 and ob.action_dim(cfg) == 4

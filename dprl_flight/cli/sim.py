@@ -27,6 +27,7 @@ from typing import Sequence
 import numpy as np
 
 from dprl_flight.config import Config, ConfigError, load_config, save_config
+from dprl_flight.observation import action_to_command
 from dprl_flight.sim.world import GENERATORS, WorldError
 
 PROG = "dprl-sim"
@@ -359,7 +360,7 @@ def cmd_bench(args) -> int:
         a[:, 1] = rng.uniform(-0.3, 0.3, n) * d.vxy_max
         a[:, 2] = rng.uniform(-0.2, 0.2, n) * d.vz_max
         a[:, 3] = rng.uniform(-1.0, 1.0, n) * d.yaw_rate_max
-        return a
+        return a[:, [0, 2, 3]] if d.action_space == "forward" else a
 
     env = NavVectorEnv(cfg, num_envs=n)
     env.reset(seed=cfg.seed)
@@ -383,7 +384,7 @@ def cmd_bench(args) -> int:
     env2.reset(seed=cfg.seed + 1)
     max_range = cfg.camera.max_range
     poses = np.concatenate([env2.model.position, env2.model.yaw[:, None]], axis=1)
-    clipped = np.clip(batch[0], env2.model.action_low, env2.model.action_high)
+    clipped = action_to_command(np.clip(batch[0], env2._low, env2._high), cfg)
 
     def render():
         env2.camera.render(poses)

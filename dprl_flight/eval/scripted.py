@@ -88,4 +88,6 @@ class MapPlanner:
             out[i, 1] = speed * math.sin(bearing)
             out[i, 2] = np.clip(goal[i, 2] - pos[i, 2], -dyn.vz_max, dyn.vz_max)
             out[i, 3] = np.clip(1.5 * bearing, -dyn.yaw_rate_max, dyn.yaw_rate_max)
+        if dyn.action_space == "forward":  # no lateral motion: fly the forward part, turn for the rest
+            return np.stack([np.maximum(out[:, 0], 0.0), out[:, 2], out[:, 3]], axis=1)
         return out

@@ -5,13 +5,14 @@ observation of its next episode, and the last observation of the ended one is in
 (valid where ``infos["_final_obs"]``), with its privileged part in ``infos["final_privileged"]``.
 
 Actor observation (noisy): ``depth`` uint8 (N, 1, H, W), near = 255; ``state`` float32 (N, 8) in [-1, 1]
-(see dprl_flight.observation). Privileged observation (``infos["privileged"]``, noise-free): ``depth`` (clean
+(6 with the `planar6` layout; see dprl_flight.observation). Privileged observation (``infos["privileged"]``, noise-free): ``depth`` (clean
 uint8), ``state`` (clean), ``position``, ``velocity``, ``yaw``, ``yaw_rate``, ``goal``, ``obstacle_distance`` (to
 the nearest cylinder surface, from the map), ``obstacle_bearing`` (heading frame, radians), ``range_profile`` (W,
 metres: the level ray per image column at the drone's height).
 
-Actions: (N, 4) [vx, vy, vz, yaw_rate] in physical units in the configured action frame; out-of-range values are
-clipped (``infos["action_clipped"]``), NaN or inf is a ValueError naming the drone.
+Actions: (N, 4) [vx, vy, vz, yaw_rate] in physical units in the configured action frame, or (N, 3) [forward
+speed, vz, yaw_rate] with ``dynamics.action_space = "forward"``; out-of-range values are clipped
+(``infos["action_clipped"]``), NaN or inf is a ValueError naming the drone.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from dprl_flight.config import Config
-from dprl_flight.observation import STATE_DIM, build_state
+from dprl_flight.observation import action_bounds, action_to_command, build_state, state_dim
 from dprl_flight.sim.camera import BatchCamera, ray_norms
 from dprl_flight.sim.dynamics import MultirotorModel
 from dprl_flight.sim.noise import NoiseModel
@@ -40,15 +41,14 @@ def observation_space(cfg: Config) -> gym.spaces.Dict:
     c = cfg.camera
     return gym.spaces.Dict({
         "depth": gym.spaces.Box(0, 255, (1, c.height, c.width), np.uint8),
-        "state": gym.spaces.Box(-1.0, 1.0, (STATE_DIM,), np.float32),
+        "state": gym.spaces.Box(-1.0, 1.0, (state_dim(cfg),), np.float32),
     })
 
 
 def action_space(cfg: Config) -> gym.spaces.Box:
-    """The single-drone action space, physical units: [vx, vy, vz (m/s), yaw_rate (rad/s)]."""
-    d = cfg.dynamics
-    high = np.array(d.action_high, dtype=np.float32)
-    return gym.spaces.Box(-high, high, dtype=np.float32)
+    """The single-drone action space in physical units (observation.action_fields: m/s and rad/s)."""
+    low, high = action_bounds(cfg)
+    return gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
 
 
 class NavVectorEnv(VectorEnv):
@@ -80,8 +80,7 @@ class NavVectorEnv(VectorEnv):
         cam = cfg.camera
         self.camera = BatchCamera(cam, [w.cylinders for w in self.worlds])
         self.model = MultirotorModel(cfg.dynamics, n)
-        self._low = self.model.action_low
-        self._high = self.model.action_high
+        self._low, self._high = action_bounds(cfg)
         self.goal = np.zeros((n, 3))
         self.start = np.stack([w.start for w in self.worlds])
         self.bounds = np.stack([w.bounds for w in self.worlds])  # (N, 3, 2)
@@ -91,7 +90,7 @@ class NavVectorEnv(VectorEnv):
         self.episode_return = np.zeros(n)
         self.depth_u8 = np.zeros((n, 1, cam.height, cam.width), dtype=np.uint8)
         self.clean_u8 = np.zeros_like(self.depth_u8)
-        self.state = np.zeros((n, STATE_DIM), dtype=np.float32)
+        self.state = np.zeros((n, state_dim(cfg)), dtype=np.float32)
         self.clean_state = np.zeros_like(self.state)
         self.obstacle_distance = np.zeros(n)
         self.obstacle_bearing = np.zeros(n)
@@ -124,8 +123,8 @@ class NavVectorEnv(VectorEnv):
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
         actions = np.asarray(actions, dtype=np.float64)
-        if actions.shape != (self.num_envs, 4):
-            raise ValueError(f"actions must have shape ({self.num_envs}, 4), got {actions.shape}")
+        if actions.shape != (self.num_envs, len(self._low)):
+            raise ValueError(f"actions must have shape ({self.num_envs}, {len(self._low)}), got {actions.shape}")
         bad = ~np.isfinite(actions).all(axis=1)
         if bad.any():
             raise ValueError(f"action for drone {int(np.flatnonzero(bad)[0])} is not finite: "
@@ -133,7 +132,7 @@ class NavVectorEnv(VectorEnv):
         clipped = np.clip(actions, self._low, self._high)
         action_clipped = (clipped != actions).any(axis=1)
 
-        self.model.step(clipped)
+        self.model.step(action_to_command(clipped, self.cfg))
         self.steps += 1
         every = np.arange(self.num_envs)
         self._sense(every)

@@ -492,3 +492,31 @@ def test_privileged_obstacle_bearing_hand_case(env_cyl):
 def test_empty_world_obstacle_distance_is_max_range(env_metres):
     _, info = env_metres.reset(seed=0)
     assert info["privileged"]["obstacle_distance"][0] == env_metres.cfg.camera.max_range
+
+
+# ------------------------------------------------------------------------ the 3-D action ablation
+
+
+def test_forward_action_space_flies_along_the_heading_only():
+    cfg = _cfg(dynamics__action_space="forward", observation__state_layout="planar6")
+    env = NavVectorEnv(cfg, worlds=[empty_world()], num_envs=2)
+    assert env.single_action_space.shape == (3,) and env.single_observation_space["state"].shape == (6,)
+    np.testing.assert_array_equal(env.single_action_space.low, np.float32([0.0, -2.0, -0.3]))
+    obs, _ = env.reset(seed=0)
+    assert obs["state"].shape == (2, 6)
+    env.model.yaw[:] = [0.0, math.pi / 2]
+    # a negative forward speed is clipped to 0 (flagged): the drone never flies backwards
+    _, _, _, _, info = env.step(np.array([[2.0, 0.5, 0.0], [-1.0, 0.0, 0.0]]))
+    assert info["action_clipped"].tolist() == [False, True]
+    np.testing.assert_allclose(env.model.command_world, [[2.0, 0.0, 0.5, 0.0], [0.0, 0.0, 0.0, 0.0]], atol=1e-12)
+    env.step(np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0]]))
+    np.testing.assert_allclose(env.model.command_world[1], [0.0, 3.0, 0.0, 0.0], atol=1e-12)  # heading +y: world +y
+    with pytest.raises(ValueError, match=r"shape \(2, 3\)"):
+        env.step(np.zeros((2, 4)))
+
+
+def test_forward_action_space_needs_the_heading_frame():
+    from dprl_flight.config import ConfigError
+
+    with pytest.raises(ConfigError, match="dynamics.action_space"):
+        _cfg(dynamics__action_space="forward", dynamics__action_frame="world").validate()
