@@ -14,6 +14,7 @@ from dprl_flight.learn.buffer import ReplayBuffer
 from dprl_flight.learn.collectors import RolloutWorker, training_worlds
 from dprl_flight.learn.features import buffer_fields
 from dprl_flight.learn.td3 import TD3, time_updates
+from dprl_flight.observation import action_dim
 
 
 def run_bench(cfg: Config, modes: list[str], batch_size: int, updates: int, bf16: bool = True) -> dict:
@@ -23,7 +24,7 @@ def run_bench(cfg: Config, modes: list[str], batch_size: int, updates: int, bf16
     for mode in modes:
         c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, privileged=mode, bf16=bf16,
                                                                batch_size=batch_size))
-        buffer = ReplayBuffer(4 * batch_size + 64, c.train.num_envs, buffer_fields(c))
+        buffer = ReplayBuffer(4 * batch_size + 64, c.train.num_envs, buffer_fields(c), action_dim(c))
         worker = RolloutWorker(c, training_worlds(c), 0, seed=0)
         t0 = time.perf_counter()
         steps = (4 * batch_size) // c.train.num_envs

@@ -67,12 +67,12 @@ class RolloutWorker:
     """Steps its envs with its own actor copy (eval mode, fp32) and returns Chunks."""
 
     def __init__(self, cfg: Config, worlds: list[World], offset: int, seed: int):
-        from dprl_flight.learn.td3 import action_high, make_actor
+        from dprl_flight.learn.td3 import ActionScale, make_actor
 
         self.cfg, self.offset = cfg, offset
         self.env = NavVectorEnv(dataclasses.replace(cfg, seed=seed), worlds=worlds)
         self.actor = make_actor(cfg).eval()
-        self.high = action_high(cfg)
+        self.scale = ActionScale(cfg)
         self.rng = np.random.default_rng(seed + 7919)
         self.obs = self.priv = None
         self.has_weights = False
@@ -85,8 +85,8 @@ class RolloutWorker:
         from dprl_flight.learn.td3 import policy_actions
 
         if random or not self.has_weights:
-            return self.rng.uniform(-1.0, 1.0, (self.env.num_envs, 4)) * self.high
-        return policy_actions(self.actor, obs["depth"], obs["state"], self.high, self.cfg.train.exploration_noise,
+            return self.scale.random(self.rng, self.env.num_envs)
+        return policy_actions(self.actor, obs["depth"], obs["state"], self.scale, self.cfg.train.exploration_noise,
                               self.rng)
 
     def run(self, steps: int, random: bool) -> Chunk:

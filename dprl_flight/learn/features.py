@@ -2,9 +2,9 @@
 
 Buffer fields (numpy, one row per transition):
     depth        uint8 (1, H, W)  noisy depth, the actor's image (every mode)
-    state        float32 (8,)     noisy self-state, the actor's vector (every mode)
+    state        float32 (S,)     noisy self-state, the actor's vector (every mode; S = 8, or 6 for `planar6`)
     clean_depth  uint8 (1, H, W)  noise-free depth                    (critic: clean, clean+noisy)
-    clean_state  float32 (8,)     noise-free self-state               (critic: clean, clean+noisy, compact)
+    clean_state  float32 (S,)     noise-free self-state               (critic: clean, clean+noisy, compact)
     priv         float32 (W + 3,) map features: the clean range profile / max_range per image column, and the
                                   nearest obstacle as (distance / safe_distance clipped to [0, 2], cos, sin of its
                                   bearing in the heading frame)                       (critic: compact)
@@ -16,6 +16,7 @@ import numpy as np
 
 from dprl_flight.config import Config
 from dprl_flight.learn.networks import CRITIC_INPUTS
+from dprl_flight.observation import state_dim
 
 ACTOR_FIELDS = ("depth", "state")
 CRITIC_FIELDS = CRITIC_INPUTS  # what each critic mode reads, as the networks define it
@@ -30,9 +31,9 @@ def buffer_fields(cfg: Config) -> dict[str, tuple[tuple[int, ...], type]]:
     c = cfg.camera
     shapes = {
         "depth": ((1, c.height, c.width), np.uint8),
-        "state": ((8,), np.float32),
+        "state": ((state_dim(cfg),), np.float32),
         "clean_depth": ((1, c.height, c.width), np.uint8),
-        "clean_state": ((8,), np.float32),
+        "clean_state": ((state_dim(cfg),), np.float32),
         "priv": ((priv_dim(cfg),), np.float32),
     }
     names = dict.fromkeys(ACTOR_FIELDS + CRITIC_FIELDS[cfg.train.privileged])

@@ -6,8 +6,8 @@ Conventions shared by the learner, the exporter and the tests:
   (N, 8) in [-1, 1]. The networks do no conversion themselves, so that the exported ONNX graph has exactly the
   inputs the flight bridge computes.
 * the actor's ``normalized`` output (tanh, in [-1, 1]) is the scale TD3 works on: exploration noise, target
-  smoothing and the critics' action input are all on it; ``forward`` multiplies by ``action_high`` to give the
-  physical command (m/s, m/s, m/s, rad/s) and is what is exported.
+  smoothing and the critics' action input are all on it; ``forward`` maps it affinely onto
+  [``action_low``, ``action_high``] to give the physical action (m/s and rad/s) and is what is exported.
 * the critics read only the entries of their input dict that ``CRITIC_INPUTS[mode]`` names, so the buffer can
   leave the others out (``dprl_flight.learn.features.CRITIC_FIELDS`` is the same table).
 """
@@ -68,13 +68,17 @@ def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
 
 
 class Actor(nn.Module):
-    """Deterministic policy: DepthEncoder(depth) ++ state -> 128 -> 128 -> action_dim, tanh, times action_high."""
+    """Deterministic policy: DepthEncoder(depth) ++ state -> 128 -> 128 -> action_dim, tanh, mapped onto
+    [action_low, action_high] (action_low defaults to -action_high, the paper's symmetric ranges)."""
 
-    def __init__(self, action_high: Sequence[float], state_dim: int = 8, hidden: int = 128):
+    def __init__(self, action_high: Sequence[float], state_dim: int = 8, hidden: int = 128,
+                 action_low: Sequence[float] | None = None):
         super().__init__()
         high = torch.as_tensor(action_high, dtype=torch.float32).flatten()
-        if high.numel() == 0 or bool((high <= 0).any()):
-            raise ValueError(f"action_high must be non-empty and positive, got {list(action_high)}")
+        low = -high if action_low is None else torch.as_tensor(action_low, dtype=torch.float32).flatten()
+        if high.numel() == 0 or low.shape != high.shape or bool((high <= low).any()):
+            raise ValueError(f"need action_low < action_high, non-empty and of one length, got "
+                             f"{low.tolist()} and {high.tolist()}")
         self.action_dim = high.numel()
         self.state_dim = state_dim
         self.encoder = DepthEncoder()
@@ -84,9 +88,16 @@ class Actor(nn.Module):
         # killed by tanh' ~ 0 and the first policy hovers instead of slamming every command to its limit.
         nn.init.uniform_(self.head[-1].weight, -3e-3, 3e-3)
         nn.init.uniform_(self.head[-1].bias, -3e-3, 3e-3)
-        # A buffer, not a constant: it goes into state_dict/checkpoints and into the exported ONNX graph, and
-        # follows .to(device) with the module.
+        # Buffers, not constants: they go into state_dict/checkpoints and into the exported ONNX graph, and
+        # follow .to(device) with the module.
+        self.register_buffer("action_low", low)
         self.register_buffer("action_high", high)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints from before asymmetric ranges existed have no action_low: their ranges were symmetric
+        if prefix + "action_low" not in state_dict and prefix + "action_high" in state_dict:
+            state_dict[prefix + "action_low"] = -state_dict[prefix + "action_high"]
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def normalized(self, depth: Tensor, state: Tensor) -> Tensor:
         """(N, action_dim) in [-1, 1]: the tanh output before scaling (the scale TD3's noise and critics use)."""
@@ -94,7 +105,8 @@ class Actor(nn.Module):
 
     def forward(self, depth: Tensor, state: Tensor) -> Tensor:
         """(N, action_dim) physical action (m/s, m/s, m/s, rad/s for the paper's action space)."""
-        return self.normalized(depth, state) * self.action_high
+        half = (self.action_high - self.action_low) / 2
+        return self.normalized(depth, state) * half + (self.action_high + self.action_low) / 2
 
 
 class TwinCritic(nn.Module):

@@ -11,6 +11,10 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
                        ["train.privileged=none", "train.num_envs=3", "reward.obstacle_distance_source=depth"]),
     "td3": ("the paper's TD3 baseline: critic on the noisy inputs, 1 env",
             ["train.privileged=none", "train.num_envs=1", "reward.obstacle_distance_source=depth"]),
+    "action3d": ("ablation: DPRL with the 3-D action (forward speed along the heading, vz, yaw rate) and the 6-dim "
+                 "state (the paper's 31-dim input)",
+                 ["train.privileged=clean", "train.num_envs=3", "dynamics.action_space=forward",
+                  "observation.state_layout=planar6"]),
     "fast": ("DPRL tuned for a 2-core CPU: compact privileged MLP critic, 8 envs, 1 update per 4 transitions",
              ["train.privileged=compact", "train.num_envs=8", "train.updates_per_step=2",
               "train.total_steps=200000", "train.eval_interval=10000", "train.eval_episodes=50"]),

@@ -5,8 +5,8 @@ where the critic inputs depend on `train.privileged` (see features.CRITIC_FIELDS
 only the noise-free depth and state, so value estimates are not corrupted by the sensor noise the actor must live
 with. Everything else is Fujimoto et al.'s TD3: clipped double Q, delayed policy updates, target policy smoothing.
 
-Actions inside the learner are normalised to [-1, 1] (the actor's tanh output); the env gets them times the
-action ranges. BatchNorm: the online networks train in train mode; target networks always run in eval mode with
+Actions inside the learner are normalised to [-1, 1] (the actor's tanh output); the env gets them mapped onto the
+action ranges (ActionScale). BatchNorm: the online networks train in train mode; target networks always run in eval mode with
 running statistics copied from the online networks at every soft update.
 """
 
@@ -23,15 +23,31 @@ import torch.nn.functional as F
 from dprl_flight.config import Config
 from dprl_flight.learn.features import CRITIC_FIELDS, priv_dim
 from dprl_flight.learn.networks import Actor, TwinCritic, soft_update
+from dprl_flight.observation import action_bounds, action_dim, state_dim
 
 
-def action_high(cfg: Config) -> np.ndarray:
-    d = cfg.dynamics
-    return np.array(d.action_high, dtype=np.float32)
+class ActionScale:
+    """The affine map between the normalised [-1, 1] actions TD3 works on and the env's physical actions."""
+
+    def __init__(self, cfg: Config):
+        low, high = action_bounds(cfg)
+        self.low, self.high = low.astype(np.float32), high.astype(np.float32)
+        self.mid, self.half = (self.high + self.low) / 2, (self.high - self.low) / 2
+
+    def to_physical(self, normalized: np.ndarray) -> np.ndarray:
+        return normalized * self.half + self.mid
+
+    def to_normalized(self, physical: np.ndarray) -> np.ndarray:
+        return ((physical - self.mid) / self.half).astype(np.float32)
+
+    def random(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """n uniformly random physical actions (the warm-up policy)."""
+        return self.to_physical(rng.uniform(-1.0, 1.0, (n, len(self.low))))
 
 
 def make_actor(cfg: Config) -> Actor:
-    return Actor(action_high(cfg).tolist())
+    low, high = action_bounds(cfg)
+    return Actor(high.tolist(), state_dim=state_dim(cfg), action_low=low.tolist())
 
 
 def to_tensors(fields: dict[str, np.ndarray], device) -> dict[str, torch.Tensor]:
@@ -44,9 +60,9 @@ def to_tensors(fields: dict[str, np.ndarray], device) -> dict[str, torch.Tensor]
 
 
 @torch.no_grad()
-def policy_actions(actor: Actor, depth_u8: np.ndarray, state: np.ndarray, high: np.ndarray, noise: float = 0.0,
+def policy_actions(actor: Actor, depth_u8: np.ndarray, state: np.ndarray, scale: ActionScale, noise: float = 0.0,
                    rng: np.random.Generator | None = None) -> np.ndarray:
-    """Physical actions (N, 4) of `actor` (run in eval mode) for the actor's observation, plus Gaussian exploration
+    """Physical actions (N, action_dim) of `actor` (run in eval mode) for the actor's observation, plus Gaussian exploration
     noise of std `noise` on the normalised scale; the one acting path of training, collection and evaluation."""
     was_training = actor.training
     actor.eval()
@@ -56,7 +72,7 @@ def policy_actions(actor: Actor, depth_u8: np.ndarray, state: np.ndarray, high: 
     actor.train(was_training)
     if noise > 0:
         a = np.clip(a + (rng or np.random.default_rng()).normal(0.0, noise, a.shape), -1.0, 1.0)
-    return a * high
+    return scale.to_physical(a)
 
 
 class TD3:
@@ -67,7 +83,9 @@ class TD3:
         self.cfg, self.device = cfg, torch.device(device)
         self.mode = t.privileged
         self.actor = make_actor(cfg).to(self.device)
-        self.critic = TwinCritic(self.mode, priv_dim=priv_dim(cfg), shared_encoder=t.critic_shared_encoder).to(self.device)
+        self.scale = ActionScale(cfg)
+        self.critic = TwinCritic(self.mode, action_dim=action_dim(cfg), state_dim=state_dim(cfg), priv_dim=priv_dim(cfg),
+                                 shared_encoder=t.critic_shared_encoder).to(self.device)
         # The target actor only runs forward passes: in channels_last its convolutions and pools take mkldnn's
         # vectorised path (about 2x faster here); the online actor stays NCHW, faster for forward+backward in bf16.
         self.actor_target = copy.deepcopy(self.actor).eval().to(memory_format=torch.channels_last)
@@ -86,8 +104,9 @@ class TD3:
     # ------------------------------------------------------------------------------------------- acting
 
     def act(self, depth_u8: np.ndarray, state: np.ndarray, noise: float = 0.0, rng: np.random.Generator | None = None):
-        """Physical actions (N, 4) for the actor's observation; Gaussian exploration noise as a fraction of the range."""
-        return policy_actions(self.actor, depth_u8, state, action_high(self.cfg), noise, rng)
+        """Physical actions (N, action_dim) for the actor's observation; Gaussian exploration noise as a fraction of
+        the half range."""
+        return policy_actions(self.actor, depth_u8, state, self.scale, noise, rng)
 
     # ------------------------------------------------------------------------------------------ learning
 
@@ -97,7 +116,7 @@ class TD3:
         dev = self.device
         obs = to_tensors(batch["obs"], dev)
         next_obs = to_tensors(batch["next_obs"], dev)
-        action = torch.from_numpy(batch["action"]).to(dev) / torch.from_numpy(action_high(self.cfg)).to(dev)
+        action = torch.from_numpy(self.scale.to_normalized(batch["action"])).to(dev)
         reward = torch.from_numpy(batch["reward"]).to(dev).unsqueeze(1)
         not_done = 1.0 - torch.from_numpy(batch["terminated"]).to(dev).unsqueeze(1)
         actor_in = lambda o: (o["depth"], o["state"])

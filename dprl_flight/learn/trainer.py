@@ -33,6 +33,7 @@ from dprl_flight.learn.buffer import ReplayBuffer
 from dprl_flight.learn.collectors import make_collector
 from dprl_flight.learn.features import buffer_fields
 from dprl_flight.learn.td3 import TD3
+from dprl_flight.observation import action_dim
 from dprl_flight.sim.world import generate_worlds
 
 CHECKPOINT_VERSION = 1
@@ -151,7 +152,7 @@ class Trainer:
             numba.set_num_threads(1)
         torch.manual_seed(cfg.seed)
         self.agent = TD3(cfg, t.device)
-        self.buffer = ReplayBuffer(t.buffer_size, t.num_envs, buffer_fields(cfg), seed=cfg.seed)
+        self.buffer = ReplayBuffer(t.buffer_size, t.num_envs, buffer_fields(cfg), action_dim(cfg), seed=cfg.seed)
         self.env_steps = 0
         self.episodes = 0
         self.resumes = 0

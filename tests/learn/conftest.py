@@ -59,9 +59,9 @@ def hand_batch(cfg, n: int = 8, depth: int = 0, clean_depth: int = 255, state: f
             "priv": np.full((n, c.width + 3), priv, np.float32),
         }
 
-    from dprl_flight.learn.td3 import action_high
+    from dprl_flight.learn.td3 import ActionScale
 
-    action = (rng.uniform(-1, 1, (n, 4)) * action_high(cfg)).astype(np.float32)
+    action = ActionScale(cfg).random(rng, n).astype(np.float32)
     return {
         "obs": obs(), "next_obs": obs(), "action": action,
         "reward": np.asarray(reward if reward is not None else rng.normal(size=n), np.float32),

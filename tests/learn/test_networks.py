@@ -109,6 +109,28 @@ def test_actor_action_high_is_a_buffer_and_validated():
         Actor([3.0, 0.0])
 
 
+def test_actor_maps_tanh_onto_asymmetric_ranges():
+    # the 3-D ablation: forward speed in [0, 3], vz in [-2, 2], yaw rate in [-0.3, 0.3]
+    actor = Actor([3.0, 2.0, 0.3], action_low=[0.0, -2.0, -0.3]).eval()
+    x = _inputs(16)
+    with torch.no_grad():
+        u = actor.normalized(x["depth"], x["state"])
+        a = actor(x["depth"], x["state"])
+    np.testing.assert_allclose(a.numpy(), (u * torch.tensor([1.5, 2.0, 0.3]) + torch.tensor([1.5, 0.0, 0.0])).numpy(),
+                               rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="action_low < action_high"):
+        Actor([3.0, 2.0], action_low=[3.0, -2.0])
+
+
+def test_actor_loads_a_state_dict_without_action_low():
+    # checkpoints written before asymmetric ranges existed: their ranges were symmetric
+    old = Actor(ACTION_HIGH)
+    state = {k: v for k, v in old.state_dict().items() if k != "action_low"}
+    new = Actor(ACTION_HIGH)
+    new.load_state_dict(state)
+    torch.testing.assert_close(new.action_low, -torch.tensor(ACTION_HIGH))
+
+
 def test_actor_parameter_count():
     actor = Actor(ACTION_HIGH)
     head = (33 * 128 + 128) + (128 * 128 + 128) + (128 * 4 + 4)
