@@ -3,8 +3,9 @@
 The exported graph has two inputs and one output, all float32 with a dynamic batch axis N:
 
     depth  (N, 1, H, W)  observation.depth_to_network(encode_depth(depth_m)): uint8 / 255, near = 1
-    state  (N, 8)        observation.build_state(...), each entry in [-1, 1]
-    action (N, 4)        [vx, vy, vz, yaw_rate] in m/s and rad/s, in the contract's action frame
+    state  (N, 8)        observation.build_state(...), each entry in [-1, 1] (6 with the `planar6` layout)
+    action (N, 4)        [vx, vy, vz, yaw_rate] in m/s and rad/s, in the contract's action frame ((N, 3)
+                         [forward_speed, vz, yaw_rate] for the `forward` action space; the runtime expands it)
 
 The contract (``policy_contract``) travels inside the model as the metadata entry ``dprl_flight.contract`` (JSON),
 next to a few flat keys for humans (Netron shows them). ``export_onnx`` checks the model with onnx.checker, then
@@ -27,7 +28,8 @@ import torch
 
 import dprl_flight
 from dprl_flight.config import Config, ConfigError, config_hash, from_dict, to_dict
-from dprl_flight.observation import STATE_DIM, STATE_FIELDS, state_scales
+from dprl_flight.observation import (COMMAND_FIELDS, action_bounds, action_fields, state_dim, state_fields,
+                                     state_scales)
 
 __all__ = ["CONTRACT_VERSION", "CONTRACT_KEY", "ExportError", "policy_contract", "contract_hash", "export_onnx",
            "actor_from_checkpoint", "simulator_observations", "INPUT_NAMES", "OUTPUT_NAME"]
@@ -37,8 +39,7 @@ CONTRACT_KEY = "dprl_flight.contract"
 """Metadata key holding the JSON contract."""
 INPUT_NAMES = ("depth", "state")
 OUTPUT_NAME = "action"
-ACTION_FIELDS = ["vx", "vy", "vz", "yaw_rate"]
-ACTION_UNITS = ["m/s", "m/s", "m/s", "rad/s"]
+UNITS = {"vx": "m/s", "vy": "m/s", "vz": "m/s", "forward_speed": "m/s", "yaw_rate": "rad/s"}
 DEPTH_ENCODING = "planar depth in metres -> uint8 near=255 (0 m) far=0 (>= max_range), fed as uint8/255"
 FRAME_CONVENTION = ("heading: x forward, y left, z up (yaw-rotated, gravity-aligned) = MAV_FRAME_BODY_NED after "
                     "frames.heading_to_body_ned; world: ENU")
@@ -51,27 +52,26 @@ class ExportError(RuntimeError):
 # ------------------------------------------------------------------------------------------- contract
 
 
-def _action_high(cfg: Config) -> list[float]:
-    return [float(v) for v in cfg.dynamics.action_high]
-
-
 def policy_contract(cfg: Config, run_id: str = "", noise_free_inputs: bool = False, opset: int = 17) -> dict:
     """The observation/action contract of a policy trained with `cfg` (JSON-serialisable)."""
     c, d = cfg.camera, cfg.dynamics
-    high = _action_high(cfg)
+    low, high = action_bounds(cfg)
+    fields = list(action_fields(cfg))
     return {
         "contract_version": CONTRACT_VERSION,
         "dprl_flight_version": dprl_flight.__version__,
         "inputs": {
             "depth": {"shape": ["N", 1, int(c.height), int(c.width)], "dtype": "float32",
                       "encoding": DEPTH_ENCODING, "max_range_m": float(c.max_range)},
-            "state": {"shape": ["N", STATE_DIM], "dtype": "float32", "fields": list(STATE_FIELDS),
+            "state": {"shape": ["N", state_dim(cfg)], "dtype": "float32", "fields": list(state_fields(cfg)),
                       "scales": [float(s) for s in state_scales(cfg)], "frame": d.action_frame, "clip": [-1.0, 1.0]},
         },
         "outputs": {
-            "action": {"shape": ["N", len(ACTION_FIELDS)], "dtype": "float32", "fields": list(ACTION_FIELDS),
-                       "units": list(ACTION_UNITS), "low": [-h for h in high], "high": high,
-                       "frame": d.action_frame, "frame_convention": FRAME_CONVENTION},
+            "action": {"shape": ["N", len(fields)], "dtype": "float32", "fields": fields,
+                       "units": [UNITS[f] for f in fields], "low": low.tolist(), "high": high.tolist(),
+                       "frame": d.action_frame, "frame_convention": FRAME_CONVENTION,
+                       # what the vehicle receives: observation.action_to_command expands the action to it
+                       "command_fields": list(COMMAND_FIELDS), "action_space": d.action_space},
         },
         "camera": {"width": int(c.width), "height": int(c.height), "hfov_deg": float(c.hfov_deg),
                    "vfov_deg": float(c.vfov_deg), "max_range": float(c.max_range), "mounting": "level, forward"},
@@ -98,7 +98,7 @@ def contract_hash(contract: dict) -> str:
 
 def simulator_observations(cfg: Config, count: int = 100, num_envs: int = 8, seed: int | None = None) -> dict:
     """At least `count` actor observations from the simulator under random actions, as the network sees them:
-    {"depth": (M, 1, H, W) float32 in [0, 1], "state": (M, 8) float32}, M = num_envs * ceil(count / num_envs)."""
+    {"depth": (M, 1, H, W) float32 in [0, 1], "state": (M, S) float32}, M = num_envs * ceil(count / num_envs)."""
     from dprl_flight.sim.env import NavVectorEnv
     from dprl_flight.sim.world import generate_worlds
 
@@ -109,7 +109,7 @@ def simulator_observations(cfg: Config, count: int = 100, num_envs: int = 8, see
     depth, state = [obs["depth"]], [obs["state"]]
     low, high = env.single_action_space.low, env.single_action_space.high
     while sum(len(s) for s in state) < count:
-        obs, *_ = env.step(rng.uniform(low, high, size=(num_envs, 4)))
+        obs, *_ = env.step(rng.uniform(low, high, size=(num_envs, len(low))))
         depth.append(obs["depth"])
         state.append(obs["state"])
     env.close()
@@ -123,12 +123,13 @@ def _check_verification(data: dict, cfg: Config) -> tuple[np.ndarray, np.ndarray
         depth = np.ascontiguousarray(data["depth"], dtype=np.float32)
         state = np.ascontiguousarray(data["state"], dtype=np.float32)
     except (KeyError, TypeError, ValueError) as exc:
-        raise ExportError(f"verify_with must be {{'depth': (M, 1, H, W), 'state': (M, 8)}} arrays ({exc})") from None
+        raise ExportError(f"verify_with must be {{'depth': (M, 1, H, W), 'state': (M, {state_dim(cfg)})}} arrays "
+                          f"({exc})") from None
     m = depth.shape[0] if depth.ndim else 0
     if depth.shape != (m, 1, c.height, c.width) or m == 0:
         raise ExportError(f"verify_with['depth'] has shape {depth.shape}, expected (M, 1, {c.height}, {c.width}), M >= 1")
-    if state.shape != (m, STATE_DIM):
-        raise ExportError(f"verify_with['state'] has shape {state.shape}, expected ({m}, {STATE_DIM})")
+    if state.shape != (m, state_dim(cfg)):
+        raise ExportError(f"verify_with['state'] has shape {state.shape}, expected ({m}, {state_dim(cfg)})")
     if not (np.isfinite(depth).all() and np.isfinite(state).all()):
         raise ExportError("verify_with holds NaN or inf")
     return depth, state
@@ -189,21 +190,24 @@ def export_onnx(actor: torch.nn.Module, cfg: Config, path: str | os.PathLike, ru
     model = copy.deepcopy(actor).to("cpu", dtype=torch.float32).eval()
     for p in model.parameters():
         p.requires_grad_(False)
-    expected_high = np.asarray(_action_high(cfg), dtype=np.float32)
+    expected_low, expected_high = (b.astype(np.float32) for b in action_bounds(cfg))
+    n_state, n_action = state_dim(cfg), len(expected_high)
     dummy_depth = torch.zeros(2, 1, c.height, c.width)
-    dummy_state = torch.zeros(2, STATE_DIM)
+    dummy_state = torch.zeros(2, n_state)
     try:
         with torch.no_grad():
             probe = model(dummy_depth, dummy_state)
     except Exception as exc:
-        raise ExportError(f"the actor does not run on depth (N, 1, {c.height}, {c.width}) and state (N, 8): "
+        raise ExportError(f"the actor does not run on depth (N, 1, {c.height}, {c.width}) and state (N, {n_state}): "
                           f"{type(exc).__name__}: {exc}") from None
-    if tuple(probe.shape) != (2, len(ACTION_FIELDS)):
-        raise ExportError(f"the actor outputs shape {tuple(probe.shape)[1:]} per observation, the contract needs (4,)")
-    model_high = getattr(model, "action_high", None)
-    if model_high is not None and not np.allclose(np.asarray(model_high, dtype=np.float32), expected_high, rtol=1e-6):
-        raise ExportError(f"the actor's action_high {np.asarray(model_high).tolist()} does not match the config's "
-                          f"action ranges {expected_high.tolist()}")
+    if tuple(probe.shape) != (2, n_action):
+        raise ExportError(f"the actor outputs shape {tuple(probe.shape)[1:]} per observation, the contract needs "
+                          f"({n_action},) ({', '.join(action_fields(cfg))})")
+    for name, expected in (("action_high", expected_high), ("action_low", expected_low)):
+        bound = getattr(model, name, None)
+        if bound is not None and not np.allclose(np.asarray(bound, dtype=np.float32), expected, rtol=1e-6):
+            raise ExportError(f"the actor's {name} {np.asarray(bound).tolist()} does not match the config's "
+                              f"action ranges {expected.tolist()}")
 
     if verify_with is None:
         depth, state = _check_verification(simulator_observations(cfg, observations), cfg)

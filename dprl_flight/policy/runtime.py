@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from dprl_flight.config import Config, ConfigError, from_dict
-from dprl_flight.observation import STATE_DIM, STATE_FIELDS, build_state, depth_to_network, encode_depth, state_scales
+from dprl_flight.observation import (action_bounds, action_fields, action_to_command, build_state, command_bounds,
+                                     depth_to_network, encode_depth, state_dim, state_fields, state_scales)
 from dprl_flight.policy.export import CONTRACT_KEY, CONTRACT_VERSION, INPUT_NAMES, OUTPUT_NAME
 
 __all__ = ["ContractError", "PolicyRuntime", "contract_get", "contract_differences"]
@@ -151,9 +152,11 @@ class PolicyRuntime:
                                     + "; ".join(diffs))
         c = self._cfg.camera
         self.height, self.width, self.max_range = int(c.height), int(c.width), float(c.max_range)
-        action = contract["outputs"]["action"]
-        self._low = np.asarray(action["low"], dtype=np.float32)
-        self._high = np.asarray(action["high"], dtype=np.float32)
+        # the bounds of the command act() returns (the policy's action expanded), which the safety layer enforces
+        self._low, self._high = (b.astype(np.float32) for b in command_bounds(self._cfg))
+        self.state_dim = state_dim(self._cfg)
+        self.last_action = np.zeros(len(action_bounds(self._cfg)[0]), dtype=np.float32)
+        """The policy's own output of the last act() call, before its expansion to a command."""
         self._output = [OUTPUT_NAME]
         self.nan_pixels = 0
         """NaN (invalid) depth pixels of the last observe() call, mapped to max_range (no return)."""
@@ -201,18 +204,19 @@ class PolicyRuntime:
         """The contract's summary entries against its own config (the runtime preprocesses with the config)."""
         cfg, c = self._cfg, self._contract
         cam, d = cfg.camera, cfg.dynamics
-        high = list(d.action_high)
+        low, high = action_bounds(cfg)
         wanted = {
             "inputs.depth.shape": ["N", 1, cam.height, cam.width],
             "inputs.depth.max_range_m": cam.max_range,
-            "inputs.state.shape": ["N", STATE_DIM],
-            "inputs.state.fields": list(STATE_FIELDS),
+            "inputs.state.shape": ["N", state_dim(cfg)],
+            "inputs.state.fields": list(state_fields(cfg)),
             "inputs.state.scales": state_scales(cfg).tolist(),
             "inputs.state.frame": d.action_frame,
-            "outputs.action.shape": ["N", 4],
+            "outputs.action.shape": ["N", len(high)],
+            "outputs.action.fields": list(action_fields(cfg)),
             "outputs.action.frame": d.action_frame,
-            "outputs.action.high": high,
-            "outputs.action.low": [-h for h in high],
+            "outputs.action.high": high.tolist(),
+            "outputs.action.low": low.tolist(),
             "camera.width": cam.width,
             "camera.height": cam.height,
             "camera.max_range": cam.max_range,
@@ -249,7 +253,7 @@ class PolicyRuntime:
     # ---------------------------------------------------------------------------------------- ticks
 
     def observe(self, depth_m, position_enu, velocity_enu, yaw, yaw_rate, goal_enu) -> tuple[np.ndarray, np.ndarray]:
-        """(depth_u8 (1, 1, H, W) uint8, state (1, 8) float32) exactly as the simulator builds its clean observation.
+        """(depth_u8 (1, 1, H, W) uint8, state (1, S) float32) exactly as the simulator builds its clean observation.
 
         depth_m: (H, W) planar depth in metres; NaN pixels (invalid returns) become max_range (no return) and are
         counted in `nan_pixels`. Vehicle state in the world frame (ENU, z up, radians, counter-clockwise yaw);
@@ -276,9 +280,11 @@ class PolicyRuntime:
         return depth_u8, state
 
     def act(self, depth_u8, state) -> np.ndarray:
-        """Physical action (4,) float32 [vx, vy, vz, yaw_rate] in `action_frame` for one observation.
+        """Command (4,) float32 [vx, vy, vz, yaw_rate] in `action_frame` for one observation: the policy's action
+        expanded by observation.action_to_command, the simulator's own expansion (the identity for the paper's
+        4-D action space; the policy's own output is kept in `last_action`).
 
-        depth_u8: (1, 1, H, W) or (H, W) uint8; state: (1, 8) or (8,). Non-finite outputs are returned as they
+        depth_u8: (1, 1, H, W) or (H, W) uint8; state: (1, S) or (S,). Non-finite outputs are returned as they
         are: the safety layer downstream decides what to do with them."""
         depth_u8 = np.asarray(depth_u8)
         if depth_u8.dtype != np.uint8:
@@ -289,15 +295,17 @@ class PolicyRuntime:
             raise ContractError(f"depth_u8 has shape {depth_u8.shape}, the model needs (1, 1, {self.height}, "
                                 f"{self.width})")
         state = np.asarray(state, dtype=np.float32)
-        if state.shape == (STATE_DIM,):
-            state = state.reshape(1, STATE_DIM)
-        elif state.shape != (1, STATE_DIM):
-            raise ContractError(f"state has shape {state.shape}, the model needs (1, {STATE_DIM})")
+        n = self.state_dim
+        if state.shape == (n,):
+            state = state.reshape(1, n)
+        elif state.shape != (1, n):
+            raise ContractError(f"state has shape {state.shape}, the model needs (1, {n})")
         out = self.session.run(self._output, {"depth": depth_to_network(depth_u8), "state": state})[0]
-        return np.asarray(out[0], dtype=np.float32)
+        self.last_action = np.asarray(out[0], dtype=np.float32)
+        return action_to_command(self.last_action[None], self._cfg)[0].astype(np.float32)
 
     def step(self, depth_m, position_enu, velocity_enu, yaw, yaw_rate, goal_enu):
-        """observe + act: (action (4,), depth_u8 (1, 1, H, W), state (1, 8))."""
+        """observe + act: (command (4,), depth_u8 (1, 1, H, W), state (1, S))."""
         depth_u8, state = self.observe(depth_m, position_enu, velocity_enu, yaw, yaw_rate, goal_enu)
         return self.act(depth_u8, state), depth_u8, state
 

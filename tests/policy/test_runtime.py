@@ -125,6 +125,31 @@ def test_act_matches_pytorch_and_step_is_observe_plus_act(models):
     assert rt.contract["camera"]["width"] == 20 and "small.onnx" in repr(rt)
 
 
+def test_forward_action_model_returns_the_simulators_command(tmp_path):
+    # the 3-D action ablation: the ONNX graph outputs [forward speed, vz, yaw rate]; act() expands it to the
+    # vehicle command with the simulator's own function, and the safety bounds are the command's
+    cfg = load_config(None, [*SMALL, "dynamics.action_space=forward", "observation.state_layout=planar6"])
+    path = tmp_path / "fwd.onnx"
+    actor = _export(path, cfg)
+    rt = PolicyRuntime(path)
+    action_c = rt.contract["outputs"]["action"]
+    assert action_c["fields"] == ["forward_speed", "vz", "yaw_rate"] and action_c["low"] == [0.0, -2.0, -0.3]
+    assert rt.contract["inputs"]["state"]["shape"] == ["N", 6]
+    np.testing.assert_array_equal(rt.action_low, np.float32([0, 0, -2, -0.3]))
+    np.testing.assert_array_equal(rt.action_high, np.float32([3, 0, 2, 0.3]))
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        depth_m = rng.uniform(0.5, 70.0, (16, 20)).astype(np.float32)
+        command, depth_u8, state = rt.step(depth_m, rng.uniform(-20, 20, 3), rng.uniform(-2, 2, 3),
+                                           rng.uniform(-3, 3), 0.1, np.array([30.0, -40.0, 5.0]))
+        assert state.shape == (1, 6) and command.shape == (4,)
+        with torch.no_grad():
+            want = actor(torch.from_numpy(depth_u8.astype(np.float32) / 255.0), torch.from_numpy(state)).numpy()[0]
+        np.testing.assert_allclose(rt.last_action, want, atol=1e-5, rtol=0)
+        assert command[1] == 0.0 and command[0] >= 0.0
+        np.testing.assert_array_equal(command, np.float32([rt.last_action[0], 0.0, *rt.last_action[1:]]))
+
+
 def test_nan_depth_is_no_return_and_counted(models):
     rt = PolicyRuntime(models["small"])
     pose = (np.zeros(3), np.zeros(3), 0.0, 0.0, np.array([10.0, 0, 5]))
