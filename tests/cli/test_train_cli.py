@@ -96,6 +96,23 @@ def test_plot_draws_a_tiny_training_run(tmp_path, capsys):
     _one_line_error(capsys, "already holds a run")
 
 
+def test_action3d_preset_trains_exports_and_flies_3d_actions(tmp_path, capsys):
+    from dprl_flight.cli.export import main as export_main
+    from dprl_flight.policy.runtime import PolicyRuntime
+
+    run = tmp_path / "a3d"
+    # the preset's own choices (3-D action, 6-dim state) with the tiny task's sizes; compact critic for speed
+    assert main(["--preset", "action3d", "--out", str(run), "--no-progress",
+                 *_sets(*TINY, "train.total_steps=480")]) == 0
+    config = (run / "config.toml").read_text()
+    assert 'action_space = "forward"' in config and 'state_layout = "planar6"' in config
+    assert export_main(["onnx", str(run / "checkpoint.pt"), "--out", str(tmp_path / "a3d.onnx")]) == 0
+    rt = PolicyRuntime(tmp_path / "a3d.onnx")
+    assert rt.contract["outputs"]["action"]["shape"] == ["N", 3]
+    assert rt.contract["inputs"]["state"]["shape"] == ["N", 6]
+    capsys.readouterr()
+
+
 def test_plot_without_eval_csv_is_exit_2(tmp_path, capsys):
     empty = tmp_path / "empty"
     empty.mkdir()
