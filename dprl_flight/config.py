@@ -216,10 +216,12 @@ class ObservationConfig:
 class TrainConfig:
     """DPRL training: asymmetric TD3 (paper table 2) and the multi-environment exploration."""
 
-    privileged: Literal["none", "clean", "clean+noisy", "compact"] = "clean"
+    privileged: Literal["none", "clean", "clean+noisy", "compact", "noisy-compact"] = "clean"
     """What the critic sees: `none` (the actor's noisy inputs; the TD3 baseline), `clean` (its own CNN on the clean
     depth + the clean state: the paper's DPRL), `clean+noisy` (both branches, the official code), `compact` (an MLP
-    on the clean state + map features: clean range profile and nearest-obstacle vector; fast on a CPU)."""
+    on the clean state + map features: clean range profile and nearest-obstacle vector; fast on a CPU),
+    `noisy-compact` (the same MLP on the actor's noisy inputs: noisy state + per-column nearest range read from the
+    noisy depth image; `compact` without privileged information, at the same cost)."""
     critic_shared_encoder: bool = False
     """The twin Q heads share one depth encoder (the official code) instead of one each."""
     num_envs: int = 3

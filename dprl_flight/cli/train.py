@@ -2,7 +2,7 @@
 
     dprl-train --preset dprl --out runs/dprl [--total-steps N] [--seed S] [--device cpu|cuda] [--resume] [--set k=v ...]
     dprl-train --preset fast --out runs/fast --seeds 0 1 2 [--parallel]     (runs/fast/seed0, seed1, seed2)
-    dprl-train bench [--batch 128] [--modes none clean clean+noisy compact]
+    dprl-train bench [--batch 128] [--modes none clean clean+noisy compact noisy-compact]
     dprl-train plot runs/fast runs/td3 --out curves.png
 """
 
@@ -140,7 +140,7 @@ def bench_main(argv) -> int:
                                 description="Updates/s of the TD3 learner for each critic mode, and env-steps/s of "
                                             "collection, on this machine. Prints one JSON object.")
     p.add_argument("--batch", type=int, default=128)
-    p.add_argument("--modes", nargs="+", default=["compact", "none", "clean", "clean+noisy"])
+    p.add_argument("--modes", nargs="+", default=["compact", "noisy-compact", "none", "clean", "clean+noisy"])
     p.add_argument("--updates", type=int, default=20, help="timed updates per mode")
     p.add_argument("--fp32", action="store_true", help="disable bf16 autocast")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")

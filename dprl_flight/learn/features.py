@@ -8,6 +8,9 @@ Buffer fields (numpy, one row per transition):
     priv         float32 (W + 3,) map features: the clean range profile / max_range per image column, and the
                                   nearest obstacle as (distance / safe_distance clipped to [0, 2], cos, sin of its
                                   bearing in the heading frame)                       (critic: compact)
+    noisy_profile float32 (W,)    per image column, the nearest range in the upper half of the *noisy* depth image
+                                  / max_range: what `priv`'s profile says, read from the actor's own sensor
+                                  (critic: noisy-compact; no map information)
 """
 
 from __future__ import annotations
@@ -26,6 +29,11 @@ def priv_dim(cfg: Config) -> int:
     return cfg.camera.width + 3
 
 
+def critic_vector_dim(cfg: Config) -> int:
+    """Width of the compact critics' non-state vector input (`priv` or `noisy_profile`)."""
+    return cfg.camera.width if cfg.train.privileged == "noisy-compact" else priv_dim(cfg)
+
+
 def buffer_fields(cfg: Config) -> dict[str, tuple[tuple[int, ...], type]]:
     """The fields the buffer stores for the configured critic mode (the clean copies only where needed)."""
     c = cfg.camera
@@ -35,6 +43,7 @@ def buffer_fields(cfg: Config) -> dict[str, tuple[tuple[int, ...], type]]:
         "clean_depth": ((1, c.height, c.width), np.uint8),
         "clean_state": ((state_dim(cfg),), np.float32),
         "priv": ((priv_dim(cfg),), np.float32),
+        "noisy_profile": ((c.width,), np.float32),
     }
     names = dict.fromkeys(ACTOR_FIELDS + CRITIC_FIELDS[cfg.train.privileged])
     return {name: shapes[name] for name in names}
@@ -49,6 +58,13 @@ def privileged_features(privileged: dict, cfg: Config) -> np.ndarray:
                           axis=1).astype(np.float32)
 
 
+def noisy_profile(depth_u8: np.ndarray) -> np.ndarray:
+    """(N, W) nearest range per column / max_range from (N, 1, H, W) uint8 depth, upper half only (at and above the
+    horizon, where the ground is not seen): 1 - max(u8) / 255 (the encoding is near = 255)."""
+    h = depth_u8.shape[-2]
+    return (1.0 - depth_u8[:, 0, : h // 2].max(axis=1).astype(np.float32) / np.float32(255.0)).astype(np.float32)
+
+
 def transition_fields(obs: dict, privileged: dict, cfg: Config, index=None) -> dict[str, np.ndarray]:
     """Buffer rows for the configured mode from an env step's actor observation and privileged observation."""
     sel = slice(None) if index is None else index
@@ -61,6 +77,8 @@ def transition_fields(obs: dict, privileged: dict, cfg: Config, index=None) -> d
         out["clean_depth"] = privileged["depth"][sel]
     if "clean_state" in wanted:
         out["clean_state"] = privileged["state"][sel]
+    if "noisy_profile" in wanted:
+        out["noisy_profile"] = noisy_profile(obs["depth"][sel])
     if "priv" in wanted:
         out["priv"] = privileged_features({k: v[sel] for k, v in privileged.items()}, cfg)
     return out

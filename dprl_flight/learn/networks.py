@@ -29,10 +29,12 @@ CRITIC_INPUTS: dict[str, tuple[str, ...]] = {
     "clean": ("clean_depth", "clean_state"),
     "clean+noisy": ("depth", "state", "clean_depth", "clean_state"),
     "compact": ("clean_state", "priv"),
+    "noisy-compact": ("state", "noisy_profile"),
 }
 """Input keys each critic mode reads (TrainConfig.privileged): `none` is plain TD3 (the critic sees what the actor
 sees), `clean` the paper's DPRL critic, `clean+noisy` the official code's critic, `compact` an MLP on the clean state
-and map features (no CNN; the fast option on a CPU, DESIGN.md section 5)."""
+and map features (no CNN; the fast option on a CPU, DESIGN.md section 5), `noisy-compact` the same MLP on the actor's
+noisy state and a range profile read from the noisy depth (the non-privileged control for `compact`)."""
 
 
 class DepthEncoder(nn.Module):
@@ -114,7 +116,8 @@ class TwinCritic(nn.Module):
 
     * `none` / `clean`: a DepthEncoder on the mode's depth, ++ state ++ action -> 128 -> 128 -> 1, twice.
     * `clean+noisy`: an encoder on the noisy depth and one on the clean depth, ++ state ++ clean_state ++ action.
-    * `compact`: no CNN: clean_state ++ priv ++ action -> 256 -> 256 -> 1, twice (priv_dim > 0 required).
+    * `compact`: no CNN: clean_state ++ priv ++ action -> 256 -> 256 -> 1, twice (priv_dim > 0 required);
+      `noisy-compact`: the same on state ++ noisy_profile (priv_dim = its width).
 
     `shared_encoder=True` gives both heads the same encoder(s) (the official code); False gives each head its own,
     which keeps the two Q estimates more independent (the point of TD3's twin minimum) at twice the CNN cost.
@@ -132,9 +135,9 @@ class TwinCritic(nn.Module):
         # Image inputs go through encoders, vector inputs are concatenated as they are, in the order of input_keys.
         self.depth_keys = tuple(k for k in self.input_keys if k.endswith("depth"))
         self.vector_keys = tuple(k for k in self.input_keys if not k.endswith("depth"))
-        if mode == "compact":
+        if mode in ("compact", "noisy-compact"):
             if priv_dim <= 0:
-                raise ValueError(f"critic mode 'compact' needs priv_dim > 0, got {priv_dim}")
+                raise ValueError(f"critic mode {mode!r} needs priv_dim > 0, got {priv_dim}")
             in_dim, width = state_dim + priv_dim + action_dim, compact_hidden
         else:
             in_dim, width = len(self.depth_keys) * FEATURE_DIM + len(self.vector_keys) * state_dim + action_dim, hidden

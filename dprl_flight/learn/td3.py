@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from dprl_flight.config import Config
-from dprl_flight.learn.features import CRITIC_FIELDS, priv_dim
+from dprl_flight.learn.features import CRITIC_FIELDS, critic_vector_dim
 from dprl_flight.learn.networks import Actor, TwinCritic, soft_update
 from dprl_flight.observation import action_bounds, action_dim, state_dim
 
@@ -84,8 +84,8 @@ class TD3:
         self.mode = t.privileged
         self.actor = make_actor(cfg).to(self.device)
         self.scale = ActionScale(cfg)
-        self.critic = TwinCritic(self.mode, action_dim=action_dim(cfg), state_dim=state_dim(cfg), priv_dim=priv_dim(cfg),
-                                 shared_encoder=t.critic_shared_encoder).to(self.device)
+        self.critic = TwinCritic(self.mode, action_dim=action_dim(cfg), state_dim=state_dim(cfg),
+                                 priv_dim=critic_vector_dim(cfg), shared_encoder=t.critic_shared_encoder).to(self.device)
         # The target actor only runs forward passes: in channels_last its convolutions and pools take mkldnn's
         # vectorised path (about 2x faster here); the online actor stays NCHW, faster for forward+backward in bf16.
         self.actor_target = copy.deepcopy(self.actor).eval().to(memory_format=torch.channels_last)

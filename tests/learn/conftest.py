@@ -57,6 +57,7 @@ def hand_batch(cfg, n: int = 8, depth: int = 0, clean_depth: int = 255, state: f
             "clean_depth": np.full((n, 1, c.height, c.width), clean_depth, np.uint8),
             "clean_state": np.full((n, 8), clean_state, np.float32),
             "priv": np.full((n, c.width + 3), priv, np.float32),
+            "noisy_profile": np.full((n, c.width), 1.0 - depth / 255.0, np.float32),
         }
 
     from dprl_flight.learn.td3 import ActionScale

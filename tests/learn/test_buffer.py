@@ -343,3 +343,15 @@ def test_load_corrupt_or_mismatched(tmp_path):
         ReplayBuffer.load(odd)
     with pytest.raises(ValueError, match="missing.npz"):
         ReplayBuffer.load(tmp_path / "missing.npz")
+
+
+def test_noisy_profile_is_the_nearest_range_per_column_in_the_upper_half():
+    from dprl_flight.learn.features import noisy_profile
+
+    depth = np.zeros((2, 1, 8, 5), np.uint8)
+    depth[0, 0, 1, 2] = 255  # 0 m in column 2, upper half
+    depth[0, 0, 3, 2] = 51   # farther in the same column: the nearest wins
+    depth[0, 0, 6, 4] = 255  # lower half (ground): ignored
+    depth[1, 0, 0, :] = 102
+    got = noisy_profile(depth)
+    np.testing.assert_allclose(got, [[1, 1, 0, 1, 1], [0.6] * 5], atol=1e-7)

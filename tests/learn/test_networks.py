@@ -26,6 +26,7 @@ def _inputs(n: int = N, seed: int = 0) -> dict[str, torch.Tensor]:
         "clean_depth": torch.rand(n, 1, H, W, generator=g),
         "clean_state": torch.rand(n, STATE_DIM, generator=g) * 2 - 1,
         "priv": torch.rand(n, PRIV_DIM, generator=g),
+        "noisy_profile": torch.rand(n, PRIV_DIM, generator=g),
     }
 
 

@@ -44,6 +44,7 @@ EXPECTED_CRITIC = {
     "clean": {"clean_depth": 1.0, "clean_state": 0.5},
     "clean+noisy": {"depth": 0.0, "state": -0.5, "clean_depth": 1.0, "clean_state": 0.5},
     "compact": {"clean_state": 0.5, "priv": 0.25},
+    "noisy-compact": {"state": -0.5, "noisy_profile": 1.0},  # read from the noisy depth (0 = nothing in range)
 }
 
 
@@ -71,7 +72,7 @@ def _record_actor(monkeypatch, module, calls: list, tag: str):
     monkeypatch.setattr(module, "normalized", wrapper)
 
 
-@pytest.mark.parametrize("mode", ["clean", "none", "compact", "clean+noisy"])
+@pytest.mark.parametrize("mode", ["clean", "none", "compact", "clean+noisy", "noisy-compact"])
 def test_update_routes_clean_inputs_to_the_critic_and_noisy_ones_to_the_actor(monkeypatch, mode):
     cfg = tiny_config(f"train.privileged={mode}")
     torch.manual_seed(0)
