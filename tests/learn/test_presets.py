@@ -1,0 +1,34 @@
+"""Every preset resolves to a valid config, and the paper's experiments differ only where the paper says."""
+
+from __future__ import annotations
+
+import pytest
+
+from dprl_flight.config import Config, load_config
+from dprl_flight.learn.presets import PRESETS, preset_overrides
+
+
+@pytest.mark.parametrize("name", list(PRESETS))
+def test_every_preset_loads_and_validates(name):
+    cfg = load_config(None, [], base_overrides=preset_overrides(name))
+    assert isinstance(cfg, Config)
+
+
+def test_fast_and_its_noisy_control_differ_only_in_what_the_critic_sees():
+    fast = load_config(None, [], base_overrides=preset_overrides("fast"))
+    noisy = load_config(None, [], base_overrides=preset_overrides("fast-noisy"))
+    assert (fast.train.privileged, noisy.train.privileged) == ("compact", "noisy-compact")
+    assert (fast.reward.obstacle_distance_source, noisy.reward.obstacle_distance_source) == ("map", "depth")
+    noisy.train.privileged, noisy.reward.obstacle_distance_source = "compact", "map"
+    assert noisy == fast
+
+
+def test_the_paper_2x2_and_the_action_ablation():
+    cfgs = {n: load_config(None, [], base_overrides=preset_overrides(n))
+            for n in ("dprl", "privileged-rl", "distributed-rl", "td3", "action3d")}
+    assert {n: (c.train.privileged, c.train.num_envs) for n, c in cfgs.items()} == {
+        "dprl": ("clean", 3), "privileged-rl": ("clean", 1), "distributed-rl": ("none", 3), "td3": ("none", 1),
+        "action3d": ("clean", 3)}
+    a3 = cfgs["action3d"]
+    assert (a3.dynamics.action_space, a3.observation.state_layout) == ("forward", "planar6")
+    assert cfgs["dprl"].camera == Config().camera  # the paper's 80x100 image
