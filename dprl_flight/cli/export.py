@@ -36,7 +36,9 @@ def _parser() -> argparse.ArgumentParser:
     o.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     o.add_argument("--observations", type=int, default=100,
                    help="simulator observations to verify onnxruntime against PyTorch on (default 100, minimum 100)")
-    o.add_argument("--atol", type=float, default=1e-5, help="largest allowed |onnx - torch| (default 1e-5)")
+    o.add_argument("--atol", type=float, default=1e-4,
+                   help="largest allowed |onnx - torch| in m/s or rad/s (default 1e-4, 0.003 %% of the 3 m/s range: "
+                        "the two runtimes' fp32 kernels sum in different orders, ~1e-5 on trained actors)")
     o.add_argument("--config", help="with --random: config file (TOML/YAML/JSON)")
     o.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="with --random: override a config field (repeatable)")

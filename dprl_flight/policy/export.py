@@ -167,7 +167,7 @@ def _onnx_actions(path: str | os.PathLike, depth: np.ndarray, state: np.ndarray)
 
 
 def export_onnx(actor: torch.nn.Module, cfg: Config, path: str | os.PathLike, run_id: str = "",
-                verify_with: dict | None = None, opset: int = 17, atol: float = 1e-5, observations: int = 100,
+                verify_with: dict | None = None, opset: int = 17, atol: float = 1e-4, observations: int = 100,
                 noise_free_inputs: bool = False) -> dict:
     """Export `actor` (depth, state) -> physical action to `path` with the contract; verify; write atomically.
 
