@@ -143,11 +143,18 @@ def bench_main(argv) -> int:
     p.add_argument("--modes", nargs="+", default=["compact", "noisy-compact", "none", "clean", "clean+noisy"])
     p.add_argument("--updates", type=int, default=20, help="timed updates per mode")
     p.add_argument("--fp32", action="store_true", help="disable bf16 autocast")
+    p.add_argument("--preset", help="start from this preset's config (e.g. fast: its 50x40 camera); --modes still "
+                                    "sets the critic")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", type=Path, help="also write the JSON here")
     args = p.parse_args(argv)
+    if args.preset is not None and args.preset not in PRESETS:
+        print(f"dprl-train bench: error: --preset: unknown preset {args.preset!r} (presets: {', '.join(PRESETS)})",
+              file=sys.stderr)
+        return 2
     try:
-        cfg = load_config(None, args.overrides)
+        cfg = load_config(None, args.overrides,
+                          base_overrides=preset_overrides(args.preset) if args.preset else ())
     except ConfigError as exc:
         print(f"dprl-train bench: error: {exc}", file=sys.stderr)
         return 2

@@ -19,6 +19,7 @@ from dprl_flight.observation import action_dim
 
 def run_bench(cfg: Config, modes: list[str], batch_size: int, updates: int, bf16: bool = True) -> dict:
     result = {"batch_size": batch_size, "bf16": bf16, "torch_threads": torch.get_num_threads(),
+              "image": f"{cfg.camera.width}x{cfg.camera.height}",
               "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "torch": torch.__version__},
               "updates_per_s": {}}
     for mode in modes:

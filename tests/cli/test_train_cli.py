@@ -77,6 +77,14 @@ def test_bench_bad_set_is_exit_2(capsys):
     _one_line_error(capsys, "train.nope")
 
 
+def test_bench_takes_a_presets_camera(capsys):
+    assert main(["bench", "--preset", "fast", "--modes", "noisy-compact", "--updates", "1", "--batch", "8"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["image"] == "50x40" and result["updates_per_s"]["noisy-compact"] > 0
+    assert main(["bench", "--preset", "nosuch"]) == 2
+    _one_line_error(capsys, "--preset", "nosuch")
+
+
 def test_plot_draws_a_tiny_training_run(tmp_path, capsys):
     run = tmp_path / "tiny"
     assert main(["--preset", "smoke", "--out", str(run), "--no-progress",
