@@ -6,6 +6,8 @@ A run folder holds:
     eval.csv           every `eval_interval` env steps: SR / ASSE / AER on held-out worlds (and the training world)
     tb/                the same scalars for TensorBoard
     checkpoint.pt      written atomically every `checkpoint_interval` env steps, at the end, and on SIGINT/SIGTERM
+    best.pt            the checkpoint at the evaluation with the best held-out SR so far (ties: the higher AER);
+                       TD3's deterministic SR swings between evaluations, so this is the one to export
     buffer.npz         the replay buffer, only with train.save_buffer (otherwise a resumed run refills it with
                        `learning_starts` transitions from the current policy before updating again)
     summary.json       final figures
@@ -162,6 +164,7 @@ class Trainer:
         self.next_log = t.log_interval
         self.wall_before = 0.0
         self.curriculum_level = 0
+        self.best = None  # {"step", "sr", "aer", "on"} of the evaluation behind best.pt
         self.collector = None
         if state is not None:
             self._restore(state)
@@ -177,6 +180,7 @@ class Trainer:
         self.env_steps, self.episodes, self.wall_before = c["env_steps"], c["episodes"], c["wall_s"]
         self.resumes = c.get("resumes", 0) + 1
         self.curriculum_level = c.get("curriculum_level") or 0
+        self.best = c.get("best")
         self.next_eval, self.next_ckpt, self.next_log = c["next_eval"], c["next_ckpt"], c["next_log"]
         torch.set_rng_state(state["torch_rng"])
         buffer_path = self.out / "buffer.npz"
@@ -185,22 +189,36 @@ class Trainer:
         else:
             self.refill_until = self.env_steps + self.cfg.train.learning_starts
 
-    def save_checkpoint(self) -> Path:
+    def save_checkpoint(self, path: Path | None = None) -> Path:
+        path = self.ckpt_path if path is None else path
         state = {
             "format": "dprl-flight-checkpoint", "version": CHECKPOINT_VERSION, "software": __version__,
             "config": to_dict(self.cfg), "config_hash": config_hash(self.cfg), "agent": self.agent.state_dict(),
             "counters": {"env_steps": self.env_steps, "episodes": self.episodes, "wall_s": self.wall_s,
                          "resumes": self.resumes, "next_eval": self.next_eval, "next_ckpt": self.next_ckpt,
                          "next_log": self.next_log,
-                         "curriculum_level": getattr(self.collector, "level", None)},
+                         "curriculum_level": getattr(self.collector, "level", None), "best": self.best},
             "torch_rng": torch.get_rng_state(), "saved_at": time.time(),
         }
-        tmp = self.ckpt_path.with_suffix(".pt.tmp")
+        tmp = path.with_suffix(".pt.tmp")
         torch.save(state, tmp)
-        os.replace(tmp, self.ckpt_path)  # atomic: a kill mid-write leaves the previous checkpoint intact
-        if self.cfg.train.save_buffer:
+        os.replace(tmp, path)  # atomic: a kill mid-write leaves the previous checkpoint intact
+        if self.cfg.train.save_buffer and path == self.ckpt_path:
             self.buffer.save(self.out / "buffer.npz")
-        return self.ckpt_path
+        return path
+
+    def _keep_if_best(self, row: dict) -> None:
+        """best.pt <- this state when its evaluation beats the best so far (held-out SR, then AER)."""
+        which = "heldout" if "heldout_sr" in row else "train"
+        sr, aer = row.get(f"{which}_sr"), row.get(f"{which}_aer")
+        if sr is None or not math.isfinite(sr):
+            return
+        aer = aer if aer is not None and math.isfinite(aer) else None
+        key = lambda b: (b["sr"], -math.inf if b["aer"] is None else b["aer"])
+        candidate = {"step": self.env_steps, "sr": sr, "aer": aer, "on": which}
+        if self.best is None or key(candidate) > key(self.best):
+            self.best = candidate
+            self.save_checkpoint(self.out / "best.pt")
 
     # ------------------------------------------------------------------------------------------- the loop
 
@@ -277,6 +295,7 @@ class Trainer:
                 if self.env_steps >= self.next_eval:
                     row = self.evaluate()
                     logger.row("eval", row, self.env_steps)
+                    self._keep_if_best(row)
                     if bar is not None:
                         bar.write(_eval_line(row))
                     self.next_eval += t.eval_interval
@@ -294,11 +313,12 @@ class Trainer:
         if status == "finished":
             final = self.evaluate()
             logger.row("eval", final, self.env_steps)
+            self._keep_if_best(final)
             print(_eval_line(final))
         logger.close()
         summary = {"status": status, "env_steps": self.env_steps, "updates": self.agent.updates,
                    "episodes": self.episodes, "wall_s": round(self.wall_s, 1), "checkpoint": str(path),
-                   "final_eval": final, "signal": self.stop_signal}
+                   "final_eval": final, "best": self.best, "signal": self.stop_signal}
         (self.out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
         if status == "interrupted":
             print(f"dprl-train: interrupted at {self.env_steps} steps; checkpoint {path}; continue with --resume")

@@ -194,3 +194,26 @@ def test_sigterm_checkpoints_exits_143_and_resumes(tmp_path):
     summary2 = json.loads((out / "summary.json").read_text())
     assert summary2["status"] == "finished" and summary2["env_steps"] >= saved_steps + 40
     assert summary2["updates"] >= summary["updates"]
+
+
+# ------------------------------------------------------------------------------------------------ best.pt
+
+
+def test_best_pt_follows_the_best_evaluation_and_survives_a_resume(tmp_path):
+    from dprl_flight.policy.export import actor_from_checkpoint
+
+    out = tmp_path / "run"
+    tr = Trainer(tiny_config(*SHORT), out, progress=False)
+    saved_step = lambda: torch.load(out / "best.pt", map_location="cpu", weights_only=False)["counters"]["env_steps"]
+    for step, sr, aer, kept in [(100, 0.5, 10.0, 100), (200, 0.4, 50.0, 100), (300, 0.5, 20.0, 300),
+                                (400, float("nan"), 99.0, 300), (500, 0.5, float("nan"), 300), (600, 0.9, 1.0, 600)]:
+        tr.env_steps = step
+        tr._keep_if_best({"heldout_sr": sr, "heldout_aer": aer, "train_sr": 1.0})
+        assert saved_step() == kept, step
+    assert tr.best == {"step": 600, "sr": 0.9, "aer": 1.0, "on": "heldout"}
+    assert not (out / "best.pt.tmp").exists()
+    tr.save_checkpoint()
+    again = Trainer(tiny_config(*SHORT), out, resume=True, progress=False)
+    assert again.best == tr.best
+    actor, cfg, _ = actor_from_checkpoint(out / "best.pt")  # exportable like checkpoint.pt
+    assert cfg == tr.cfg and not actor.training
