@@ -1,0 +1,69 @@
+"""Per-seed figures of training runs from their eval.csv, as JSON: final and best SR, and time to a target SR.
+
+    python benchmarks/summarize_runs.py runs/fast runs/fast-noisy [--target 0.85] [--steps 50000 100000 150000]
+
+A run folder with seed*/ subfolders is summarised per seed and as the mean over seeds. "Time to target" is the
+first evaluation whose held-out SR reaches the target: its env steps and its wall-clock (training + evaluation time,
+as the trainer records it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open() as f:
+        rows = [{k: float(v) if v not in ("", None) else float("nan") for k, v in r.items()} for r in csv.DictReader(f)]
+    out, seen = [], set()
+    for r in rows:  # the final evaluation repeats the last periodic one when total_steps is a multiple
+        if r["step"] not in seen:
+            seen.add(r["step"])
+            out.append(r)
+    return out
+
+
+def summarize_seed(path: Path, target: float, at_steps: list[int], which: str = "heldout") -> dict:
+    rows = _rows(path / "eval.csv")
+    sr = f"{which}_sr"
+    best = max(rows, key=lambda r: (r[sr], r[f"{which}_aer"]))
+    hit = next((r for r in rows if r[sr] >= target), None)
+    at = {int(s): next((round(r[sr], 3) for r in rows if int(r["step"]) == s), None) for s in at_steps}
+    return {"run": str(path), "evaluations": len(rows), "last_step": int(rows[-1]["step"]),
+            "final_sr": round(rows[-1][sr], 3), "final_train_sr": round(rows[-1]["train_sr"], 3)
+            if "train_sr" in rows[-1] else None,
+            "best_sr": round(best[sr], 3), "best_step": int(best["step"]),
+            "best_asse": round(best[f"{which}_asse"], 1), "best_aer": round(best[f"{which}_aer"], 1),
+            f"first_step_sr_ge_{target}": int(hit["step"]) if hit else None,
+            f"wall_min_to_sr_ge_{target}": round(hit["wall_s"] / 60, 1) if hit else None,
+            "sr_at_steps": at, "wall_min_total": round(rows[-1]["wall_s"] / 60, 1)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("runs", nargs="+", type=Path)
+    p.add_argument("--target", type=float, default=0.85)
+    p.add_argument("--steps", type=int, nargs="*", default=[50_000, 100_000, 150_000])
+    args = p.parse_args(argv)
+    out = {}
+    for run in args.runs:
+        seeds = sorted(d for d in run.glob("seed*") if (d / "eval.csv").exists()) or [run]
+        per = [summarize_seed(d, args.target, args.steps) for d in seeds]
+        mean = lambda k: round(sum(s[k] for s in per) / len(per), 3)
+        at_mean = {}
+        for s in args.steps:
+            vals = [x["sr_at_steps"][s] for x in per]
+            at_mean[s] = round(sum(vals) / len(vals), 3) if all(v is not None for v in vals) else None
+        out[run.name] = {"seeds": per, "mean_final_sr": mean("final_sr"), "mean_best_sr": mean("best_sr"),
+                         "mean_sr_at_steps": at_mean,
+                         "seeds_reaching_target": sum(s[f"first_step_sr_ge_{args.target}"] is not None for s in per)}
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
