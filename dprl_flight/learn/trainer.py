@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from dprl_flight import __version__
-from dprl_flight.config import Config, ConfigError, config_hash, save_config, to_dict
+from dprl_flight.config import Config, ConfigError, config_hash, from_dict, save_config, to_dict
 from dprl_flight.eval.metrics import evaluate_policy
 from dprl_flight.learn.buffer import ReplayBuffer
 from dprl_flight.learn.collectors import make_collector
@@ -66,6 +66,15 @@ def _flat(d: dict, prefix: str = "") -> dict:
         else:
             out[f"{prefix}{k}"] = v
     return out
+
+
+def _with_defaults(saved: dict, path: Path) -> dict:
+    """A checkpoint's config with the fields added since it was written at their defaults (which is what they
+    were, implicitly, when it was written)."""
+    try:
+        return to_dict(from_dict(Config, saved))
+    except (ConfigError, TypeError, AttributeError) as exc:
+        raise CheckpointError(f"{path}: its config does not load in this dprl-flight: {exc}") from None
 
 
 def contract_differences(a: dict, b: dict) -> list[str]:
@@ -135,7 +144,7 @@ class Trainer:
         state = None
         if resume:
             state = load_checkpoint(self.ckpt_path)
-            diffs = contract_differences(state["config"], to_dict(cfg))
+            diffs = contract_differences(_with_defaults(state["config"], self.ckpt_path), to_dict(cfg))
             if diffs:
                 raise CheckpointError(f"{self.ckpt_path}: does not fit this config: " + "; ".join(diffs))
         elif self.ckpt_path.exists():

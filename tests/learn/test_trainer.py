@@ -217,3 +217,18 @@ def test_best_pt_follows_the_best_evaluation_and_survives_a_resume(tmp_path):
     assert again.best == tr.best
     actor, cfg, _ = actor_from_checkpoint(out / "best.pt")  # exportable like checkpoint.pt
     assert cfg == tr.cfg and not actor.training
+
+
+def test_checkpoint_from_before_a_new_config_field_resumes(tmp_path):
+    # a field added since the checkpoint was written held its default then; resuming must not call that a mismatch
+    out = tmp_path / "run"
+    cfg = tiny_config(*SHORT, "train.total_steps=400")
+    Trainer(cfg, out, progress=False).run()
+    state = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)
+    del state["config"]["dynamics"]["action_space"], state["config"]["observation"]["state_layout"]
+    torch.save(state, out / "checkpoint.pt")
+    again = Trainer(tiny_config(*SHORT, "train.total_steps=800"), out, resume=True, progress=False)
+    assert again.env_steps == 400
+    other = tiny_config(*SHORT, "train.total_steps=800", "dynamics.action_space=forward")
+    with pytest.raises(CheckpointError, match="dynamics.action_space"):
+        Trainer(other, out, resume=True, progress=False)
