@@ -151,7 +151,7 @@ def test_velocity_action_space_is_the_identity():
     cfg = Config()
     a = np.array([[1.0, -2.0, 0.5, 0.1]])
     np.testing.assert_array_equal(ob.action_to_command(a, cfg), a)
-    low, high = ob.action_bounds(cfg)
-    np.testing.assert_array_equal(high, [3, 3, 2, 0.3])
-    np.testing.assert_array_equal(low, -high)
+    for low, high in (ob.action_bounds(cfg), ob.command_bounds(cfg)):
+        np.testing.assert_array_equal(high, [3, 3, 2, 0.3])
+        np.testing.assert_array_equal(low, [-3, -3, -2, -0.3])
     assert ob.state_dim(cfg) == 8 and ob.action_dim(cfg) == 4

@@ -63,15 +63,6 @@ class MultirotorModel:
         self.yaw_rate = np.zeros(num)
         self.command_world = np.zeros((num, 4))  # the command in force, velocities in the world frame
 
-    @property
-    def action_low(self) -> np.ndarray:
-        c = self.cfg
-        return -np.array(c.action_high)
-
-    @property
-    def action_high(self) -> np.ndarray:
-        return -self.action_low
-
     def reset(self, index, position, yaw) -> None:
         """Put drones `index` at rest at `position` (k, 3) with heading `yaw` (k,)."""
         self.position[index] = position

@@ -27,12 +27,11 @@ def _hold(m: MultirotorModel, action, steps: int):
 
 
 def test_reset_and_ranges():
+    # the command ranges themselves are observation.command_bounds (tests/test_observation.py)
     m = _model(DynamicsConfig(), n=2, yaw=0.5)
     np.testing.assert_array_equal(m.position, [[0, 0, 5], [0, 0, 5]])
     np.testing.assert_array_equal(m.velocity, 0)
     np.testing.assert_array_equal(m.yaw, 0.5)
-    np.testing.assert_array_equal(m.action_high, [3, 3, 2, 0.3])
-    np.testing.assert_array_equal(m.action_low, [-3, -3, -2, -0.3])
 
 
 def test_step_response_time_constant():
