@@ -126,9 +126,9 @@ def build_state(position, velocity, yaw, yaw_rate, goal, cfg: Config) -> np.ndar
     if cfg.observation.state_layout == "planar6":
         raw = np.stack([np.hypot(offset[:, 0], offset[:, 1]), offset[:, 2], np.hypot(velocity[:, 0], velocity[:, 1]),
                         velocity[:, 2], yaw_dev, yaw_rate], axis=1)
-        return np.clip(raw / state_scales(cfg), -1.0, 1.0).astype(np.float32)
-    if cfg.dynamics.action_frame == "heading":
-        offset = frames.world_to_heading(offset, yaw)
-        velocity = frames.world_to_heading(velocity, yaw)
-    raw = np.concatenate([offset, velocity, yaw_dev[:, None], yaw_rate[:, None]], axis=1)
+    else:
+        if cfg.dynamics.action_frame == "heading":
+            offset = frames.world_to_heading(offset, yaw)
+            velocity = frames.world_to_heading(velocity, yaw)
+        raw = np.concatenate([offset, velocity, yaw_dev[:, None], yaw_rate[:, None]], axis=1)
     return np.clip(raw / state_scales(cfg), -1.0, 1.0).astype(np.float32)

@@ -132,7 +132,8 @@ def test_planar6_state_hand_case():
     np.testing.assert_allclose(s[0], want, rtol=1e-6)
     # scalars only: the same whatever the action frame
     cfg.dynamics.action_frame = "world"
-    np.testing.assert_array_equal(ob.build_state([0.0, 0.0, 5.0], [1.0, 2.0, -0.5], 0.3, 0.1, [30.0, 40.0, 7.0], cfg), s)
+    again = ob.build_state([0.0, 0.0, 5.0], [1.0, 2.0, -0.5], 0.3, 0.1, [30.0, 40.0, 7.0], cfg)
+    np.testing.assert_array_equal(again, s)
 
 
 def test_forward_action_bounds_and_expansion():

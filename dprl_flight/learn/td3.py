@@ -6,7 +6,8 @@ only the noise-free depth and state, so value estimates are not corrupted by the
 with. Everything else is Fujimoto et al.'s TD3: clipped double Q, delayed policy updates, target policy smoothing.
 
 Actions inside the learner are normalised to [-1, 1] (the actor's tanh output); the env gets them mapped onto the
-action ranges (ActionScale). BatchNorm: the online networks train in train mode; target networks always run in eval mode with
+action ranges (ActionScale). BatchNorm: the online networks train in train mode; target networks always run in eval
+mode with
 running statistics copied from the online networks at every soft update.
 """
 
@@ -62,8 +63,9 @@ def to_tensors(fields: dict[str, np.ndarray], device) -> dict[str, torch.Tensor]
 @torch.no_grad()
 def policy_actions(actor: Actor, depth_u8: np.ndarray, state: np.ndarray, scale: ActionScale, noise: float = 0.0,
                    rng: np.random.Generator | None = None) -> np.ndarray:
-    """Physical actions (N, action_dim) of `actor` (run in eval mode) for the actor's observation, plus Gaussian exploration
-    noise of std `noise` on the normalised scale; the one acting path of training, collection and evaluation."""
+    """Physical actions (N, action_dim) of `actor` (run in eval mode) for the actor's observation, plus Gaussian
+    exploration noise of std `noise` on the normalised scale; the one acting path of training, collection and
+    evaluation."""
     was_training = actor.training
     actor.eval()
     device = next(actor.parameters()).device
@@ -85,7 +87,8 @@ class TD3:
         self.actor = make_actor(cfg).to(self.device)
         self.scale = ActionScale(cfg)
         self.critic = TwinCritic(self.mode, action_dim=action_dim(cfg), state_dim=state_dim(cfg),
-                                 priv_dim=critic_vector_dim(cfg), shared_encoder=t.critic_shared_encoder).to(self.device)
+                                 priv_dim=critic_vector_dim(cfg), shared_encoder=t.critic_shared_encoder)
+        self.critic.to(self.device)
         # The target actor only runs forward passes: in channels_last its convolutions and pools take mkldnn's
         # vectorised path (about 2x faster here); the online actor stays NCHW, faster for forward+backward in bf16.
         self.actor_target = copy.deepcopy(self.actor).eval().to(memory_format=torch.channels_last)

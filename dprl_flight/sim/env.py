@@ -5,10 +5,10 @@ observation of its next episode, and the last observation of the ended one is in
 (valid where ``infos["_final_obs"]``), with its privileged part in ``infos["final_privileged"]``.
 
 Actor observation (noisy): ``depth`` uint8 (N, 1, H, W), near = 255; ``state`` float32 (N, 8) in [-1, 1]
-(6 with the `planar6` layout; see dprl_flight.observation). Privileged observation (``infos["privileged"]``, noise-free): ``depth`` (clean
-uint8), ``state`` (clean), ``position``, ``velocity``, ``yaw``, ``yaw_rate``, ``goal``, ``obstacle_distance`` (to
-the nearest cylinder surface, from the map), ``obstacle_bearing`` (heading frame, radians), ``range_profile`` (W,
-metres: the level ray per image column at the drone's height).
+(6 with the `planar6` layout; see dprl_flight.observation). Privileged observation (``infos["privileged"]``,
+noise-free): ``depth`` (clean uint8), ``state`` (clean), ``position``, ``velocity``, ``yaw``, ``yaw_rate``, ``goal``,
+``obstacle_distance`` (to the nearest cylinder surface, from the map), ``obstacle_bearing`` (heading frame,
+radians), ``range_profile`` (W, metres: the level ray per image column at the drone's height).
 
 Actions: (N, 4) [vx, vy, vz, yaw_rate] in physical units in the configured action frame, or (N, 3) [forward
 speed, vz, yaw_rate] with ``dynamics.action_space = "forward"``; out-of-range values are clipped
