@@ -29,7 +29,9 @@ def _check_batch(buffer: ReplayBuffer, cfg) -> None:
 
 
 def test_async_collector_fills_every_stream_and_takes_weights():
-    cfg = tiny_config("train.collector=async", "train.workers=2")
+    # A buffer the first worker cannot wrap while the second is still starting (spawn + JIT can take tens of seconds
+    # on a loaded machine; a wrapped ring would make `total == len(buffer)` fail although nothing was lost).
+    cfg = tiny_config("train.collector=async", "train.workers=2", "train.buffer_size=100000")
     buffer = ReplayBuffer(cfg.train.buffer_size, cfg.train.num_envs, buffer_fields(cfg), seed=0)
     agent = TD3(cfg)
     collector = AsyncCollector(cfg, buffer, seed=0, chunk_steps=8)
@@ -42,6 +44,8 @@ def test_async_collector_fills_every_stream_and_takes_weights():
             total += collector.collect(agent, learning=False).transitions
         assert set(collector.chunks_from) == {0, 2}, collector.chunks_from
         assert total > 0 and len(buffer) > 0
+        filled = buffer.valid.reshape(buffer.num_streams, buffer.ring).sum(axis=1)
+        assert filled.max() < buffer.ring - 1, f"a ring wrapped ({filled}); the test's buffer is too small"
         assert total == len(buffer)  # no transition lost between chunks (the rings have not wrapped yet)
         assert _streams_in(buffer) == {0, 1, 2, 3}
         _check_batch(buffer, cfg)
