@@ -1,5 +1,7 @@
 """The paper's metrics over evaluation episodes: SR (success rate), ASSE (average steps of successful episodes),
-AER (average episode reward), plus the crash / out-of-area / timeout rates.
+AER (average episode reward), plus the crash / out-of-area / timeout rates and the clearance of the successful
+flights (their closest approach to an obstacle surface, averaged: a policy that succeeds by skimming obstacles at 1.1 m
+is one gust away from a crash, which SR alone does not show).
 
 `evaluate_policy` runs a policy on a fixed set of worlds with a fixed seed, so successive evaluations of a training
 run see the same goals and noise draws and their figures are comparable.
@@ -17,8 +19,9 @@ from dprl_flight.sim.env import END_REASONS, NavVectorEnv
 from dprl_flight.sim.world import World
 
 
-def summarize(episodes: list[tuple[str, int, float]]) -> dict:
-    """episodes: (end reason, length, return) -> SR, ASSE, AER and the rates of the other endings."""
+def summarize(episodes: list[tuple]) -> dict:
+    """episodes: (end reason, length, return[, closest obstacle distance]) -> SR, ASSE, AER, the rates of the other
+    endings and, when the distances are given, `clearance`: the mean closest approach of the successful episodes."""
     n = len(episodes)
     if n == 0:
         return {"episodes": 0, "sr": float("nan"), "asse": float("nan"), "aer": float("nan")}
@@ -32,6 +35,9 @@ def summarize(episodes: list[tuple[str, int, float]]) -> dict:
     }
     for reason in ("crash", "out_of_area", "timeout"):
         out[f"{reason}_rate"] = reasons.count(reason) / n
+    if all(len(e) > 3 for e in episodes):
+        closest = [e[3] for e in episodes if e[0] == "success"]
+        out["clearance"] = float(np.mean(closest)) if closest else float("nan")
     return out
 
 
@@ -41,12 +47,16 @@ def evaluate_policy(policy: Callable[[dict, dict], np.ndarray], cfg: Config, wor
     env = NavVectorEnv(dataclasses.replace(cfg, seed=seed), worlds=worlds)
     obs, info = env.reset()
     done_count = np.zeros(len(worlds), dtype=np.int64)
+    closest = np.full(len(worlds), np.inf)
     episodes = []
     while (done_count < episodes_per_world).any():
         obs, _, term, trunc, info = env.step(policy(obs, info["privileged"]))
+        # the distances of this step, before the autoreset of the drones that just finished
+        closest = np.minimum(closest, info.get("final_privileged", info["privileged"])["obstacle_distance"])
         for i in np.flatnonzero(term | trunc):
             if done_count[i] < episodes_per_world:  # later episodes of fast worlds would bias the mix
                 episodes.append((END_REASONS[int(info["end_reason"][i])], int(info["episode_length"][i]),
-                                 float(info["episode_return"][i])))
+                                 float(info["episode_return"][i]), float(closest[i])))
             done_count[i] += 1
+            closest[i] = np.inf
     return summarize(episodes)

@@ -114,10 +114,15 @@ class _Logger:
     def row(self, name: str, row: dict, step: int) -> None:
         path = self.out / f"{name}.csv"
         if name not in self.files:
-            exists = path.exists() and path.stat().st_size > 0
+            header = None
+            if path.exists() and path.stat().st_size > 0:
+                with path.open(newline="") as f:
+                    header = next(csv.reader(f), None)
             f = path.open("a", newline="")
-            writer = csv.DictWriter(f, fieldnames=list(row))
-            if not exists:
+            # A resumed run keeps the file's columns (a newer version's extra metrics go to TensorBoard only), so
+            # that no row of an older run is shifted under the wrong header.
+            writer = csv.DictWriter(f, fieldnames=header or list(row), extrasaction="ignore")
+            if header is None:
                 writer.writeheader()
             self.files[name] = (f, writer)
         f, writer = self.files[name]
@@ -346,5 +351,6 @@ def _eval_line(row: dict) -> str:
     for name in ("heldout", "train"):
         if f"{name}_sr" in row:
             parts.append(f"{name}: SR {row[f'{name}_sr']:.1%} ASSE {row[f'{name}_asse']:.0f} "
-                         f"AER {row[f'{name}_aer']:.1f} ({row[f'{name}_episodes']} ep)")
+                         f"AER {row[f'{name}_aer']:.1f} clearance {row.get(f'{name}_clearance', float('nan')):.2f} m "
+                         f"({row[f'{name}_episodes']} ep)")
     return " | ".join(parts)

@@ -232,3 +232,15 @@ def test_checkpoint_from_before_a_new_config_field_resumes(tmp_path):
     other = tiny_config(*SHORT, "train.total_steps=800", "dynamics.action_space=forward")
     with pytest.raises(CheckpointError, match="dynamics.action_space"):
         Trainer(other, out, resume=True, progress=False)
+
+
+def test_csv_log_appended_by_a_newer_version_keeps_the_files_columns(tmp_path):
+    from dprl_flight.learn.trainer import _Logger
+
+    (tmp_path / "eval.csv").write_text("step,heldout_sr\n10,0.5\n")
+    log = _Logger(tmp_path)
+    log.row("eval", {"step": 20, "heldout_clearance": 2.0, "heldout_sr": 0.75}, step=20)
+    log.row("fresh", {"b": 1, "a": 2}, step=0)
+    log.close()
+    assert (tmp_path / "eval.csv").read_text().splitlines() == ["step,heldout_sr", "10,0.5", "20,0.75"]
+    assert (tmp_path / "fresh.csv").read_text().splitlines() == ["b,a", "1,2"]
