@@ -240,6 +240,9 @@ class TrainConfig:
     """Minibatch size of each update."""
     gamma: float = 0.99
     """Discount factor."""
+    n_step: int = 1
+    """Steps of reward summed before bootstrapping (1 = TD3 as in the paper; 3 as in DrQ-v2 passes crash penalties
+    back faster). Stops at episode ends; a truncated episode bootstraps from its final observation."""
     learning_rate: float = 3e-4
     """Adam learning rate of actor and critics."""
     tau: float = 0.005
@@ -458,6 +461,7 @@ def _check_values(cfg: Config) -> None:
          "must be >= 0")
     need(t.buffer_size >= 2 * t.num_envs, "train.buffer_size", f"must be at least 2 * num_envs = {2 * t.num_envs}")
     need(0 < t.gamma <= 1, "train.gamma", "must be in (0, 1]")
+    need(1 <= t.n_step <= 20, "train.n_step", "must be in [1, 20]")
     need(0 < t.tau <= 1, "train.tau", "must be in (0, 1]")
     need(t.learning_rate > 0 and t.updates_per_step > 0, "train.learning_rate/updates_per_step", "must be positive")
     need(min(t.exploration_noise, t.target_noise, t.target_noise_clip) >= 0, "train.*_noise", "must be >= 0")

@@ -131,9 +131,15 @@ class ReplayBuffer:
         base = (index // self.ring) * self.ring
         return base + (index - base + 1) % self.ring
 
-    def sample(self, batch_size: int) -> dict:
+    def sample(self, batch_size: int, n_step: int = 1, gamma: float = 0.99) -> dict:
+        """A uniform batch of transitions. With `n_step` > 1 each is the n-step return from the sampled slot:
+        ``reward`` = sum of gamma^k r_k over up to n steps of the same episode (fewer when it ends first),
+        ``next_obs`` the observation after the last of them, ``discount`` = gamma^steps to bootstrap from it, and
+        ``terminated`` whether the episode terminated within them (truncation still bootstraps)."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if n_step < 1:
+            raise ValueError(f"n_step must be >= 1, got {n_step}")
         if self.count < 1:
             raise RuntimeError("replay buffer has no sampleable transition yet")
         n = self.valid.size
@@ -153,15 +159,38 @@ class ReplayBuffer:
                 got += cand.size
             idx = np.concatenate(parts)[:batch_size]
         idx = idx.astype(np.int64)
-        nxt = self.next_index(idx)
+        reward, terminated, steps, last = self._returns(idx, n_step, gamma)
+        nxt = self.next_index(last)
         return {
             "obs": {k: v[idx] for k, v in self.obs.items()},
             "next_obs": {k: v[nxt] for k, v in self.obs.items()},
             "action": self.action[idx],
-            "reward": self.reward[idx],
-            "terminated": self.terminated[idx].astype(np.float32),  # 1.0: no bootstrap; truncation bootstraps
+            "reward": reward,
+            "terminated": terminated.astype(np.float32),  # 1.0: no bootstrap; truncation bootstraps
+            "discount": (gamma ** steps).astype(np.float32),
             "index": idx,
         }
+
+    def _returns(self, idx: np.ndarray, n_step: int, gamma: float):
+        """(discounted reward sum, terminated, steps taken, last slot) of up to n_step transitions from `idx`.
+
+        The walk follows the ring and stops at the end of an episode: after a terminated step, or where the next
+        slot holds no action (the episode's final observation, or the stream's pending one). A valid successor is
+        always the same episode's next step, since a ring is written in time order."""
+        reward = self.reward[idx].astype(np.float64)
+        terminated = self.terminated[idx].copy()
+        steps = np.ones(idx.size, np.int64)
+        last = idx.copy()
+        for k in range(1, n_step):
+            nxt = self.next_index(last)
+            go = ~terminated & self.valid[nxt]
+            if not go.any():
+                break
+            last = np.where(go, nxt, last)
+            reward += np.where(go, gamma ** k * self.reward[nxt], 0.0)
+            terminated |= go & self.terminated[nxt]
+            steps += go
+        return reward.astype(np.float32), terminated, steps, last
 
     def __len__(self) -> int:
         return self.count

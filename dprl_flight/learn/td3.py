@@ -122,6 +122,9 @@ class TD3:
         action = torch.from_numpy(self.scale.to_normalized(batch["action"])).to(dev)
         reward = torch.from_numpy(batch["reward"]).to(dev).unsqueeze(1)
         not_done = 1.0 - torch.from_numpy(batch["terminated"]).to(dev).unsqueeze(1)
+        # gamma^n for n-step samples (the buffer says how many steps each one took); plain gamma for 1-step batches
+        discount = (torch.from_numpy(batch["discount"]).to(dev).unsqueeze(1) if "discount" in batch
+                    else torch.full_like(reward, t.gamma))
         actor_in = lambda o: (o["depth"], o["state"])
         critic_in = lambda o: {k: o[k] for k in self.critic_fields}
 
@@ -130,7 +133,7 @@ class TD3:
             next_depth = next_obs["depth"].contiguous(memory_format=torch.channels_last)
             next_action = (self.actor_target.normalized(next_depth, next_obs["state"]).float() + noise).clamp(-1, 1)
             q1_t, q2_t = self.critic_target(critic_in(next_obs), next_action)
-            target = reward + not_done * t.gamma * torch.min(q1_t, q2_t).float()
+            target = reward + not_done * discount * torch.min(q1_t, q2_t).float()
 
         with self._autocast():
             q1, q2 = self.critic(critic_in(obs), action)

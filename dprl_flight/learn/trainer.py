@@ -287,7 +287,7 @@ class Trainer:
                 if learning and len(self.buffer) >= t.batch_size:
                     owed += got.transitions / t.num_envs * t.updates_per_step
                     while owed >= 1.0:
-                        self.agent.update(self.buffer.sample(t.batch_size))
+                        self.agent.update(self.buffer.sample(t.batch_size, t.n_step, t.gamma))
                         owed -= 1.0
                 if bar is not None:
                     bar.update(got.transitions)

@@ -177,6 +177,63 @@ def test_wraparound_matches_ground_truth(capacity, streams, p_end):
     assert d.next_ep > 50, "the test should run through many episodes"
 
 
+def _n_step_truth(truth: dict, i: int, n: int, gamma: float):
+    """(return, terminated, steps, bootstrap obs id) of up to n steps from obs id i, from the slot-free truth: the
+    walk continues while the episode has not terminated and the next observation's own transition is stored."""
+    s, nxt, _, r, term = truth[i]
+    ret, steps = float(r), 1
+    while steps < n and not term and nxt in truth:
+        _, nn, _, r, term = truth[nxt]
+        ret += gamma ** steps * float(r)
+        steps, nxt = steps + 1, nn
+    return ret, term, steps, nxt
+
+
+@pytest.mark.parametrize("capacity,streams,p_end,n", [(400, 2, 0.1, 3), (12, 2, 0.3, 3), (9, 1, 0.15, 5),
+                                                      (2, 1, 0.3, 3)])
+def test_n_step_returns_match_ground_truth(capacity, streams, p_end, n):
+    gamma = 0.9
+    buf = ReplayBuffer(capacity, streams, FIELDS, action_dim=A, seed=4)
+    d = Driver(buf, seed=capacity + n, p_end=p_end)
+    for i in range(300):
+        d.random_step()
+        if i % 10 != 9:
+            continue
+        truth = d.sampleable()
+        b = buf.sample(64, n_step=n, gamma=gamma)
+        ids = b["obs"]["state"][:, 0].astype(int)
+        for j, i0 in enumerate(ids):
+            ret, term, steps, boot = _n_step_truth(truth, int(i0), n, gamma)
+            assert b["reward"][j] == pytest.approx(ret, rel=1e-5, abs=1e-6)
+            assert b["terminated"][j] == float(term)
+            assert b["discount"][j] == pytest.approx(gamma ** steps)
+            assert int(b["next_obs"]["state"][j, 0]) == boot
+            np.testing.assert_array_equal(b["action"][j], truth[int(i0)][2])  # the first step's action
+    one = buf.sample(32)  # n_step=1: the plain transition, discount gamma
+    assert np.allclose(one["discount"], 0.99)
+
+
+def test_n_step_stops_at_termination_and_bootstraps_at_truncation_by_hand():
+    buf = ReplayBuffer(100, 1, FIELDS, action_dim=A, seed=1)
+    # episode 0: rewards 1, 2, 4 then terminated; episode 1: rewards 1, 1 then truncated (final obs id 6)
+    oid = 0
+    for ep, (rewards, how) in enumerate([([1, 2, 4], "term"), ([1, 1], "trunc")]):
+        buf.begin([0], make_obs([oid], [ep], [0]))
+        oid += 1
+        for t, r in enumerate(rewards, start=1):
+            last = t == len(rewards)
+            buf.append([0], np.zeros((1, A), np.float32), [r], [last and how == "term"], [last and how == "trunc"],
+                       make_obs([oid], [ep], [t]))
+            oid += 1
+    b = buf.sample(500, n_step=3, gamma=0.5)
+    got = {int(i): (float(r), float(tm), float(dc), int(nx)) for i, r, tm, dc, nx in
+           zip(b["obs"]["state"][:, 0], b["reward"], b["terminated"], b["discount"], b["next_obs"]["state"][:, 0])}
+    assert got == {0: (1 + 1 + 1, 1.0, 0.125, 3), 1: (2 + 2, 1.0, 0.25, 3), 2: (4, 1.0, 0.5, 3),
+                   4: (1 + 0.5, 0.0, 0.25, 6), 5: (1, 0.0, 0.5, 6)}
+    with pytest.raises(ValueError, match="n_step"):
+        buf.sample(4, n_step=0)
+
+
 def test_ring_of_two_pending_obs_is_next_of_oldest():
     """L = 2: the pending observation's successor slot is the oldest slot."""
     buf = ReplayBuffer(2, 1, FIELDS, action_dim=A)

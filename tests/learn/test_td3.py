@@ -104,8 +104,10 @@ def test_update_routes_clean_inputs_to_the_critic_and_noisy_ones_to_the_actor(mo
 # --------------------------------------------------------------------------------- terminal vs truncated
 
 
-def test_terminated_transitions_do_not_bootstrap(monkeypatch):
-    """target = r + (1 - terminated) * gamma * min(Q1', Q2'): with Q' = (C, C + 5) the target is exact."""
+@pytest.mark.parametrize("discount", [None, [0.99 ** 3, 0.99, 0.99 ** 2, 0.99 ** 3]])
+def test_terminated_transitions_do_not_bootstrap(monkeypatch, discount):
+    """target = r + (1 - terminated) * gamma^n * min(Q1', Q2'): with Q' = (C, C + 5) the target is exact. Without a
+    `discount` field the batch is 1-step (gamma); with one (n-step samples) each row bootstraps with its own."""
     cfg = tiny_config()
     torch.manual_seed(0)
     agent = TD3(cfg)
@@ -128,9 +130,12 @@ def test_terminated_transitions_do_not_bootstrap(monkeypatch):
     reward = np.array([1.0, -2.0, 0.5, 3.0], np.float32)
     terminated = np.array([1.0, 0.0, 1.0, 0.0], np.float32)  # truncation is terminated = 0 in the buffer
     batch = hand_batch(cfg, n=4, reward=reward, terminated=terminated)
+    gamma_n = np.full(4, cfg.train.gamma, np.float32)
+    if discount is not None:
+        gamma_n = batch["discount"] = np.array(discount, np.float32)
     out = agent.update(batch)
 
-    target = torch.from_numpy(reward + (1.0 - terminated) * cfg.train.gamma * C).unsqueeze(1)
+    target = torch.from_numpy(reward + (1.0 - terminated) * gamma_n * C).unsqueeze(1)
     q1, q2 = seen_q[0]
     expected = (((q1 - target) ** 2).mean() + ((q2 - target) ** 2).mean()).item()
     assert out["critic_loss"] == pytest.approx(expected, rel=1e-5)
