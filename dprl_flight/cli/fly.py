@@ -10,7 +10,7 @@ import numpy as np
 
 from dprl_flight.fly.bridge import Bridge, ExitCode, FlyOptions, policy_metadata
 
-EPILOG = f"""examples:
+EPILOG = """examples:
   dprl-sitl --mavlink udpin:127.0.0.1:14550 --world sim/worlds/paper_train.json &      # a test vehicle
   dprl-fly --mavlink udpout:127.0.0.1:14550 --policy actor.onnx --goal 40 -51 5 \\
            --world sim/worlds/paper_train.json --log flight.mcap
@@ -35,7 +35,10 @@ def main(argv=None) -> int:
     p.add_argument("--goal", required=True, type=float, nargs=3, metavar=("N", "E", "U"), help="goal, local metres")
     p.add_argument("--world", type=Path, help="world file: obstacles for --depth sim and the log, geofence bounds")
     p.add_argument("--depth", default="sim", help="depth source: sim | replay:FILE.mcap | udp:HOST:PORT (default sim)")
-    p.add_argument("--noisy-depth", action="store_true", help="with --depth sim: add the training noise")
+    p.add_argument("--noisy-depth", action="store_true", help="with --depth sim: add the training noise (actors "
+                   "trained on noisy depth need it: see benchmarks/noise_sensitivity.py)")
+    p.add_argument("--no-align", action="store_true", help="hand over to the policy right after take-off, without "
+                   "first yawing to face the goal (the ALIGN phase)")
     p.add_argument("--log", type=Path, help="write the flight to this MCAP file (Foxglove)")
     p.add_argument("--max-time", type=float, default=120.0, help="seconds of policy flight before landing (120)")
     p.add_argument("--takeoff-alt", type=float, help="take-off height in metres (default: the world's start height)")
@@ -72,8 +75,8 @@ def main(argv=None) -> int:
     fence = np.array(args.fence, dtype=float).reshape(3, 2) if args.fence else None
     opts = FlyOptions(mavlink=args.mavlink, policy=args.policy, goal_enu=ned_to_enu(np.array(args.goal) * [1, 1, -1]),
                       world=world, depth=args.depth, noisy_depth=args.noisy_depth, log_path=args.log,
-                      max_time=args.max_time, takeoff_alt=args.takeoff_alt, setup_timeout=args.setup_timeout,
-                      fence=fence, accept_radius=runtime.cfg.episode.accept_radius)
+                      max_time=args.max_time, align=not args.no_align, takeoff_alt=args.takeoff_alt,
+                      setup_timeout=args.setup_timeout, fence=fence, accept_radius=runtime.cfg.episode.accept_radius)
     log = None
     try:
         if args.log:

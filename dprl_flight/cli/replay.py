@@ -49,7 +49,7 @@ def format_metrics(m: dict, truncation: str | None = None) -> str:
         ("end reason", _fmt(m["end_reason"])),
         ("min obstacle dist", _fmt(m["min_obstacle_distance_m"], "m")),
         ("safety interventions", _fmt(m["safety_interventions"])),
-        ("setpoints (safety)", f"{m['setpoints']} ({m['safety_setpoints']})"),
+        ("setpoints (safety, align)", f"{m['setpoints']} ({m['safety_setpoints']}, {m['align_setpoints']})"),
         ("events", _fmt(m["events"])),
     ]
     if truncation:

@@ -70,6 +70,7 @@ def flight_metrics(log: FlightLog, world: Any = None) -> dict:
         "safety_interventions": len(log.events("safety")),
         "setpoints": len(setpoints),
         "safety_setpoints": sum(1 for _, m in setpoints if m.get("source") == "safety"),
+        "align_setpoints": sum(1 for _, m in setpoints if m.get("source") == "align"),
         "events": len(log.messages("/events")),
     }
 

@@ -83,6 +83,8 @@ TOPICS = {
     "mavlink_out": "/mavlink/out",
     "events": "/events",
 }
+# who produced a setpoint: the policy, the bridge's ALIGN phase (yaw to face the goal), or the safety layer
+SETPOINT_SOURCES = ("policy", "align", "safety")
 
 # Names for the plot-friendly copies in /policy/tick (the observation contract's order, dprl_flight.observation).
 STATE_NAMES = ("goal_dx", "goal_dy", "goal_dz", "vx", "vy", "vz", "yaw_deviation", "yaw_rate")
@@ -147,7 +149,7 @@ _JSON_SCHEMAS: dict[str, dict] = {
             "vz": {"type": "number"},
             "yaw_rate": {"type": "number"},
             "type_mask": {"type": "integer"},
-            "source": {"type": "string", "enum": ["policy", "safety"]},
+            "source": {"type": "string", "enum": list(SETPOINT_SOURCES)},
         },
         "additionalProperties": True,
     },
@@ -499,11 +501,11 @@ class FlightLogWriter:
             self._write_json(TOPICS["policy_tick"], t, payload)
 
     def setpoint(self, t_ns: int, fields: Mapping[str, Any]) -> None:
-        """/mavlink/setpoint: frame, vx, vy, vz, yaw_rate, type_mask, source ("policy" | "safety"), ..."""
+        """/mavlink/setpoint: frame, vx, vy, vz, yaw_rate, type_mask, source ("policy" | "align" | "safety"), ..."""
         t = _ns(t_ns)
         source = fields.get("source")
-        if source is not None and source not in ("policy", "safety"):
-            raise ValueError(f"setpoint source must be 'policy' or 'safety', got {source!r}")
+        if source is not None and source not in SETPOINT_SOURCES:
+            raise ValueError(f"setpoint source must be one of {SETPOINT_SOURCES}, got {source!r}")
         with self._lock:
             self._check_open()
             self._write_json(TOPICS["setpoint"], t, dict(fields))

@@ -2,13 +2,17 @@
 
 An explicit, logged state machine in the manner of the PX4 offboard examples:
 
-    CONNECT -> WAIT_POSITION -> TAKEOFF -> FLY -> LAND -> DONE
+    CONNECT -> WAIT_POSITION -> TAKEOFF -> ALIGN -> FLY -> LAND -> DONE
 
     CONNECT        wait for an autopilot HEARTBEAT; tell ArduPilot from PX4 by HEARTBEAT.autopilot
     WAIT_POSITION  ask for LOCAL_POSITION_NED and ATTITUDE, wait until both arrive (ArduCopter sends no local
                    position until its EKF uses GPS, ~40 s after boot)
     TAKEOFF        ArduPilot Copter: GUIDED, arm (retried while pre-arm checks refuse), NAV_TAKEOFF to the start
                    height; PX4: stream zero-velocity setpoints above 2 Hz, then OFFBOARD, arm, climb by velocity
+    ALIGN          yaw in place until the vehicle faces the goal (10 deg, 30 s at most), with the same safety checks:
+                   training episodes start facing it (episode.start_yaw = "goal"), and the camera sees 120 deg, so a
+                   policy started facing away would fly sideways into what it cannot see (skipped for policies
+                   trained from random headings, and with --no-align)
     FLY            the policy at 10 Hz; every setpoint passes the safety layer (dprl_flight.fly.safety)
     LAND           the dialect's land mode; wait for the disarm on touchdown
 
@@ -29,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dprl_flight import __version__
+from dprl_flight import __version__, frames
 from dprl_flight.fly.dialects import MAV
 from dprl_flight.fly.link import MavLink
 from dprl_flight.fly.safety import SafetyLayer, SafetyLimits, Verdict
@@ -54,6 +58,7 @@ class Phase(enum.Enum):
     CONNECT = "CONNECT"
     WAIT_POSITION = "WAIT_POSITION"
     TAKEOFF = "TAKEOFF"
+    ALIGN = "ALIGN"  # yaw in place to face the goal, as every training episode starts (episode.start_yaw = "goal")
     FLY = "FLY"
     LAND = "LAND"
     DONE = "DONE"
@@ -69,6 +74,9 @@ class FlyOptions:
     noisy_depth: bool = False
     log_path: Path | None = None
     max_time: float = 120.0  # seconds of FLY before landing anyway
+    align: bool = True  # ALIGN before FLY (skipped for policies trained from random headings)
+    align_tolerance_deg: float = 10.0  # heading error at which the policy takes over
+    align_timeout: float = 30.0  # seconds of ALIGN before the policy takes over anyway
     rate_hz: float = 10.0
     takeoff_alt: float | None = None  # None: the world's start height (5 m in the paper)
     setup_timeout: float = 90.0
@@ -117,7 +125,8 @@ class Bridge:
         self.safety = SafetyLayer(SafetyLimits(runtime.action_low, runtime.action_high, fence))
         self.path_length = 0.0
         self.ticks = 0
-        self.fly_started = None
+        self.fly_started = None  # ALIGN + FLY
+        self.policy_started = None  # FLY
         self.fly_time = 0.0
         self._last_hold = 0.0
 
@@ -174,7 +183,11 @@ class Bridge:
         failed = self._wait_position() or self._takeoff()
         if failed is not None:
             return failed
-        self.enter(Phase.FLY, f"policy at {o.rate_hz:.0f} Hz towards goal {np.round(o.goal_enu, 1).tolist()} (ENU)")
+        if o.align and self.runtime.cfg.episode.start_yaw == "goal":
+            self.enter(Phase.ALIGN, f"yawing to face the goal (within {o.align_tolerance_deg:.0f} deg): the policy "
+                                    "was trained from that start")
+        else:
+            self._enter_fly()
         code, reason = self._fly()
         self.fly_time = time.monotonic() - self.fly_started
         if code in (ExitCode.OK, ExitCode.GEOFENCE, ExitCode.INTERRUPTED):
@@ -182,6 +195,24 @@ class Bridge:
             if not landed and code == ExitCode.OK:
                 return ExitCode.SETUP_FAILED, reason + "; but no touchdown within the land timeout"
         return code, reason
+
+    def _enter_fly(self, why: str = "") -> None:
+        self.policy_started = time.monotonic()
+        self.enter(Phase.FLY, (why + "; " if why else "") + f"policy at {self.o.rate_hz:.0f} Hz towards goal "
+                   f"{np.round(self.o.goal_enu, 1).tolist()} (ENU)")
+
+    def _align_command(self, st) -> np.ndarray | None:
+        """Zero velocity and a proportional yaw rate towards the goal's bearing, or None once facing it (or on timeout:
+        the policy then takes over, as it would have to from any heading)."""
+        o = self.o
+        to_goal = o.goal_enu[:2] - st.position[:2]
+        error = float(frames.wrap_angle(np.arctan2(to_goal[1], to_goal[0]) - st.yaw))
+        if abs(error) <= np.radians(o.align_tolerance_deg) or time.monotonic() - self.fly_started >= o.align_timeout:
+            took = time.monotonic() - self.fly_started
+            self._enter_fly(f"heading error {np.degrees(error):.0f} deg after {took:.1f} s")
+            return None
+        rate_max = float(self.safety.limits.action_high[3])
+        return np.array([0.0, 0.0, 0.0, np.clip(1.5 * error, -rate_max, rate_max)])
 
     def _wait_position(self) -> tuple[ExitCode, str] | None:
         link, o = self.link, self.o
@@ -333,7 +364,11 @@ class Bridge:
             if frame is not None:
                 depth_frame = frame
             action, depth_u8, state = np.full(4, np.nan), None, None
-            if pose is not None and depth_frame is not None:
+            align = self._align_command(st) if self.phase is Phase.ALIGN and pose is not None else None
+            aligning = align is not None
+            if aligning:
+                action = align
+            elif pose is not None and depth_frame is not None:
                 action, depth_u8, state = rt.step(depth_frame.depth_m, st.position, st.velocity, st.yaw, st.yaw_rate,
                                                   o.goal_enu)
             depth_age = now - depth_frame.t if depth_frame is not None else np.inf
@@ -348,8 +383,9 @@ class Bridge:
             fields = link.velocity_setpoint(decision.action, rt.action_frame)
             self.ticks += 1
             if self.log is not None:
-                self.log.setpoint(t_ns, {**_setpoint_log(fields), "source": "policy" if decision.verdict in
-                                         (Verdict.POLICY, Verdict.CLAMP) else "safety"})
+                source = ("safety" if decision.verdict not in (Verdict.POLICY, Verdict.CLAMP) else
+                          "align" if aligning else "policy")
+                self.log.setpoint(t_ns, {**_setpoint_log(fields), "source": source})
                 if depth_u8 is not None:
                     self.log.depth(t_ns, depth_frame.depth_m.astype(np.float32))
                     self.log.policy_tick(t_ns, depth_u8, state, np.asarray(action, dtype=np.float32),
@@ -368,7 +404,7 @@ class Bridge:
             dist = float(np.linalg.norm(st.position - o.goal_enu)) if pose is not None else np.nan
             if dist < o.accept_radius:
                 return ExitCode.OK, f"goal reached ({dist:.1f} m)"
-            if now - self.fly_started >= o.max_time:
+            if self.phase is Phase.FLY and now - self.policy_started >= o.max_time:
                 return ExitCode.OK, f"--max-time {o.max_time:.0f} s reached"
             if now - last_status >= 1.0:
                 self.say(f"{st.mode} {'armed' if st.armed else 'disarmed'} pos {np.round(st.position, 1).tolist()} "

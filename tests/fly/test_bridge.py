@@ -168,7 +168,7 @@ def test_end_to_end_cli_flight_log_and_replay(autopilot, sitl_factory, actor_onn
     for topic in ("/camera/depth", "/tf", "/mavlink/in", "/mavlink/out", "/mavlink/setpoint", "/pose"):
         assert log.messages(topic), topic
     phases = [e["phase"] for e in log.events("phase")]
-    assert phases == ["CONNECT", "WAIT_POSITION", "TAKEOFF", "FLY", "LAND"], phases
+    assert phases == ["CONNECT", "WAIT_POSITION", "TAKEOFF", "ALIGN", "FLY", "LAND"], phases
     end = _end(log)
     assert end["exit_code"] == 0 and "max-time" in end["reason"]
     assert _landed(log)
@@ -186,6 +186,39 @@ def test_end_to_end_cli_flight_log_and_replay(autopilot, sitl_factory, actor_onn
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "identical" in r.stdout and "DIFFERENT" not in r.stdout, r.stdout
+
+
+@pytest.mark.parametrize("align", [True, False])
+def test_align_turns_to_face_the_goal_before_the_policy_flies(sitl_factory, actor_onnx, tmp_path, align):
+    """Started facing south with the goal to the north: ALIGN yaws in place (zero velocity, setpoints marked
+    "align") until within 10 deg of the goal's bearing, then the policy takes over; with align off it takes over at
+    once, still facing south."""
+    s = sitl_factory("ardupilot", speedup=2.0, max_time=90.0, extra=("--heading", "180"))
+    f = InProcessFlight(s, actor_onnx, tmp_path, max_time=60.0)
+    f.opts.align = align
+
+    def stop_once_flying(fl):
+        assert fl.wait_phase(Phase.FLY, 60), "never reached FLY\n" + fl.text()
+        time.sleep(0.3)
+        fl.bridge.stop_signal = signal.SIGTERM
+
+    summary, log = f.run(during=stop_once_flying)
+    assert summary.exit_code is ExitCode.INTERRUPTED, f.text()
+    phases = [e["phase"] for e in log.events("phase")]
+    assert phases == ["CONNECT", "WAIT_POSITION", "TAKEOFF"] + (["ALIGN"] if align else []) + ["FLY", "LAND"], phases
+    fly_t = next(e["t_ns"] for e in log.events("phase") if e["phase"] == "FLY")
+    yaw_at_fly = next(m["yaw"] for t, m in log.messages("/vehicle/state") if t >= fly_t)  # the policy's first tick
+    bearing = float(np.arctan2(GOAL_ENU[1], GOAL_ENU[0]))  # north: +90 deg in ENU
+    error = abs(float(frames.wrap_angle(bearing - yaw_at_fly)))
+    aligned = [sp for t, sp in _setpoints(log) if sp["source"] == "align"]
+    if align:
+        assert error < np.radians(15), np.degrees(error)
+        assert len(aligned) >= 20, len(aligned)  # ~180 deg at 0.3 rad/s: >= 10 s of vehicle time
+        assert all((sp["vx"], sp["vy"], sp["vz"]) == (0.0, 0.0, 0.0) and sp["yaw_rate"] != 0.0 for sp in aligned)
+        assert all(t < fly_t for t, sp in _setpoints(log) if sp["source"] == "align")
+    else:
+        assert error > np.radians(150), np.degrees(error)
+        assert not aligned
 
 
 # ------------------------------------------------------------------------------------------- 2. link loss
