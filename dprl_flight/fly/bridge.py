@@ -408,7 +408,8 @@ class Bridge:
                 return ExitCode.OK, f"--max-time {o.max_time:.0f} s reached"
             if now - last_status >= 1.0:
                 self.say(f"{st.mode} {'armed' if st.armed else 'disarmed'} pos {np.round(st.position, 1).tolist()} "
-                         f"goal {dist:.1f} m cmd {np.round(decision.action, 2).tolist()} [{decision.verdict.value}]")
+                         f"goal {dist:.1f} m cmd {np.round(decision.action, 2).tolist()} "
+                         f"[{'align' if aligning and decision.verdict is Verdict.POLICY else decision.verdict.value}]")
                 last_status = now
 
     def _land(self, why: str) -> bool:
