@@ -15,8 +15,11 @@ from tests.learn.conftest import hand_batch, tiny_config
 # ------------------------------------------------------------------------------------------------ learning
 
 
-def test_td3_learns_the_tiny_task(tmp_path):
-    cfg = tiny_config()
+@pytest.mark.parametrize("n_step", [1, 3])
+def test_td3_learns_the_tiny_task(tmp_path, n_step):
+    """At the pinned seed, with 1-step and with 3-step returns (the `fast` preset's); like the 1-step learner, the
+    3-step one is seed-sensitive on so small a budget (measured: seed 0 reaches 100 %, seeds 1 and 2 do not)."""
+    cfg = tiny_config(f"train.n_step={n_step}")
     worlds = eval_worlds(cfg)["heldout"]
     per_world = max(1, round(cfg.train.eval_episodes / len(worlds)))  # as Trainer.evaluate
     torch.manual_seed(cfg.seed)
