@@ -3,6 +3,10 @@
 
 from __future__ import annotations
 
+# what `fast` and its control share (they must differ only in what the critic sees)
+_FAST = ["camera.width=50", "camera.height=40", "train.num_envs=8", "train.updates_per_step=2", "train.n_step=3",
+         "train.total_steps=150000", "train.eval_interval=10000", "train.eval_episodes=100"]
+
 PRESETS: dict[str, tuple[str, list[str]]] = {
     "dprl": ("the paper's DPRL: privileged critic (own CNN on clean depth + clean state), 3 envs",
              ["train.privileged=clean", "train.num_envs=3"]),
@@ -16,15 +20,11 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
                  ["train.privileged=clean", "train.num_envs=3", "dynamics.action_space=forward",
                   "observation.state_layout=planar6"]),
     "fast": ("DPRL tuned for a 2-core CPU: compact privileged MLP critic, 50x40 depth (the paper's camera, half "
-             "the pixels each way), 8 envs, 1 update per 4 transitions",
-             ["train.privileged=compact", "camera.width=50", "camera.height=40", "train.num_envs=8",
-              "train.updates_per_step=2", "train.total_steps=150000", "train.eval_interval=10000",
-              "train.eval_episodes=50"]),
+             "the pixels each way), 8 envs, 1 update per 4 transitions, 3-step returns",
+             ["train.privileged=compact", *_FAST]),
     "fast-noisy": ("control for `fast`: the same compact critic on the actor's noisy inputs (no privileged "
                    "information), d_o from the noisy depth",
-                   ["train.privileged=noisy-compact", "reward.obstacle_distance_source=depth", "camera.width=50",
-                    "camera.height=40", "train.num_envs=8", "train.updates_per_step=2", "train.total_steps=150000",
-                    "train.eval_interval=10000", "train.eval_episodes=50"]),
+                   ["train.privileged=noisy-compact", "reward.obstacle_distance_source=depth", *_FAST]),
     "smoke": ("a one-minute run for tests and the demo (compact critic, 2 000 steps)",
               ["train.privileged=compact", "train.num_envs=4", "train.updates_per_step=1", "train.total_steps=2000",
                "train.learning_starts=500", "train.batch_size=64", "train.eval_interval=2000",
