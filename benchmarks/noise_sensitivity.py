@@ -19,7 +19,7 @@ import torch
 
 from dprl_flight.eval.metrics import evaluate_policy
 from dprl_flight.learn.td3 import ActionScale, policy_actions
-from dprl_flight.learn.trainer import CheckpointError, eval_worlds
+from dprl_flight.learn.trainer import CheckpointError, eval_seed, eval_worlds
 from dprl_flight.policy.export import actor_from_checkpoint
 
 
@@ -44,7 +44,7 @@ def measure(path: Path, episodes: int) -> dict:
     policy = lambda obs, priv: policy_actions(actor, obs["depth"], obs["state"], scale)
     out = {}
     for name, noise in variants(cfg.noise).items():
-        m = evaluate_policy(policy, dataclasses.replace(cfg, noise=noise), worlds, episodes, seed=cfg.seed + 12345)
+        m = evaluate_policy(policy, dataclasses.replace(cfg, noise=noise), worlds, episodes, seed=eval_seed(cfg))
         out[name] = {k: round(m[k], 3) for k in ("sr", "crash_rate", "clearance", "asse")}
     return {"checkpoint": str(path), "run_id": run_id, "episodes": episodes * len(worlds), "variants": out}
 

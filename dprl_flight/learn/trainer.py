@@ -47,6 +47,11 @@ class CheckpointError(RuntimeError):
     """A checkpoint is missing, corrupt or does not fit the config; the message says which and why."""
 
 
+def eval_seed(cfg: Config) -> int:
+    """The evaluation's env seed: fixed per run, so successive evaluations see the same goals and noise draws."""
+    return cfg.seed + 12345
+
+
 def eval_worlds(cfg: Config) -> dict[str, list]:
     """Held-out layouts (seeds never used for training) and, optionally, env 0's training layout."""
     t = cfg.train
@@ -249,7 +254,7 @@ class Trainer:
         row = {"step": self.env_steps, "wall_s": round(self.wall_s, 1), "updates": self.agent.updates}
         for name, worlds in self._eval_worlds.items():
             per_world = max(1, round(t.eval_episodes / len(worlds)))
-            m = evaluate_policy(policy, self.cfg, worlds, per_world, seed=self.cfg.seed + 12345)
+            m = evaluate_policy(policy, self.cfg, worlds, per_world, seed=eval_seed(self.cfg))
             row.update({f"{name}_{k}": v for k, v in m.items()})
         self.agent.actor.train()
         return row

@@ -9,7 +9,7 @@ import torch
 
 from dprl_flight.eval.metrics import evaluate_policy
 from dprl_flight.learn.td3 import TD3
-from dprl_flight.learn.trainer import Trainer, eval_worlds
+from dprl_flight.learn.trainer import Trainer, eval_seed, eval_worlds
 from tests.learn.conftest import hand_batch, tiny_config
 
 # ------------------------------------------------------------------------------------------------ learning
@@ -25,7 +25,7 @@ def test_td3_learns_the_tiny_task(tmp_path, n_step):
     torch.manual_seed(cfg.seed)
     fresh = TD3(cfg)
     before = evaluate_policy(lambda obs, priv: fresh.act(obs["depth"], obs["state"]), cfg, worlds, per_world,
-                             seed=cfg.seed + 12345)
+                             seed=eval_seed(cfg))
     assert before["episodes"] == cfg.train.eval_episodes
     assert before["sr"] <= 0.2, before
 
