@@ -207,8 +207,8 @@ class Bridge:
         o = self.o
         to_goal = o.goal_enu[:2] - st.position[:2]
         error = float(frames.wrap_angle(np.arctan2(to_goal[1], to_goal[0]) - st.yaw))
-        if abs(error) <= np.radians(o.align_tolerance_deg) or time.monotonic() - self.fly_started >= o.align_timeout:
-            took = time.monotonic() - self.fly_started
+        took = time.monotonic() - self.fly_started
+        if abs(error) <= np.radians(o.align_tolerance_deg) or took >= o.align_timeout:
             self._enter_fly(f"heading error {np.degrees(error):.0f} deg after {took:.1f} s")
             return None
         rate_max = float(self.safety.limits.action_high[3])
