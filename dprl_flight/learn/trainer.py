@@ -278,6 +278,7 @@ class Trainer:
         owed = 0.0
         speed_mark = (time.perf_counter(), self.env_steps, self.agent.updates)
         status = "finished"
+        last_eval = None
         try:
             while self.env_steps < t.total_steps:
                 if self.stop_signal is not None:
@@ -312,7 +313,7 @@ class Trainer:
                                         sr=f"{row['train_sr']:.2f}", ret=f"{row['train_return']:.1f}")
                     self.next_log += t.log_interval
                 if self.env_steps >= self.next_eval:
-                    row = self.evaluate()
+                    row = last_eval = self.evaluate()
                     logger.row("eval", row, self.env_steps)
                     self._keep_if_best(row)
                     if bar is not None:
@@ -329,7 +330,9 @@ class Trainer:
                 bar.close()
         path = self.save_checkpoint()
         final = None
-        if status == "finished":
+        if status == "finished" and last_eval is not None and last_eval["step"] == self.env_steps:
+            final = last_eval  # the interval evaluation just ran on this very state: no second, duplicate row
+        elif status == "finished":
             final = self.evaluate()
             logger.row("eval", final, self.env_steps)
             self._keep_if_best(final)

@@ -219,6 +219,16 @@ def test_best_pt_follows_the_best_evaluation_and_survives_a_resume(tmp_path):
     assert cfg == tr.cfg and not actor.training
 
 
+def test_interval_evaluation_at_the_last_step_is_the_final_one_not_a_duplicate(tmp_path):
+    out = tmp_path / "run"
+    summary = Trainer(tiny_config("train.eval_episodes=4", "train.total_steps=800", "train.eval_interval=400"), out,
+                      progress=False).run()
+    evals = _rows(out / "eval.csv")
+    assert [int(r["step"]) for r in evals] == [400, 800]  # one row per evaluated state
+    assert summary["final_eval"]["step"] == 800
+    assert summary["final_eval"]["heldout_sr"] == pytest.approx(float(evals[-1]["heldout_sr"]))
+
+
 def test_checkpoint_from_before_a_new_config_field_resumes(tmp_path):
     # a field added since the checkpoint was written held its default then; resuming must not call that a mismatch
     out = tmp_path / "run"
