@@ -108,6 +108,13 @@ class NoiseConfig:
     """Standard deviation of the self-state noise (on the [-1, 1] normalised scale)."""
     state_clip: float = 5.0 / 127.5
     """The self-state noise is clipped to +-this before it is added (official code: 5 on its 0..255 scale)."""
+    level_range: tuple[float, float] = (1.0, 1.0)
+    """Domain randomisation: each episode draws a noise level uniformly from [lo, hi] that multiplies
+    salt_pepper_p, gaussian_sigma and state_sigma, so that a policy cannot rely on one noise texture
+    ((1, 1): the paper's fixed noise)."""
+    blur_kernels: tuple[int, ...] = ()
+    """Domain randomisation: each episode draws its motion-blur kernel length from these odd values (1 = no blur);
+    empty: always motion_blur_kernel."""
 
 
 @dataclass
@@ -440,6 +447,8 @@ def _check_values(cfg: Config) -> None:
     need(n.gaussian_sigma >= 0, "noise.gaussian_sigma", "must be >= 0")
     need(n.motion_blur_kernel >= 1 and n.motion_blur_kernel % 2 == 1, "noise.motion_blur_kernel", "must be odd and >= 1")
     need(n.state_sigma >= 0 and n.state_clip >= 0, "noise.state_sigma/state_clip", "must be >= 0")
+    need(0 <= n.level_range[0] <= n.level_range[1], "noise.level_range", "must be [lo, hi] with 0 <= lo <= hi")
+    need(all(k >= 1 and k % 2 == 1 for k in n.blur_kernels), "noise.blur_kernels", "every length must be odd and >= 1")
     need(d.dt > 0, "dynamics.dt", "must be positive")
     need(d.substeps >= 1, "dynamics.substeps", "must be >= 1")
     for key in ("vxy_max", "vz_max", "yaw_rate_max", "velocity_time_constant", "yaw_rate_time_constant",

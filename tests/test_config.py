@@ -403,3 +403,17 @@ def test_camera_preset_then_field_override(tmp_path):
     cfg = load_config(p, ["camera.max_range=8.0"])
     assert cfg.camera.hfov_deg == 87.0
     assert cfg.camera.max_range == 8.0
+
+
+@pytest.mark.parametrize("override, key", [("noise.level_range=[2.0, 1.0]", r"noise\.level_range"),
+                                           ("noise.level_range=[-0.5, 1.0]", r"noise\.level_range"),
+                                           ("noise.blur_kernels=[1, 4]", r"noise\.blur_kernels"),
+                                           ("noise.blur_kernels=[0]", r"noise\.blur_kernels")])
+def test_bad_noise_randomisation_names_the_field(override, key):
+    with pytest.raises(ConfigError, match=key):
+        load_config(overrides=[override])
+
+
+def test_noise_randomisation_override_reads_lists():
+    cfg = load_config(overrides=["noise.level_range=[0.5, 2]", "noise.blur_kernels=[1, 3, 5]"])
+    assert cfg.noise.level_range == (0.5, 2.0) and cfg.noise.blur_kernels == (1, 3, 5)

@@ -200,6 +200,7 @@ class NavVectorEnv(VectorEnv):
         self.start_goal_distance[idx] = np.maximum(dist, 1e-6)
         self.steps[idx] = 0
         self.episode_return[idx] = 0.0
+        self.noise.new_episode(idx)
 
     def _sense(self, idx: np.ndarray) -> None:
         """Render, add noise and build the states of drones `idx` (every drone each step, then the reset ones)."""

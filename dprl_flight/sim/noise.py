@@ -6,6 +6,10 @@ Depth noise works on the uint8 encoding's 0..255 scale in floating point, in the
 3. motion blur: a horizontal box of k pixels (borders reflected as cv2.blur does);
 then rounded to uint8. The clean encoding is produced alongside: it is the privileged copy.
 
+Optional domain randomisation (NoiseConfig.level_range, blur_kernels): each drone's episode draws a level that
+scales p, sigma and the state sigma, and a blur length; the draws come from a per-drone numpy stream of their own,
+so that the fixed-noise default consumes no extra random numbers and stays bit-identical.
+
 Random numbers are the main cost. Each drone has its own SplitMix64 stream (seeded from numpy's SeedSequence),
 stepped inside the numba kernel, in parallel over drones. Gaussian noise: each pixel takes 16 bits, which index a
 table of the normal distribution's quantiles at (k + 0.5)/65536 (exact inverse-CDF sampling at 16-bit resolution;
@@ -117,11 +121,12 @@ def _noise_one(depth_m, scale, state, table, sp_log1m, g_on, g_mean, g_sigma, bl
 @nb.njit(cache=True, parallel=True)
 def depth_noise_kernel(depth_m, scale, index, states, table, sp_log1m, g_on, g_mean, g_sigma, blur_k, clean_u8,
                        noisy_u8):
-    """For drones `index`: depth_m (N, H, W) metres (scale = depth_scale(max_range)), states (N, 1) uint64 SplitMix64 -> clean_u8, noisy_u8."""
+    """For drones `index`: depth_m (N, H, W) metres (scale = depth_scale(max_range)), states (N, 1) uint64
+    SplitMix64 -> clean_u8, noisy_u8. sp_log1m, g_sigma (float) and blur_k (int) are per drone, (N,)."""
     for m in nb.prange(index.shape[0]):
         n = index[m]
         tmp = np.empty(depth_m.shape[1] * depth_m.shape[2], dtype=np.float32)
-        _noise_one(depth_m[n], scale, states[n], table, sp_log1m, g_on, g_mean, g_sigma, blur_k,
+        _noise_one(depth_m[n], scale, states[n], table, sp_log1m[n], g_on, g_mean, g_sigma[n], blur_k[n],
                    clean_u8[n], noisy_u8[n], tmp)
 
 
@@ -148,6 +153,11 @@ def seed_state(seed) -> np.ndarray:
     return seq.generate_state(1, np.uint64)
 
 
+def _log1m(p: float) -> float:
+    """log(1 - p) for geometric gaps; 0 switches salt-and-pepper off, -inf (p = 1) replaces every pixel."""
+    return math.log1p(-p) if p < 1.0 else -math.inf
+
+
 class NoiseModel:
     """Applies the noise stages for N drones, each with its own seeded SplitMix64 streams."""
 
@@ -156,21 +166,49 @@ class NoiseModel:
         self.num = num
         self.table = normal_quantile_table()
         self.states = np.stack([seed_state(s) for s in seeds]) if num else np.zeros((0, 1), np.uint64)
-        p = cfg.salt_pepper_p if cfg.salt_pepper else 0.0
-        # log(1 - p) for geometric gaps; 0 switches the stage off, -inf (p = 1) replaces every pixel
-        self.sp_log1m = math.log1p(-p) if p < 1.0 else -math.inf
+        self.randomized = cfg.level_range != (1.0, 1.0) or len(cfg.blur_kernels) > 0
+        self.level = np.ones(num)  # this episode's noise level per drone (1 without randomisation)
+        self.blur_k = np.full(num, cfg.motion_blur_kernel if cfg.motion_blur else 1, np.int64)
+        self._sp_log1m = np.zeros(num)
+        self._g_sigma = np.zeros(num, np.float32)
+        self._level_rngs = [self._level_rng(st) for st in self.states]
+        self._set_levels(np.arange(num))
+        self.new_episode(np.arange(num))
+
+    @staticmethod
+    def _level_rng(state: np.ndarray) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence(int(state[0]), spawn_key=(1,)))
 
     def reseed(self, index: int, seed) -> None:
         self.states[index] = seed_state(seed)
+        self._level_rngs[index] = self._level_rng(self.states[index])
+
+    def new_episode(self, index) -> None:
+        """Draw the noise level and blur length of drones `index` for their next episode (randomisation only)."""
+        if not self.randomized:
+            return
+        c = self.cfg
+        for i in np.atleast_1d(index):
+            rng = self._level_rngs[i]
+            self.level[i] = rng.uniform(*c.level_range)
+            if c.blur_kernels:
+                self.blur_k[i] = c.blur_kernels[int(rng.integers(len(c.blur_kernels)))]
+        self._set_levels(np.atleast_1d(index))
+
+    def _set_levels(self, index: np.ndarray) -> None:
+        c = self.cfg
+        for i in index:
+            self._sp_log1m[i] = _log1m(min(c.salt_pepper_p * self.level[i], 1.0)) if c.salt_pepper else 0.0
+            self._g_sigma[i] = c.gaussian_sigma * self.level[i]
 
     def apply_depth(self, depth_m: np.ndarray, max_range: float, clean_u8: np.ndarray, noisy_u8: np.ndarray,
                     index: np.ndarray | None = None) -> None:
         """depth_m (N, H, W) float32 metres -> clean_u8 and noisy_u8 (N, H, W), in place, for drones `index`."""
         c = self.cfg
         index = np.arange(self.num) if index is None else np.ascontiguousarray(index, dtype=np.int64)
-        depth_noise_kernel(depth_m, depth_scale(max_range), index, self.states, self.table, self.sp_log1m,
-                           c.gaussian and c.gaussian_sigma > 0, np.float32(c.gaussian_mean), np.float32(c.gaussian_sigma),
-                           c.motion_blur_kernel if c.motion_blur else 1, clean_u8, noisy_u8)
+        depth_noise_kernel(depth_m, depth_scale(max_range), index, self.states, self.table, self._sp_log1m,
+                           c.gaussian and c.gaussian_sigma > 0, np.float32(c.gaussian_mean), self._g_sigma,
+                           self.blur_k, clean_u8, noisy_u8)
 
     def apply_state(self, clean_state: np.ndarray, index: np.ndarray | None = None) -> np.ndarray:
         """Clean normalised states of drones `index` (len(index), D) -> noisy copies: + clip(N(0, sigma), +-state_clip),
@@ -181,5 +219,6 @@ class NoiseModel:
         index = np.arange(self.num) if index is None else np.ascontiguousarray(index, dtype=np.int64)
         z = np.empty(clean_state.shape, dtype=np.float32)
         standard_normal_kernel(self.states, index, self.table, z)
-        noise = np.clip(c.state_sigma * z, -c.state_clip, c.state_clip)
+        sigma = np.float32(c.state_sigma) * self.level[index, None].astype(np.float32)
+        noise = np.clip(sigma * z, -c.state_clip, c.state_clip)
         return np.clip(clean_state + noise, -1.0, 1.0).astype(np.float32)

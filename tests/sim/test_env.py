@@ -520,3 +520,18 @@ def test_forward_action_space_needs_the_heading_frame():
 
     with pytest.raises(ConfigError, match="dynamics.action_space"):
         _cfg(dynamics__action_space="forward", dynamics__action_frame="world").validate()
+
+
+def test_noise_randomisation_draws_a_new_level_at_each_drones_reset():
+    fixed = NavVectorEnv(Config(), worlds=[empty_world()], num_envs=3)
+    assert not fixed.noise.randomized
+    cfg = _cfg(noise__level_range=(0.0, 2.0), noise__blur_kernels=(1, 3, 5))
+    env = NavVectorEnv(cfg, worlds=[empty_world()], num_envs=3)
+    env.reset(seed=4)
+    first = env.noise.level.copy()
+    assert np.all((first >= 0.0) & (first <= 2.0))
+    env.reset_drones([1])
+    assert env.noise.level[1] != first[1] and env.noise.level[0] == first[0] and env.noise.level[2] == first[2]
+    again = NavVectorEnv(cfg, worlds=[empty_world()], num_envs=3)
+    again.reset(seed=4)
+    np.testing.assert_array_equal(again.noise.level, first)  # seeded with the env

@@ -291,3 +291,90 @@ def test_normal_quantile_table():
     assert np.all(np.diff(t) > 0)
     assert abs(float(t.mean())) < 1e-6
     assert float(t.astype(np.float64).std()) == pytest.approx(1.0, abs=1e-3)
+
+
+# ------------------------------------------------------------------------------------------ domain randomisation
+
+
+def test_default_noise_is_not_randomised_and_draws_nothing():
+    depth = np.random.default_rng(4).uniform(0, 60, (4, H, W)).astype(np.float32)
+    plain = NoiseModel(NoiseConfig(), 4, [0, 1, 2, 3])
+    redrawn = NoiseModel(NoiseConfig(), 4, [0, 1, 2, 3])
+    assert not plain.randomized and np.all(plain.level == 1.0) and np.all(plain.blur_k == 3)
+    redrawn.new_episode(np.arange(4))  # a no-op at fixed noise: the same images as never calling it
+    outs = []
+    for model in (plain, redrawn):
+        clean, noisy = np.zeros((4, H, W), np.uint8), np.zeros((4, H, W), np.uint8)
+        model.apply_depth(depth, 50.0, clean, noisy)
+        outs.append((noisy.copy(), model.apply_state(np.zeros((4, 8), np.float32))))
+    np.testing.assert_array_equal(outs[0][0], outs[1][0])
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+
+
+def test_level_zero_and_blur_one_give_the_clean_image_and_state():
+    cfg = dataclasses.replace(NoiseConfig(), level_range=(0.0, 0.0), blur_kernels=(1,))
+    depth = np.random.default_rng(6).uniform(0, 60, (4, H, W)).astype(np.float32)
+    clean, noisy = _run(cfg, depth, 50.0)
+    np.testing.assert_array_equal(noisy, clean)
+    state = np.random.default_rng(0).uniform(-1, 1, (4, 8)).astype(np.float32)
+    np.testing.assert_array_equal(NoiseModel(cfg, 4, [0, 1, 2, 3]).apply_state(state), state)
+
+
+def test_each_drone_gets_its_own_level_and_its_noise_scales_with_it():
+    n, sigma, p = 32, 8.0, 0.01
+    cfg = dataclasses.replace(ALL_OFF, gaussian=True, gaussian_sigma=sigma, salt_pepper=True, salt_pepper_p=p,
+                              state=True, level_range=(0.5, 2.0))
+    model = NoiseModel(cfg, n, list(range(n)))
+    assert model.randomized
+    assert np.all((model.level >= 0.5) & (model.level <= 2.0)) and model.level.std() > 0.2
+    clean = np.zeros((n, H, W), np.uint8)
+    noisy = np.zeros((n, H, W), np.uint8)
+    model.apply_depth(_const(25.0, n), 50.0, clean, noisy)  # mid-grey 128: no clipping at 2 * 8 sigma
+    resid = noisy.reshape(n, -1).astype(np.float64) - 128.0
+    salt = np.abs(resid) > 100  # salt/pepper pixels land at 0 or 255, Gaussian ones within 6 sigma of 128
+    npix = H * W
+    for i in range(n):
+        s = sigma * model.level[i]
+        g = resid[i][~salt[i]]
+        # rounding to uint8 adds 1/12 to the variance
+        assert g.std() == pytest.approx(math.sqrt(s * s + 1 / 12), rel=0.05), i
+        q = p * model.level[i]
+        assert abs(salt[i].sum() - npix * q) <= 4 * math.sqrt(npix * q), i
+    # the self-state noise scales with the same level (still clipped at state_clip)
+    z = model.apply_state(np.zeros((n, 2000), np.float32))
+    for i in range(n):
+        expected = _clamped_std(cfg.state_sigma * model.level[i], cfg.state_clip)
+        assert z[i].std() == pytest.approx(expected, rel=0.06), i
+
+
+def test_blur_length_is_drawn_per_drone_from_the_list_and_applied():
+    n = 24
+    cfg = dataclasses.replace(ALL_OFF, motion_blur=True, motion_blur_kernel=3, blur_kernels=(1, 5))
+    model = NoiseModel(cfg, n, list(range(n)))
+    assert set(model.blur_k.tolist()) == {1, 5}
+    values = np.random.default_rng(1).integers(0, 256, size=(n, H, W)).astype(np.float32)
+    clean = np.zeros((n, H, W), np.uint8)
+    noisy = np.zeros((n, H, W), np.uint8)
+    model.apply_depth(255.0 - values, 255.0, clean, noisy)
+    for i in range(n):
+        k = int(model.blur_k[i])
+        ref = np.floor(cv2.blur(values[i], (k, 1)) + 0.5) if k > 1 else values[i]
+        np.testing.assert_array_equal(noisy[i], ref.astype(np.uint8), err_msg=f"drone {i}, k={k}")
+
+
+def test_new_episode_redraws_only_the_named_drones_and_is_seeded():
+    cfg = dataclasses.replace(NoiseConfig(), level_range=(0.0, 3.0), blur_kernels=(1, 3, 5, 7))
+    a = NoiseModel(cfg, 4, [0, 1, 2, 3])
+    b = NoiseModel(cfg, 4, [0, 1, 2, 3])
+    before = a.level.copy()
+    a.new_episode([2])
+    assert a.level[2] != before[2]
+    np.testing.assert_array_equal(np.delete(a.level, 2), np.delete(before, 2))
+    b.new_episode([2])
+    np.testing.assert_array_equal(a.level, b.level)  # the same seeds draw the same levels
+    np.testing.assert_array_equal(a.blur_k, b.blur_k)
+    a.reseed(2, 99)
+    b.reseed(2, 99)
+    a.new_episode([2])
+    b.new_episode([2])
+    assert a.level[2] == b.level[2]
