@@ -191,7 +191,7 @@ class NoiseModel:
         for i in np.atleast_1d(index):
             rng = self._level_rngs[i]
             self.level[i] = rng.uniform(*c.level_range)
-            if c.blur_kernels:
+            if c.blur_kernels and c.motion_blur:  # a stage switched off stays off
                 self.blur_k[i] = c.blur_kernels[int(rng.integers(len(c.blur_kernels)))]
         self._set_levels(np.atleast_1d(index))
 

@@ -378,3 +378,10 @@ def test_new_episode_redraws_only_the_named_drones_and_is_seeded():
     a.new_episode([2])
     b.new_episode([2])
     assert a.level[2] == b.level[2]
+
+
+def test_blur_randomisation_leaves_a_switched_off_blur_off():
+    cfg = dataclasses.replace(ALL_OFF, motion_blur=False, blur_kernels=(3, 5))
+    depth = np.random.default_rng(3).uniform(0, 60, (6, H, W)).astype(np.float32)
+    clean, noisy = _run(cfg, depth, 50.0)
+    np.testing.assert_array_equal(noisy, clean)
