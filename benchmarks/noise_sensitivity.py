@@ -27,7 +27,7 @@ def variants(noise) -> dict:
     """The depth-noise variants, by name, as replacements of the trained NoiseConfig, each at a fixed level
     (a run trained with noise randomisation is measured at its configured noise without the randomisation)."""
     r = dataclasses.replace
-    noise = r(noise, level_range=(1.0, 1.0), blur_kernels=())
+    noise = noise.fixed()
     return {
         "training noise": noise,
         "no salt-and-pepper": r(noise, salt_pepper=False),

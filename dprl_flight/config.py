@@ -116,6 +116,10 @@ class NoiseConfig:
     """Domain randomisation: each episode draws its motion-blur kernel length from these odd values (1 = no blur);
     empty: always motion_blur_kernel."""
 
+    def fixed(self) -> "NoiseConfig":
+        """This noise without the randomisation: what evaluations use, so that every run is scored alike."""
+        return dataclasses.replace(self, level_range=(1.0, 1.0), blur_kernels=())
+
 
 @dataclass
 class DynamicsConfig:

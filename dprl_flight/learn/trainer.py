@@ -52,6 +52,11 @@ def eval_seed(cfg: Config) -> int:
     return cfg.seed + 12345
 
 
+def eval_config(cfg: Config) -> Config:
+    """The config evaluations fly: the run's own, with its depth noise at a fixed level (no randomisation)."""
+    return dataclasses.replace(cfg, noise=cfg.noise.fixed())
+
+
 def eval_worlds(cfg: Config) -> dict[str, list]:
     """Held-out layouts (seeds never used for training) and, optionally, env 0's training layout."""
     t = cfg.train
@@ -254,7 +259,7 @@ class Trainer:
         row = {"step": self.env_steps, "wall_s": round(self.wall_s, 1), "updates": self.agent.updates}
         for name, worlds in self._eval_worlds.items():
             per_world = max(1, round(t.eval_episodes / len(worlds)))
-            m = evaluate_policy(policy, self.cfg, worlds, per_world, seed=eval_seed(self.cfg))
+            m = evaluate_policy(policy, eval_config(self.cfg), worlds, per_world, seed=eval_seed(self.cfg))
             row.update({f"{name}_{k}": v for k, v in m.items()})
         self.agent.actor.train()
         return row

@@ -4,6 +4,7 @@ config.toml, and a SIGTERM'd `dprl-train` process that checkpoints, exits 143 an
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -254,3 +255,14 @@ def test_csv_log_appended_by_a_newer_version_keeps_the_files_columns(tmp_path):
     log.close()
     assert (tmp_path / "eval.csv").read_text().splitlines() == ["step,heldout_sr", "10,0.5", "20,0.75"]
     assert (tmp_path / "fresh.csv").read_text().splitlines() == ["b,a", "1,2"]
+
+
+def test_evaluations_score_a_randomised_noise_run_at_its_fixed_noise():
+    from dprl_flight.learn.trainer import eval_config
+
+    cfg = tiny_config("noise.level_range=[0.5, 2.0]", "noise.blur_kernels=[1, 5]", "noise.gaussian_sigma=4")
+    ev = eval_config(cfg)
+    assert (ev.noise.level_range, ev.noise.blur_kernels) == ((1.0, 1.0), ())
+    assert ev.noise.gaussian_sigma == 4 and ev.noise.motion_blur_kernel == cfg.noise.motion_blur_kernel
+    assert dataclasses.replace(ev, noise=cfg.noise) == cfg  # nothing else changes
+    assert cfg.noise.level_range == (0.5, 2.0)  # the run's own config is left alone
