@@ -25,6 +25,9 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
     "fast-noisy": ("control for `fast`: the same compact critic on the actor's noisy inputs (no privileged "
                    "information), d_o from the noisy depth",
                    ["train.privileged=noisy-compact", "reward.obstacle_distance_source=depth", *_FAST]),
+    "fast-dr": ("`fast` with depth-noise domain randomisation (per episode: noise level 0.5-2x, blur 1/3/5 px), for "
+                "actors meant for a real camera: they keep their SR on clean or unblurred depth",
+                ["train.privileged=compact", *_FAST, "noise.level_range=[0.5, 2.0]", "noise.blur_kernels=[1, 3, 5]"]),
     "smoke": ("a one-minute run for tests and the demo (compact critic, 2 000 steps)",
               ["train.privileged=compact", "train.num_envs=4", "train.updates_per_step=1", "train.total_steps=2000",
                "train.learning_starts=500", "train.batch_size=64", "train.eval_interval=2000",

@@ -23,6 +23,14 @@ def test_fast_and_its_noisy_control_differ_only_in_what_the_critic_sees():
     assert noisy == fast
 
 
+def test_fast_dr_is_fast_with_randomised_depth_noise_only():
+    fast = load_config(None, [], base_overrides=preset_overrides("fast"))
+    dr = load_config(None, [], base_overrides=preset_overrides("fast-dr"))
+    assert (dr.noise.level_range, dr.noise.blur_kernels) == ((0.5, 2.0), (1, 3, 5))
+    dr.noise.level_range, dr.noise.blur_kernels = (1.0, 1.0), ()
+    assert dr == fast
+
+
 def test_the_paper_2x2_and_the_action_ablation():
     cfgs = {n: load_config(None, [], base_overrides=preset_overrides(n))
             for n in ("dprl", "privileged-rl", "distributed-rl", "td3", "action3d")}
