@@ -232,15 +232,17 @@ class Trainer:
         return path
 
     def _keep_if_best(self, row: dict) -> None:
-        """best.pt <- this state when its evaluation beats the best so far (held-out SR, then AER)."""
-        which = "heldout" if "heldout_sr" in row else "train"
+        """best.pt <- this state when its evaluation beats the best so far (SR, then AER). Chosen on the training
+        world where it is evaluated, so that the held-out SR of best.pt stays an unbiased figure (the held-out
+        worlds are the test set); on the held-out worlds otherwise."""
+        which = "train" if "train_sr" in row else "heldout"
         sr, aer = row.get(f"{which}_sr"), row.get(f"{which}_aer")
         if sr is None or not math.isfinite(sr):
             return
         aer = aer if aer is not None and math.isfinite(aer) else None
         key = lambda b: (b["sr"], -math.inf if b["aer"] is None else b["aer"])
         candidate = {"step": self.env_steps, "sr": sr, "aer": aer, "on": which}
-        if self.best is None or key(candidate) > key(self.best):
+        if self.best is None or self.best["on"] != which or key(candidate) > key(self.best):
             self.best = candidate
             self.save_checkpoint(self.out / "best.pt")
 

@@ -209,10 +209,17 @@ def test_best_pt_follows_the_best_evaluation_and_survives_a_resume(tmp_path):
     for step, sr, aer, kept in [(100, 0.5, 10.0, 100), (200, 0.4, 50.0, 100), (300, 0.5, 20.0, 300),
                                 (400, float("nan"), 99.0, 300), (500, 0.5, float("nan"), 300), (600, 0.9, 1.0, 600)]:
         tr.env_steps = step
-        tr._keep_if_best({"heldout_sr": sr, "heldout_aer": aer, "train_sr": 1.0})
+        # chosen on the training world; the held-out SR (here the opposite ranking) plays no part
+        tr._keep_if_best({"train_sr": sr, "train_aer": aer, "heldout_sr": 1.0 - sr if sr == sr else 1.0})
         assert saved_step() == kept, step
-    assert tr.best == {"step": 600, "sr": 0.9, "aer": 1.0, "on": "heldout"}
+    assert tr.best == {"step": 600, "sr": 0.9, "aer": 1.0, "on": "train"}
     assert not (out / "best.pt.tmp").exists()
+    tr.env_steps = 700  # a run without a training-world evaluation chooses on the held-out worlds
+    tr._keep_if_best({"heldout_sr": 0.2, "heldout_aer": 0.0})
+    assert tr.best == {"step": 700, "sr": 0.2, "aer": 0.0, "on": "heldout"} and saved_step() == 700
+    tr.env_steps = 800
+    tr._keep_if_best({"heldout_sr": 0.1, "heldout_aer": 5.0})
+    assert saved_step() == 700
     tr.save_checkpoint()
     again = Trainer(tiny_config(*SHORT), out, resume=True, progress=False)
     assert again.best == tr.best
