@@ -4,7 +4,8 @@
 
 A run folder with seed*/ subfolders is summarised per seed and as the mean over seeds. "Time to target" is the
 first evaluation whose held-out SR reaches the target: its env steps and its wall-clock (training + evaluation time,
-as the trainer records it).
+as the trainer records it). "Picked on train" is the evaluation with the best training-world SR and the held-out SR
+there: the checkpoint one would keep without peeking at the held-out worlds.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ def summarize_seed(path: Path, target: float, at_steps: list[int], which: str = 
     best = max(rows, key=lambda r: (r[sr], r[f"{which}_aer"]))
     hit = next((r for r in rows if r[sr] >= target), None)
     at = {int(s): next((round(r[sr], 3) for r in rows if int(r["step"]) == s), None) for s in at_steps}
-    return {"run": str(path), "evaluations": len(rows), "last_step": int(rows[-1]["step"]),
+    out = {"run": str(path), "evaluations": len(rows), "last_step": int(rows[-1]["step"]),
             "final_sr": round(rows[-1][sr], 3), "final_train_sr": round(rows[-1]["train_sr"], 3)
             if "train_sr" in rows[-1] else None,
             "best_sr": round(best[sr], 3), "best_step": int(best["step"]),
@@ -41,6 +42,13 @@ def summarize_seed(path: Path, target: float, at_steps: list[int], which: str = 
             f"first_step_sr_ge_{target}": int(hit["step"]) if hit else None,
             f"wall_min_to_sr_ge_{target}": round(hit["wall_s"] / 60, 1) if hit else None,
             "sr_at_steps": at, "wall_min_total": round(rows[-1]["wall_s"] / 60, 1)}
+    if "train_sr" in rows[0]:
+        # best.pt is chosen on the held-out worlds, so its held-out SR is optimistic; choosing on the training world
+        # instead and reading the held-out SR there is an unbiased figure for "the checkpoint one would keep"
+        pick = max(rows, key=lambda r: (r["train_sr"], r["train_aer"]))
+        out.update({"picked_on_train_step": int(pick["step"]), "picked_on_train_train_sr": round(pick["train_sr"], 3),
+                    "picked_on_train_heldout_sr": round(pick[sr], 3)})
+    return out
 
 
 def main(argv=None) -> int:
@@ -59,7 +67,9 @@ def main(argv=None) -> int:
             vals = [x["sr_at_steps"][s] for x in per]
             at_mean[s] = round(sum(vals) / len(vals), 3) if all(v is not None for v in vals) else None
         out[run.name] = {"seeds": per, "mean_final_sr": mean("final_sr"), "mean_best_sr": mean("best_sr"),
-                         "mean_sr_at_steps": at_mean,
+                         "mean_sr_at_steps": at_mean, "mean_picked_on_train_heldout_sr":
+                             mean("picked_on_train_heldout_sr") if all("picked_on_train_heldout_sr" in s for s in per)
+                             else None,
                          "seeds_reaching_target": sum(s[f"first_step_sr_ge_{args.target}"] is not None for s in per)}
     print(json.dumps(out, indent=2))
     return 0
