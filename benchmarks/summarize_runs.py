@@ -43,8 +43,8 @@ def summarize_seed(path: Path, target: float, at_steps: list[int], which: str = 
             f"wall_min_to_sr_ge_{target}": round(hit["wall_s"] / 60, 1) if hit else None,
             "sr_at_steps": at, "wall_min_total": round(rows[-1]["wall_s"] / 60, 1)}
     if "train_sr" in rows[0]:
-        # best.pt is chosen on the held-out worlds, so its held-out SR is optimistic; choosing on the training world
-        # instead and reading the held-out SR there is an unbiased figure for "the checkpoint one would keep"
+        # the best held-out SR above is picked on the held-out worlds themselves, so it is optimistic; picking on the
+        # training world (as best.pt now is) and reading the held-out SR there is the unbiased figure
         pick = max(rows, key=lambda r: (r["train_sr"], r["train_aer"]))
         out.update({"picked_on_train_step": int(pick["step"]), "picked_on_train_train_sr": round(pick["train_sr"], 3),
                     "picked_on_train_heldout_sr": round(pick[sr], 3)})
