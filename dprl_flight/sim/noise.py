@@ -167,7 +167,7 @@ class NoiseModel:
         self.table = normal_quantile_table()
         self.states = np.stack([seed_state(s) for s in seeds]) if num else np.zeros((0, 1), np.uint64)
         self.randomized = cfg.level_range != (1.0, 1.0) or len(cfg.blur_kernels) > 0
-        self.level = np.ones(num)  # this episode's noise level per drone (1 without randomisation)
+        self.level = np.ones(num, np.float32)  # this episode's noise level per drone (1 without randomisation)
         self.blur_k = np.full(num, cfg.motion_blur_kernel if cfg.motion_blur else 1, np.int64)
         self._sp_log1m = np.zeros(num)
         self._g_sigma = np.zeros(num, np.float32)
@@ -219,6 +219,6 @@ class NoiseModel:
         index = np.arange(self.num) if index is None else np.ascontiguousarray(index, dtype=np.int64)
         z = np.empty(clean_state.shape, dtype=np.float32)
         standard_normal_kernel(self.states, index, self.table, z)
-        sigma = np.float32(c.state_sigma) * self.level[index, None].astype(np.float32)
+        sigma = np.float32(c.state_sigma) * self.level[index, None]  # float32 already: no per-step cast
         noise = np.clip(sigma * z, -c.state_clip, c.state_clip)
         return np.clip(clean_state + noise, -1.0, 1.0).astype(np.float32)
