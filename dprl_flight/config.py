@@ -258,6 +258,10 @@ class TrainConfig:
     """Adam learning rate of actor and critics."""
     tau: float = 0.005
     """Soft target update coefficient."""
+    actor_ema: float = 0.0
+    """Polyak rate of a slowly averaged copy of the actor, updated with every actor update (0: none). Evaluations
+    then also score the averaged actor (eval.csv columns `ema_*`): TD3's deterministic SR swings 10-20 points
+    between evaluations, and a weight average over ~1/actor_ema actor updates smooths what gets scored."""
     policy_delay: int = 2
     """Actor and target updates every `policy_delay` critic updates."""
     exploration_noise: float = 0.1
@@ -476,6 +480,7 @@ def _check_values(cfg: Config) -> None:
     need(0 < t.gamma <= 1, "train.gamma", "must be in (0, 1]")
     need(1 <= t.n_step <= 20, "train.n_step", "must be in [1, 20]")
     need(0 < t.tau <= 1, "train.tau", "must be in (0, 1]")
+    need(0 <= t.actor_ema < 1, "train.actor_ema", "must be in [0, 1) (0: no averaged actor)")
     need(t.learning_rate > 0 and t.updates_per_step > 0, "train.learning_rate/updates_per_step", "must be positive")
     need(min(t.exploration_noise, t.target_noise, t.target_noise_clip) >= 0, "train.*_noise", "must be >= 0")
     need(len(t.curriculum_levels) >= 1 and all(n >= 0 for n in t.curriculum_levels), "train.curriculum_levels",

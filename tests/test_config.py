@@ -417,3 +417,9 @@ def test_bad_noise_randomisation_names_the_field(override, key):
 def test_noise_randomisation_override_reads_lists():
     cfg = load_config(overrides=["noise.level_range=[0.5, 2]", "noise.blur_kernels=[1, 3, 5]"])
     assert cfg.noise.level_range == (0.5, 2.0) and cfg.noise.blur_kernels == (1, 3, 5)
+
+
+@pytest.mark.parametrize("value", ["1.0", "-0.1"])
+def test_bad_actor_average_rate_names_the_field(value):
+    with pytest.raises(ConfigError, match=r"train\.actor_ema"):
+        load_config(overrides=[f"train.actor_ema={value}"])

@@ -92,7 +92,10 @@ class TD3:
         # vectorised path (about 2x faster here); the online actor stays NCHW, faster for forward+backward in bf16.
         self.actor_target = copy.deepcopy(self.actor).eval().to(memory_format=torch.channels_last)
         self.critic_target = copy.deepcopy(self.critic).eval()
-        for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
+        # the averaged actor only ever runs forward (evaluation), like the target actor
+        self.actor_ema = copy.deepcopy(self.actor).eval() if t.actor_ema > 0 else None
+        frozen = [self.actor_target, self.critic_target] + ([self.actor_ema] if self.actor_ema is not None else [])
+        for p in (p for net in frozen for p in net.parameters()):
             p.requires_grad_(False)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=t.learning_rate)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=t.learning_rate)
@@ -152,6 +155,8 @@ class TD3:
             self.actor_opt.step()
             soft_update(self.actor_target, self.actor, t.tau)
             soft_update(self.critic_target, self.critic, t.tau)
+            if self.actor_ema is not None:
+                soft_update(self.actor_ema, self.actor, t.actor_ema)
             out["actor_loss"] = actor_loss.item()
         self.last.update(out)
         return out
@@ -159,12 +164,15 @@ class TD3:
     # --------------------------------------------------------------------------------------- checkpoints
 
     def state_dict(self) -> dict:
-        return {
+        state = {
             "actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
             "actor_target": self.actor_target.state_dict(), "critic_target": self.critic_target.state_dict(),
             "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
             "updates": self.updates,
         }
+        if self.actor_ema is not None:
+            state["actor_ema"] = self.actor_ema.state_dict()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         self.actor.load_state_dict(state["actor"])
@@ -174,6 +182,9 @@ class TD3:
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.updates = int(state["updates"])
+        if self.actor_ema is not None:
+            # a checkpoint written before the average was switched on starts it from the current actor
+            self.actor_ema.load_state_dict(state.get("actor_ema", state["actor"]))
 
     def actor_weights(self) -> dict:
         """CPU copy of the actor's weights, for collectors."""

@@ -34,7 +34,7 @@ from dprl_flight.eval.metrics import evaluate_policy
 from dprl_flight.learn.buffer import ReplayBuffer
 from dprl_flight.learn.collectors import make_collector
 from dprl_flight.learn.features import buffer_fields
-from dprl_flight.learn.td3 import TD3
+from dprl_flight.learn.td3 import TD3, policy_actions
 from dprl_flight.observation import action_dim
 from dprl_flight.sim.world import generate_worlds
 
@@ -256,14 +256,19 @@ class Trainer:
         self.stop_signal = signum
 
     def evaluate(self) -> dict:
+        """Scores the actor (columns heldout_*, train_*) and, when there is one, the averaged actor (ema_*) on the
+        same worlds, goals and noise draws."""
         t = self.cfg.train
-        policy = lambda obs, priv: self.agent.act(obs["depth"], obs["state"])
-        row = {"step": self.env_steps, "wall_s": round(self.wall_s, 1), "updates": self.agent.updates}
-        for name, worlds in self._eval_worlds.items():
-            per_world = max(1, round(t.eval_episodes / len(worlds)))
-            m = evaluate_policy(policy, eval_config(self.cfg), worlds, per_world, seed=eval_seed(self.cfg))
-            row.update({f"{name}_{k}": v for k, v in m.items()})
-        self.agent.actor.train()
+        a = self.agent
+        actors = {"": a.actor} | ({"ema_": a.actor_ema} if a.actor_ema is not None else {})
+        row = {"step": self.env_steps, "wall_s": round(self.wall_s, 1), "updates": a.updates}
+        for prefix, actor in actors.items():
+            policy = lambda obs, priv, actor=actor: policy_actions(actor, obs["depth"], obs["state"], a.scale)
+            for name, worlds in self._eval_worlds.items():
+                per_world = max(1, round(t.eval_episodes / len(worlds)))
+                m = evaluate_policy(policy, eval_config(self.cfg), worlds, per_world, seed=eval_seed(self.cfg))
+                row.update({f"{prefix}{name}_{k}": v for k, v in m.items()})
+        a.actor.train()
         return row
 
     def run(self) -> dict:
@@ -368,4 +373,7 @@ def _eval_line(row: dict) -> str:
             parts.append(f"{name}: SR {row[f'{name}_sr']:.1%} ASSE {row[f'{name}_asse']:.0f} "
                          f"AER {row[f'{name}_aer']:.1f} clearance {row.get(f'{name}_clearance', float('nan')):.2f} m "
                          f"({row[f'{name}_episodes']} ep)")
+    averaged = [f"{name} SR {row[f'ema_{name}_sr']:.1%}" for name in ("heldout", "train") if f"ema_{name}_sr" in row]
+    if averaged:
+        parts.append("averaged actor: " + ", ".join(averaged))
     return " | ".join(parts)

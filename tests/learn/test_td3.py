@@ -191,3 +191,43 @@ def test_target_networks_stay_in_eval_mode_and_soft_update_copies_batchnorm_buff
     running_mean = [k for k in _bn_buffers(agent.actor) if k.endswith("running_mean")]
     assert running_mean and torch.equal(agent.actor_target.state_dict()[running_mean[0]],
                                         agent.actor.state_dict()[running_mean[0]])
+
+
+# ---------------------------------------------------------------------------------------- averaged actor
+
+
+def test_averaged_actor_follows_the_actor_at_its_own_rate_and_survives_a_checkpoint():
+    cfg = tiny_config("train.actor_ema=0.25")
+    torch.manual_seed(0)
+    agent = TD3(cfg)
+    assert TD3(tiny_config()).actor_ema is None  # off by default
+    batch = hand_batch(cfg, n=16)
+    before = {k: v.clone() for k, v in agent.actor_ema.state_dict().items()}
+    torch.manual_seed(1)  # the target smoothing noise, drawn alike in the run without an average below
+    agent.update(batch)  # critic only: the average does not move
+    assert all(torch.equal(v, before[k]) for k, v in agent.actor_ema.state_dict().items())
+    agent.update(batch)  # actor update, then the average takes a quarter step towards it
+    online = dict(agent.actor.named_parameters())
+    for name, p in agent.actor_ema.named_parameters():
+        torch.testing.assert_close(p, 0.75 * before[name] + 0.25 * online[name].detach(), rtol=1e-5, atol=1e-7)
+        assert not p.requires_grad
+    assert not agent.actor_ema.training
+    assert any(not torch.equal(p, online[n]) for n, p in agent.actor_ema.named_parameters())
+
+    # the average only reads the actor: the same updates without it leave the very same networks
+    torch.manual_seed(0)
+    plain = TD3(tiny_config())
+    torch.manual_seed(1)
+    plain.update(batch)
+    plain.update(batch)
+    for net, ref in ((agent.actor, plain.actor), (agent.critic, plain.critic), (agent.actor_target, plain.actor_target)):
+        assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), ref.state_dict().values()))
+
+    state = agent.state_dict()
+    restored = TD3(cfg)
+    restored.load_state_dict(state)
+    assert all(torch.equal(v, state["actor_ema"][k]) for k, v in restored.actor_ema.state_dict().items())
+    # a checkpoint from before the average was switched on: the average starts from the saved actor
+    del state["actor_ema"]
+    restored.load_state_dict(state)
+    assert all(torch.equal(v, state["actor"][k]) for k, v in restored.actor_ema.state_dict().items())

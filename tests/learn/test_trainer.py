@@ -273,3 +273,27 @@ def test_evaluations_score_a_randomised_noise_run_at_its_fixed_noise():
     assert ev.noise.gaussian_sigma == 4 and ev.noise.motion_blur_kernel == cfg.noise.motion_blur_kernel
     assert dataclasses.replace(ev, noise=cfg.noise) == cfg  # nothing else changes
     assert cfg.noise.level_range == (0.5, 2.0)  # the run's own config is left alone
+
+
+def test_averaged_actor_is_scored_beside_the_actor_on_the_same_episodes(tmp_path):
+    from dprl_flight.eval.metrics import evaluate_policy
+    from dprl_flight.learn.td3 import TD3, policy_actions
+    from dprl_flight.learn.trainer import eval_config, eval_seed, eval_worlds
+
+    cfg = tiny_config("train.eval_episodes=4", "train.total_steps=800", "train.eval_interval=800",
+                      "train.actor_ema=0.01")
+    Trainer(cfg, tmp_path / "ema", progress=False).run()
+    row = _rows(tmp_path / "ema" / "eval.csv")[-1]
+    assert {"heldout_sr", "ema_heldout_sr", "ema_heldout_aer"} <= set(row)
+    # the ema_ columns are the averaged weights of the checkpoint, flown on the evaluation's worlds and seed
+    agent = TD3(cfg)
+    agent.load_state_dict(torch.load(tmp_path / "ema" / "checkpoint.pt", weights_only=False)["agent"])
+    worlds = eval_worlds(cfg)["heldout"]
+    fly = lambda actor: evaluate_policy(lambda obs, priv: policy_actions(actor, obs["depth"], obs["state"],
+                                                                         agent.scale),
+                                        eval_config(cfg), worlds, max(1, round(4 / len(worlds))), seed=eval_seed(cfg))
+    averaged, online = fly(agent.actor_ema), fly(agent.actor)
+    assert averaged["sr"] == pytest.approx(float(row["ema_heldout_sr"]))
+    assert averaged["aer"] == pytest.approx(float(row["ema_heldout_aer"]))
+    assert online["aer"] == pytest.approx(float(row["heldout_aer"]))
+    assert averaged["aer"] != pytest.approx(online["aer"])  # two different policies were scored
