@@ -256,6 +256,9 @@ class TrainConfig:
     back faster). Stops at episode ends; a truncated episode bootstraps from its final observation."""
     learning_rate: float = 3e-4
     """Adam learning rate of actor and critics."""
+    learning_rate_final: float = 1.0
+    """Fraction of `learning_rate` reached at `total_steps`, linearly in env steps from `learning_starts` (1: a
+    constant rate, as in TD3). Below 1 the policy moves less late in the run, where the deterministic SR swings."""
     tau: float = 0.005
     """Soft target update coefficient."""
     actor_ema: float = 0.0
@@ -480,6 +483,7 @@ def _check_values(cfg: Config) -> None:
     need(0 < t.gamma <= 1, "train.gamma", "must be in (0, 1]")
     need(1 <= t.n_step <= 20, "train.n_step", "must be in [1, 20]")
     need(0 < t.tau <= 1, "train.tau", "must be in (0, 1]")
+    need(0 < t.learning_rate_final <= 1, "train.learning_rate_final", "must be in (0, 1] (1: a constant rate)")
     need(0 <= t.actor_ema < 1, "train.actor_ema", "must be in [0, 1) (0: no averaged actor)")
     need(t.learning_rate > 0 and t.updates_per_step > 0, "train.learning_rate/updates_per_step", "must be positive")
     need(min(t.exploration_noise, t.target_noise, t.target_noise_clip) >= 0, "train.*_noise", "must be >= 0")

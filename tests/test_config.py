@@ -423,3 +423,9 @@ def test_noise_randomisation_override_reads_lists():
 def test_bad_actor_average_rate_names_the_field(value):
     with pytest.raises(ConfigError, match=r"train\.actor_ema"):
         load_config(overrides=[f"train.actor_ema={value}"])
+
+
+@pytest.mark.parametrize("value", ["0", "1.5"])
+def test_bad_final_learning_rate_fraction_names_the_field(value):
+    with pytest.raises(ConfigError, match=r"train\.learning_rate_final"):
+        load_config(overrides=[f"train.learning_rate_final={value}"])

@@ -115,6 +115,19 @@ class TD3:
 
     # ------------------------------------------------------------------------------------------ learning
 
+    def learning_rate_at(self, env_steps: int) -> float:
+        """The scheduled rate: `learning_rate` until `learning_starts`, then linear to learning_rate *
+        learning_rate_final at `total_steps` (and held there if a run is continued past it)."""
+        t = self.cfg.train
+        span = max(t.total_steps - t.learning_starts, 1)
+        done = min(max(env_steps - t.learning_starts, 0) / span, 1.0)
+        return t.learning_rate * (1.0 - done * (1.0 - t.learning_rate_final))
+
+    def set_learning_rate(self, lr: float) -> None:
+        for opt in (self.actor_opt, self.critic_opt):
+            for group in opt.param_groups:
+                group["lr"] = lr
+
     def update(self, batch: dict) -> dict:
         """One TD3 update from a buffer sample (numpy); returns scalar diagnostics."""
         t = self.cfg.train

@@ -303,6 +303,8 @@ class Trainer:
                 self.episodes += len(got.episodes)
                 self.recent.extend(got.episodes)
                 if learning and len(self.buffer) >= t.batch_size:
+                    if t.learning_rate_final != 1.0:
+                        self.agent.set_learning_rate(self.agent.learning_rate_at(self.env_steps))
                     owed += got.transitions / t.num_envs * t.updates_per_step
                     while owed >= 1.0:
                         self.agent.update(self.buffer.sample(t.batch_size, t.n_step, t.gamma))
@@ -317,7 +319,8 @@ class Trainer:
                            "updates_per_s": round((self.agent.updates - speed_mark[2]) / dt, 2),
                            "episodes": self.episodes, **self._recent_stats(),
                            **{k: self.agent.last.get(k, float("nan")) for k in ("critic_loss", "actor_loss", "q")},
-                           "curriculum_level": getattr(collector, "level", None)}
+                           "curriculum_level": getattr(collector, "level", None),
+                           "learning_rate": self.agent.actor_opt.param_groups[0]["lr"]}
                     speed_mark = (now, self.env_steps, self.agent.updates)
                     logger.row("progress", row, self.env_steps)
                     if bar is not None:

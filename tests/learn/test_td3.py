@@ -231,3 +231,16 @@ def test_averaged_actor_follows_the_actor_at_its_own_rate_and_survives_a_checkpo
     del state["actor_ema"]
     restored.load_state_dict(state)
     assert all(torch.equal(v, state["actor"][k]) for k, v in restored.actor_ema.state_dict().items())
+
+
+def test_learning_rate_schedule_is_linear_from_learning_starts_to_total_steps():
+    cfg = tiny_config("train.learning_rate=1e-3", "train.learning_rate_final=0.1", "train.learning_starts=400",
+                      "train.total_steps=2400")
+    agent = TD3(cfg)
+    at = agent.learning_rate_at
+    assert at(0) == at(400) == pytest.approx(1e-3)
+    assert at(1400) == pytest.approx(0.55e-3)  # half way: 1 - 0.5 * 0.9
+    assert at(2400) == at(10_000) == pytest.approx(1e-4)  # held at the final rate past total_steps
+    agent.set_learning_rate(at(1400))
+    assert {g["lr"] for opt in (agent.actor_opt, agent.critic_opt) for g in opt.param_groups} == {at(1400)}
+    assert TD3(tiny_config()).learning_rate_at(2400) == pytest.approx(3e-4)  # constant by default

@@ -297,3 +297,16 @@ def test_averaged_actor_is_scored_beside_the_actor_on_the_same_episodes(tmp_path
     assert averaged["aer"] == pytest.approx(float(row["ema_heldout_aer"]))
     assert online["aer"] == pytest.approx(float(row["heldout_aer"]))
     assert averaged["aer"] != pytest.approx(online["aer"])  # two different policies were scored
+
+
+def test_scheduled_learning_rate_reaches_its_final_value_and_is_logged(tmp_path):
+    out = tmp_path / "run"
+    cfg = tiny_config("train.total_steps=800", "train.learning_rate_final=0.25", "train.eval_interval=100000",
+                      "train.log_interval=100")
+    tr = Trainer(cfg, out, progress=False)
+    tr.run()
+    lr = [float(r["learning_rate"]) for r in _rows(out / "progress.csv")]
+    assert lr[0] == pytest.approx(3e-4) and all(b <= a for a, b in zip(lr, lr[1:]))
+    # the last updates (after the collection that reached step 800) ran at the final rate
+    assert tr.agent.actor_opt.param_groups[0]["lr"] == lr[-1] == pytest.approx(0.25 * 3e-4)
+    assert len(set(lr)) > 2  # and it got there in steps, not at once
