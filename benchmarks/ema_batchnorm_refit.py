@@ -1,0 +1,91 @@
+"""Is the averaged actor (train.actor_ema) poor because of its BatchNorm statistics? Flies, on a run's held-out
+worlds, the actor, the averaged actor as saved (normalising with the online actor's running statistics, copied at
+each soft update), and the averaged actor with its statistics re-estimated on observations of the training layout
+(flown by the actor; never the held-out test worlds).
+
+    python benchmarks/ema_batchnorm_refit.py runs/fast-ema/seed0/checkpoint.pt [...] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+from pathlib import Path
+
+import numba
+import numpy as np
+import torch
+
+from dprl_flight.config import Config, from_dict
+from dprl_flight.eval.metrics import evaluate_policy
+from dprl_flight.learn.td3 import TD3, policy_actions, to_tensors
+from dprl_flight.learn.trainer import CheckpointError, eval_config, eval_seed, eval_worlds, load_checkpoint
+
+
+@torch.no_grad()
+def refit_batchnorm(actor: torch.nn.Module, depth: np.ndarray, state: np.ndarray, batch: int = 128):
+    """A copy of `actor` whose BatchNorm running statistics are the plain average over these observations."""
+    fitted = copy.deepcopy(actor)
+    for m in fitted.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.reset_running_stats()
+            m.momentum = None  # cumulative average instead of an exponential one
+    fitted.train()
+    for i in range(0, len(depth), batch):
+        x = to_tensors({"depth": depth[i:i + batch], "state": state[i:i + batch]}, "cpu")
+        fitted.normalized(x["depth"], x["state"])
+    return fitted.eval()
+
+
+def measure(path: str, episodes: int) -> dict:
+    state = load_checkpoint(Path(path))
+    cfg = from_dict(Config, state["config"]).validate()
+    if not cfg.train.actor_ema:
+        raise CheckpointError(f"{path}: this run has no averaged actor (train.actor_ema = 0)")
+    agent = TD3(cfg)
+    agent.load_state_dict(state["agent"])
+    ev, worlds = eval_config(cfg), eval_worlds(cfg)
+    seen = []
+
+    def flown_by_the_actor(obs, priv):
+        seen.append((obs["depth"].copy(), obs["state"].copy()))
+        return policy_actions(agent.actor, obs["depth"], obs["state"], agent.scale)
+
+    evaluate_policy(flown_by_the_actor, ev, worlds["train"], 10, seed=eval_seed(cfg) + 1)
+    depth, vec = np.concatenate([d for d, _ in seen]), np.concatenate([s for _, s in seen])
+    actors = {"actor": agent.actor, "averaged": agent.actor_ema,
+              "averaged_refit": refit_batchnorm(agent.actor_ema, depth, vec)}
+    out = {"refit_observations": len(depth)}
+    for name, net in actors.items():
+        m = evaluate_policy(lambda o, p, net=net: policy_actions(net, o["depth"], o["state"], agent.scale), ev,
+                            worlds["heldout"], episodes, seed=eval_seed(cfg))
+        out[f"{name}_heldout_sr"] = m["sr"]
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoints", nargs="+")
+    ap.add_argument("--episodes", type=int, default=10, help="episodes per held-out world (default 10)")
+    ap.add_argument("--json", help="write the figures here")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    numba.set_num_threads(1)  # as the trainer: numba's and torch's thread pools fight over 2 cores otherwise
+    results = {}
+    for path in args.checkpoints:
+        try:
+            results[path] = measure(path, args.episodes)
+        except CheckpointError as exc:
+            print(f"ema_batchnorm_refit: {exc}", file=sys.stderr)
+            return 2
+        print(path, results[path], flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
