@@ -258,13 +258,15 @@ class TrainConfig:
     """Adam learning rate of actor and critics."""
     learning_rate_final: float = 1.0
     """Fraction of `learning_rate` reached at `total_steps`, linearly in env steps from `learning_starts` (1: a
-    constant rate, as in TD3). Below 1 the policy moves less late in the run, where the deterministic SR swings."""
+    constant rate, as in TD3). Below 1 the policy moves less late in the run, where the deterministic SR swings
+    (measured at 0.1 on 3 seeds: no steadier)."""
     tau: float = 0.005
     """Soft target update coefficient."""
     actor_ema: float = 0.0
     """Polyak rate of a slowly averaged copy of the actor, updated with every actor update (0: none). Evaluations
     then also score the averaged actor (eval.csv columns `ema_*`): TD3's deterministic SR swings 10-20 points
-    between evaluations, and a weight average over ~1/actor_ema actor updates smooths what gets scored."""
+    between evaluations, and a weight average over ~1/actor_ema actor updates is the usual remedy. Measured: worse,
+    because it normalises with the actor's copied BatchNorm statistics (benchmarks/ema_batchnorm_refit.py)."""
     policy_delay: int = 2
     """Actor and target updates every `policy_delay` critic updates."""
     exploration_noise: float = 0.1
