@@ -6,7 +6,8 @@ A run folder holds:
     eval.csv           every `eval_interval` env steps: SR / ASSE / AER on held-out worlds (and the training world)
     tb/                the same scalars for TensorBoard
     checkpoint.pt      written atomically every `checkpoint_interval` env steps, at the end, and on SIGINT/SIGTERM
-    best.pt            the checkpoint at the evaluation with the best held-out SR so far (ties: the higher AER);
+    best.pt            the checkpoint at the evaluation with the best training-world SR so far (held-out SR when
+                       the training world is not evaluated; ties: the higher AER);
                        TD3's deterministic SR swings between evaluations, so this is the one to export
     buffer.npz         the replay buffer, only with train.save_buffer (otherwise a resumed run refills it with
                        `learning_starts` transitions from the current policy before updating again)
