@@ -9,6 +9,7 @@ each soft update), and the averaged actor with its statistics re-estimated on ob
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import copy
 import json
 import sys
@@ -46,7 +47,9 @@ def measure(path: str, episodes: int) -> dict:
         raise CheckpointError(f"{path}: this run has no averaged actor (train.actor_ema = 0)")
     agent = TD3(cfg)
     agent.load_state_dict(state["agent"])
-    ev, worlds = eval_config(cfg), eval_worlds(cfg)
+    # the refit flies the training layout, also for a run that did not evaluate it
+    with_train_world = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, eval_train_world=True))
+    ev, worlds = eval_config(cfg), eval_worlds(with_train_world)
     seen = []
 
     def flown_by_the_actor(obs, priv):
