@@ -269,7 +269,6 @@ class Trainer:
                 per_world = max(1, round(t.eval_episodes / len(worlds)))
                 m = evaluate_policy(policy, eval_config(self.cfg), worlds, per_world, seed=eval_seed(self.cfg))
                 row.update({f"{prefix}{name}_{k}": v for k, v in m.items()})
-        a.actor.train()
         return row
 
     def run(self) -> dict:
