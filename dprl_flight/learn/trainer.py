@@ -303,8 +303,7 @@ class Trainer:
                 self.episodes += len(got.episodes)
                 self.recent.extend(got.episodes)
                 if learning and len(self.buffer) >= t.batch_size:
-                    if t.learning_rate_final != 1.0:
-                        self.agent.set_learning_rate(self.agent.learning_rate_at(self.env_steps))
+                    self.agent.set_learning_rate(self.agent.learning_rate_at(self.env_steps))
                     owed += got.transitions / t.num_envs * t.updates_per_step
                     while owed >= 1.0:
                         self.agent.update(self.buffer.sample(t.batch_size, t.n_step, t.gamma))
