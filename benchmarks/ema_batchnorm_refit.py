@@ -1,7 +1,8 @@
 """Is the averaged actor (train.actor_ema) poor because of its BatchNorm statistics? Flies, on a run's held-out
-worlds, the actor, the averaged actor as saved (normalising with the online actor's running statistics, copied at
-each soft update), and the averaged actor with its statistics re-estimated on observations of the training layout
-(flown by the actor; never the held-out test worlds).
+worlds, the actor, the averaged actor as saved, and the averaged actor with its statistics re-estimated on
+observations of the training layout (flown by the actor; never the held-out test worlds). "As saved" is the online
+actor's statistics, copied at each soft update, for runs before the trainer re-estimated them itself (on a sample of
+the replay buffer before each evaluation, train.actor_ema_refit); for later runs it is that re-estimate.
 
     python benchmarks/ema_batchnorm_refit.py runs/fast-ema/seed0/checkpoint.pt [...] [--json out.json]
 """
@@ -21,23 +22,8 @@ import torch
 
 from dprl_flight.config import Config, from_dict
 from dprl_flight.eval.metrics import evaluate_policy
-from dprl_flight.learn.td3 import TD3, policy_actions, to_tensors
+from dprl_flight.learn.td3 import TD3, policy_actions, refit_batchnorm
 from dprl_flight.learn.trainer import CheckpointError, eval_config, eval_seed, eval_worlds, load_checkpoint
-
-
-@torch.no_grad()
-def refit_batchnorm(actor: torch.nn.Module, depth: np.ndarray, state: np.ndarray, batch: int = 128):
-    """A copy of `actor` whose BatchNorm running statistics are the plain average over these observations."""
-    fitted = copy.deepcopy(actor)
-    for m in fitted.modules():
-        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-            m.reset_running_stats()
-            m.momentum = None  # cumulative average instead of an exponential one
-    fitted.train()
-    for i in range(0, len(depth), batch):
-        x = to_tensors({"depth": depth[i:i + batch], "state": state[i:i + batch]}, "cpu")
-        fitted.normalized(x["depth"], x["state"])
-    return fitted.eval()
 
 
 def measure(path: str, episodes: int) -> dict:
@@ -59,7 +45,7 @@ def measure(path: str, episodes: int) -> dict:
     evaluate_policy(flown_by_the_actor, ev, worlds["train"], 10, seed=eval_seed(cfg) + 1)
     depth, vec = np.concatenate([d for d, _ in seen]), np.concatenate([s for _, s in seen])
     actors = {"actor": agent.actor, "averaged": agent.actor_ema,
-              "averaged_refit": refit_batchnorm(agent.actor_ema, depth, vec)}
+              "averaged_refit": refit_batchnorm(copy.deepcopy(agent.actor_ema), depth, vec)}
     out = {"refit_observations": len(depth)}
     for name, net in actors.items():
         m = evaluate_policy(lambda o, p, net=net: policy_actions(net, o["depth"], o["state"], agent.scale), ev,

@@ -265,8 +265,12 @@ class TrainConfig:
     actor_ema: float = 0.0
     """Polyak rate of a slowly averaged copy of the actor, updated with every actor update (0: none). Evaluations
     then also score the averaged actor (eval.csv columns `ema_*`): TD3's deterministic SR swings 10-20 points
-    between evaluations, and a weight average over ~1/actor_ema actor updates is the usual remedy. Measured: worse,
-    because it normalises with the actor's copied BatchNorm statistics (benchmarks/ema_batchnorm_refit.py)."""
+    between evaluations, and a weight average over ~1/actor_ema actor updates is the usual remedy. Its BatchNorm
+    statistics are its own, re-estimated before each evaluation (`actor_ema_refit`): with the online actor's copied
+    statistics it measured worse than the actor (benchmarks/ema_batchnorm_refit.py)."""
+    actor_ema_refit: int = 20000
+    """Replay-buffer observations (a uniform sample) on which the averaged actor's BatchNorm statistics are
+    re-estimated before each evaluation; checkpoints hold the statistics of the latest one."""
     policy_delay: int = 2
     """Actor and target updates every `policy_delay` critic updates."""
     exploration_noise: float = 0.1
@@ -487,6 +491,7 @@ def _check_values(cfg: Config) -> None:
     need(0 < t.tau <= 1, "train.tau", "must be in (0, 1]")
     need(0 < t.learning_rate_final <= 1, "train.learning_rate_final", "must be in (0, 1] (1: a constant rate)")
     need(0 <= t.actor_ema < 1, "train.actor_ema", "must be in [0, 1) (0: no averaged actor)")
+    need(t.actor_ema_refit >= 2, "train.actor_ema_refit", "must be >= 2 (observations to estimate BatchNorm on)")
     need(t.learning_rate > 0 and t.updates_per_step > 0, "train.learning_rate/updates_per_step", "must be positive")
     need(min(t.exploration_noise, t.target_noise, t.target_noise_clip) >= 0, "train.*_noise", "must be >= 0")
     need(len(t.curriculum_levels) >= 1 and all(n >= 0 for n in t.curriculum_levels), "train.curriculum_levels",

@@ -171,6 +171,13 @@ class ReplayBuffer:
             "index": idx,
         }
 
+    def sample_observations(self, count: int, rng: np.random.Generator, fields=None) -> dict[str, np.ndarray]:
+        """Up to `count` distinct stored observations (of sampleable transitions), uniformly, with the caller's
+        `rng` (so that training's own sampling stream is not disturbed); `fields` selects which (default all)."""
+        valid = np.flatnonzero(self.valid)
+        idx = np.sort(rng.choice(valid, size=min(int(count), valid.size), replace=False))
+        return {k: self.obs[k][idx] for k in (fields or self.obs)}
+
     def _returns(self, idx: np.ndarray, n_step: int, gamma: float):
         """(discounted reward sum, terminated, steps taken, last slot) of up to n_step transitions from `idx`.
 

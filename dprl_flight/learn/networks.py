@@ -172,8 +172,9 @@ class TwinCritic(nn.Module):
 
 
 @torch.no_grad()
-def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """Polyak update of the parameters, target = tau * source + (1 - tau) * target; buffers are copied.
+def soft_update(target: nn.Module, source: nn.Module, tau: float, copy_buffers: bool = True) -> None:
+    """Polyak update of the parameters, target = tau * source + (1 - tau) * target; buffers are copied (left alone
+    with copy_buffers=False: the averaged actor, whose BatchNorm statistics are re-estimated for its own weights).
 
     Buffers (BatchNorm running mean/var, num_batches_tracked) are copied rather than averaged: the target networks
     only ever run in eval mode, where BatchNorm normalises with the running statistics, and those must describe
@@ -193,5 +194,6 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
         else:
             torch._foreach_mul_(t_params, 1.0 - tau)
             torch._foreach_add_(t_params, s_params, alpha=tau)
-    for tb, sb in zip(t_bufs, s_bufs):
-        tb.copy_(sb)
+    if copy_buffers:
+        for tb, sb in zip(t_bufs, s_bufs):
+            tb.copy_(sb)

@@ -76,6 +76,31 @@ def policy_actions(actor: Actor, depth_u8: np.ndarray, state: np.ndarray, scale:
     return scale.to_physical(a)
 
 
+@torch.no_grad()
+def refit_batchnorm(net: Actor, depth_u8: np.ndarray, state: np.ndarray, batch: int = 256) -> Actor:
+    """Re-estimates `net`'s BatchNorm running statistics, in place, as the average over these observations of
+    the statistics its training-mode forward pass computes (equal-size batches, equally weighted); returns it in
+    eval mode. The averaged actor needs this: its weights are not the online actor's, so neither are the
+    statistics of its features (SWA's update_bn, for a network with two inputs)."""
+    norms = [m for m in net.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    if len(depth_u8) < 2:
+        raise ValueError(f"refit_batchnorm: needs at least 2 observations, got {len(depth_u8)}")
+    momenta = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average over the batches instead of an exponential one
+    net.train()
+    device = next(net.parameters()).device
+    try:
+        for part in np.array_split(np.arange(len(depth_u8)), max(1, len(depth_u8) // batch)):
+            x = to_tensors({"depth": depth_u8[part], "state": state[part]}, device)
+            net.normalized(x["depth"], x["state"])
+    finally:
+        for m, momentum in zip(norms, momenta):
+            m.momentum = momentum
+    return net.eval()
+
+
 class TD3:
     """Networks, optimisers and the update step; `act` for collection, `state_dict` for checkpoints."""
 
@@ -169,10 +194,16 @@ class TD3:
             soft_update(self.actor_target, self.actor, t.tau)
             soft_update(self.critic_target, self.critic, t.tau)
             if self.actor_ema is not None:
-                soft_update(self.actor_ema, self.actor, t.actor_ema)
+                # parameters only: its BatchNorm statistics are re-estimated for its own weights (refit_averaged_actor)
+                soft_update(self.actor_ema, self.actor, t.actor_ema, copy_buffers=False)
             out["actor_loss"] = actor_loss.item()
         self.last.update(out)
         return out
+
+    def refit_averaged_actor(self, depth_u8: np.ndarray, state: np.ndarray) -> None:
+        """Re-estimates the averaged actor's BatchNorm statistics on these actor observations (the trainer passes a
+        sample of the replay buffer before each evaluation)."""
+        refit_batchnorm(self.actor_ema, depth_u8, state)
 
     # --------------------------------------------------------------------------------------- checkpoints
 

@@ -262,6 +262,12 @@ class Trainer:
         t = self.cfg.train
         a = self.agent
         actors = {"": a.actor} | ({"ema_": a.actor_ema} if a.actor_ema is not None else {})
+        if a.actor_ema is not None and len(self.buffer) >= 2:
+            # its own BatchNorm statistics, on a sample of the training layouts' observations (never the test worlds)
+            seen = self.buffer.sample_observations(t.actor_ema_refit, np.random.default_rng([self.cfg.seed,
+                                                                                            self.env_steps]),
+                                                   ("depth", "state"))
+            a.refit_averaged_actor(seen["depth"], seen["state"])
         row = {"step": self.env_steps, "wall_s": round(self.wall_s, 1), "updates": a.updates}
         for prefix, actor in actors.items():
             policy = lambda obs, priv, actor=actor: policy_actions(actor, obs["depth"], obs["state"], a.scale)
@@ -351,6 +357,7 @@ class Trainer:
             logger.row("eval", final, self.env_steps)
             self._keep_if_best(final)
             print(_eval_line(final))
+            self.save_checkpoint()  # again: the evaluation re-estimated the averaged actor's statistics, if any
         logger.close()
         summary = {"status": status, "env_steps": self.env_steps, "updates": self.agent.updates,
                    "episodes": self.episodes, "wall_s": round(self.wall_s, 1), "checkpoint": str(path),

@@ -282,6 +282,23 @@ def test_sampling_is_uniform(capacity):
     assert np.all(np.abs(counts - 2000) < 300), counts
 
 
+def test_sample_observations_are_distinct_stored_ones_and_leave_training_sampling_alone():
+    buf = ReplayBuffer(60, 3, FIELDS, action_dim=A, seed=4)
+    drv = Driver(buf, seed=4)
+    for _ in range(80):  # several wraps
+        drv.random_step()
+    stored = set(drv.sampleable())
+    rng_before = buf.rng.bit_generator.state
+    got = buf.sample_observations(20, np.random.default_rng(0), ("state",))
+    assert set(got) == {"state"}
+    ids = got["state"][:, 0].astype(int)
+    assert len(ids) == 20 and len(set(ids)) == 20 and set(ids) <= stored
+    everything = buf.sample_observations(10_000, np.random.default_rng(1))  # more than stored: each once
+    assert sorted(everything["state"][:, 0].astype(int)) == sorted(stored)
+    np.testing.assert_array_equal(everything["depth"][:, 0, 0, 0], everything["state"][:, 0].astype(int) % 251)
+    assert buf.rng.bit_generator.state == rng_before
+
+
 def test_sample_empty_raises():
     buf = ReplayBuffer(10, 2, FIELDS, action_dim=A)
     with pytest.raises(RuntimeError):

@@ -211,6 +211,11 @@ def test_averaged_actor_follows_the_actor_at_its_own_rate_and_survives_a_checkpo
     for name, p in agent.actor_ema.named_parameters():
         torch.testing.assert_close(p, 0.75 * before[name] + 0.25 * online[name].detach(), rtol=1e-5, atol=1e-7)
         assert not p.requires_grad
+    # ...its parameters only: the online actor's BatchNorm statistics moved, the average's stay its own
+    for name, b in agent.actor_ema.named_buffers():
+        assert torch.equal(b, before[name]), name
+    assert not torch.equal(dict(agent.actor.named_buffers())["encoder.features.1.running_mean"],
+                           before["encoder.features.1.running_mean"])
     assert not agent.actor_ema.training
     assert any(not torch.equal(p, online[n]) for n, p in agent.actor_ema.named_parameters())
 
@@ -231,6 +236,43 @@ def test_averaged_actor_follows_the_actor_at_its_own_rate_and_survives_a_checkpo
     del state["actor_ema"]
     restored.load_state_dict(state)
     assert all(torch.equal(v, state["actor"][k]) for k, v in restored.actor_ema.state_dict().items())
+
+
+def test_batchnorm_refit_gives_each_layer_the_statistics_of_its_own_features():
+    from dprl_flight.learn.td3 import make_actor, refit_batchnorm, to_tensors
+
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    actor = make_actor(cfg)
+    with torch.no_grad():  # weights unlike the initial ones, so that wrong statistics would show
+        for p in actor.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    rng = np.random.default_rng(0)
+    c = cfg.camera
+    depth = rng.integers(0, 256, (512, 1, c.height, c.width), dtype=np.uint8)
+    state = rng.normal(size=(512, actor.state_dim)).astype(np.float32)
+    refit_batchnorm(actor, depth, state, batch=128)
+    assert not actor.training
+    # reference: every layer's input features over all 512 observations in one pass, normalised in batch mode
+    # layer by layer (what the network computes in train mode on the whole set, not on 4 batches)
+    x = to_tensors({"depth": depth}, "cpu")["depth"]
+    norms = 0
+    with torch.no_grad():
+        for layer in actor.encoder.features:
+            if isinstance(layer, torch.nn.BatchNorm2d):
+                norms += 1
+                mean, var = x.mean((0, 2, 3)), x.var((0, 2, 3))
+                # deeper layers see inputs normalised per batch of 128: equal to the one-pass figures up to ~1e-3 std
+                torch.testing.assert_close(layer.running_mean, mean, rtol=0, atol=1e-3 * float(var.sqrt().max()))
+                torch.testing.assert_close(layer.running_var, var, rtol=0.02, atol=1e-6)
+                assert layer.momentum == 0.1  # restored
+                x = (x - mean[None, :, None, None]) / torch.sqrt(var[None, :, None, None] + layer.eps)
+                x = x * layer.weight[None, :, None, None] + layer.bias[None, :, None, None]
+            else:
+                x = layer(x)
+    assert norms == 3
+    with pytest.raises(ValueError, match="at least 2 observations"):
+        refit_batchnorm(actor, depth[:1], state[:1])
 
 
 def test_learning_rate_schedule_is_linear_from_learning_starts_to_total_steps():

@@ -281,7 +281,7 @@ def test_averaged_actor_is_scored_beside_the_actor_on_the_same_episodes(tmp_path
     from dprl_flight.learn.trainer import eval_config, eval_seed, eval_worlds
 
     cfg = tiny_config("train.eval_episodes=4", "train.total_steps=800", "train.eval_interval=800",
-                      "train.actor_ema=0.01")
+                      "train.actor_ema=0.01", "train.save_buffer=true")
     Trainer(cfg, tmp_path / "ema", progress=False).run()
     row = _rows(tmp_path / "ema" / "eval.csv")[-1]
     assert {"heldout_sr", "ema_heldout_sr", "ema_heldout_aer"} <= set(row)
@@ -297,6 +297,20 @@ def test_averaged_actor_is_scored_beside_the_actor_on_the_same_episodes(tmp_path
     assert averaged["aer"] == pytest.approx(float(row["ema_heldout_aer"]))
     assert online["aer"] == pytest.approx(float(row["heldout_aer"]))
     assert averaged["aer"] != pytest.approx(online["aer"])  # two different policies were scored
+    # the averaged actor normalised with its own statistics: those of a refit on the final buffer's observations
+    import numpy as np
+
+    from dprl_flight.learn.buffer import ReplayBuffer
+    from dprl_flight.learn.td3 import refit_batchnorm
+
+    seen = ReplayBuffer.load(tmp_path / "ema" / "buffer.npz").sample_observations(
+        cfg.train.actor_ema_refit, np.random.default_rng([cfg.seed, 800]), ("depth", "state"))
+    saved = {k: v.clone() for k, v in agent.actor_ema.state_dict().items()}
+    refit_batchnorm(agent.actor_ema, seen["depth"], seen["state"])
+    for name, b in agent.actor_ema.state_dict().items():
+        torch.testing.assert_close(b, saved[name], rtol=1e-5, atol=1e-6)
+    key = "encoder.features.1.running_mean"
+    assert not torch.allclose(saved[key], agent.actor.state_dict()[key])  # not the online actor's
 
 
 def test_scheduled_learning_rate_reaches_its_final_value_and_is_logged(tmp_path):
