@@ -1,6 +1,6 @@
 """dprl-export: export a trained actor to ONNX (verified against PyTorch) and inspect exported models.
 
-    dprl-export onnx runs/fast/checkpoint.pt --out actor.onnx [--opset 17] [--observations 100]
+    dprl-export onnx runs/fast/checkpoint.pt --out actor.onnx [--averaged] [--opset 17] [--observations 100]
     dprl-export onnx --random --out actor.onnx [--config cfg.toml] [--set k=v ...] [--seed S]
     dprl-export inspect actor.onnx
 """
@@ -16,6 +16,7 @@ from dprl_flight.config import ConfigError
 
 EPILOG = """examples:
   dprl-export onnx runs/fast/checkpoint.pt --out actor.onnx
+  dprl-export onnx runs/fast-ema/best.pt --averaged --out averaged.onnx
   dprl-export onnx --random --out untrained.onnx --set camera.width=64
   dprl-export inspect actor.onnx
 
@@ -32,6 +33,9 @@ def _parser() -> argparse.ArgumentParser:
     o = sub.add_parser("onnx", help="export a checkpoint's actor (or an untrained one) to ONNX")
     o.add_argument("checkpoint", nargs="?", type=Path, help="dprl-train checkpoint (run folder/checkpoint.pt)")
     o.add_argument("--random", action="store_true", help="export an untrained actor built from the config instead")
+    o.add_argument("--averaged", action="store_true",
+                   help="export the checkpoint's averaged actor (runs trained with train.actor_ema; eval.csv's ema_* "
+                        "columns score it) instead of its actor")
     o.add_argument("--out", type=Path, required=True, help="ONNX file to write (atomically, after verification)")
     o.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     o.add_argument("--observations", type=int, default=100,
@@ -53,8 +57,8 @@ def _onnx(args) -> int:
     from dprl_flight.policy.export import actor_from_checkpoint, export_onnx
 
     if args.random:
-        if args.checkpoint is not None:
-            raise ConfigError("give either CHECKPOINT or --random, not both")
+        if args.checkpoint is not None or args.averaged:
+            raise ConfigError("--random exports an untrained actor: it takes no CHECKPOINT and no --averaged")
         import torch
 
         from dprl_flight.learn.td3 import make_actor
@@ -69,7 +73,7 @@ def _onnx(args) -> int:
         if args.config or args.overrides:
             raise ConfigError("--config/--set apply to --random only; a checkpoint's actor uses the checkpoint's "
                               "config")
-        actor, cfg, run_id = actor_from_checkpoint(args.checkpoint)
+        actor, cfg, run_id = actor_from_checkpoint(args.checkpoint, averaged=args.averaged)
     report = export_onnx(actor, cfg, args.out, run_id=run_id, opset=args.opset, atol=args.atol,
                          observations=args.observations)
     print(f"wrote {report['path']}: max |onnx - torch| {report['max_abs_diff']:.2e} over {report['observations']} "

@@ -285,10 +285,12 @@ def export_onnx(actor: torch.nn.Module, cfg: Config, path: str | os.PathLike, ru
 # ---------------------------------------------------------------------------------------- checkpoints
 
 
-def actor_from_checkpoint(path: str | os.PathLike):
+def actor_from_checkpoint(path: str | os.PathLike, averaged: bool = False):
     """(actor in eval mode, cfg, run_id) from a dprl-train checkpoint; run_id = '<run folder>-<config hash>'.
+    With `averaged`, the averaged actor of a run with train.actor_ema (its BatchNorm statistics those of its latest
+    evaluation) and run_id '<run folder>-<config hash>-averaged'.
 
-    Raises trainer.CheckpointError for a missing, corrupt or foreign file."""
+    Raises trainer.CheckpointError for a missing, corrupt or foreign file, or one without an averaged actor."""
     from dprl_flight.learn.td3 import make_actor
     from dprl_flight.learn.trainer import CheckpointError, load_checkpoint
 
@@ -304,13 +306,17 @@ def actor_from_checkpoint(path: str | os.PathLike):
     except ConfigError as exc:
         raise CheckpointError(f"{path}: its config does not load in this dprl-flight: {exc}") from None
     actor = make_actor(cfg)
+    key = "actor_ema" if averaged else "actor"
+    if averaged and key not in (state.get("agent") or {}):
+        raise CheckpointError(f"{path}: holds no averaged actor (the run was trained without train.actor_ema); "
+                              f"drop --averaged to export its actor")
     try:
-        actor.load_state_dict(state["agent"]["actor"])
+        actor.load_state_dict(state["agent"][key])
     except (KeyError, TypeError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: actor weights missing or do not fit the config "
                               f"({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
     actor.eval()
     chash = state.get("config_hash") or config_hash(cfg)
     folder = path.resolve().parent.name
-    run_id = f"{folder}-{chash}" if folder else chash
+    run_id = (f"{folder}-{chash}" if folder else chash) + ("-averaged" if averaged else "")
     return actor, cfg, run_id

@@ -314,6 +314,34 @@ def test_cli_export_checkpoint_and_inspect(checkpoint, tmp_path, capsys):
     assert shown == contract
 
 
+def test_cli_exports_the_averaged_actor_on_request_and_refuses_a_run_without_one(tmp_path, capsys, checkpoint):
+    from dprl_flight.learn.trainer import Trainer
+
+    cfg = load_config(None, [*SMALL, *TINY_TRAIN, "train.actor_ema=0.01"])
+    trainer = Trainer(cfg, tmp_path / "emarun", progress=False)
+    with torch.no_grad():  # an average that differs from the actor
+        trainer.agent.actor_ema.head[-1].weight.uniform_(-0.3, 0.3)
+    path = trainer.save_checkpoint()
+    averaged, _, run_id = actor_from_checkpoint(path, averaged=True)
+    assert run_id == f"emarun-{config_hash(cfg)}-averaged" and not averaged.training
+    assert torch.equal(averaged.head[-1].weight, trainer.agent.actor_ema.head[-1].weight)
+    assert not torch.equal(averaged.head[-1].weight, trainer.agent.actor.head[-1].weight)
+
+    out = tmp_path / "averaged.onnx"
+    assert main(["onnx", str(path), "--averaged", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert json.loads(metadata(out)[CONTRACT_KEY])["run_id"] == run_id
+    rng = np.random.default_rng(0)
+    depth, state = rng.random((3, 1, 16, 20), dtype=np.float32), rng.uniform(-1, 1, (3, 8)).astype(np.float32)
+    with torch.no_grad():
+        want = averaged(torch.from_numpy(depth), torch.from_numpy(state)).numpy()
+    np.testing.assert_allclose(ort_run(out, depth, state), want, atol=1e-5, rtol=0)
+
+    plain, _ = checkpoint  # trained without train.actor_ema
+    assert main(["onnx", str(plain), "--averaged", "--out", str(tmp_path / "none.onnx")]) == 2
+    assert "no averaged actor" in _one_line_error(capsys) and not (tmp_path / "none.onnx").exists()
+
+
 def test_cli_random(tmp_path, capsys):
     out = tmp_path / "r.onnx"
     args = ["onnx", "--random", "--out", str(out), "--seed", "4", *sum([["--set", s] for s in SMALL], [])]
@@ -333,6 +361,7 @@ def test_cli_random(tmp_path, capsys):
     lambda d: ["onnx", str(d / "garbage.pt"), "--out", str(d / "a.onnx")],
     lambda d: ["onnx", "--out", str(d / "a.onnx")],
     lambda d: ["onnx", str(d / "garbage.pt"), "--random", "--out", str(d / "a.onnx")],
+    lambda d: ["onnx", "--random", "--averaged", "--out", str(d / "a.onnx")],
     lambda d: ["onnx", "--random", "--set", "camera.nope=1", "--out", str(d / "a.onnx")],
     lambda d: ["onnx", "--random", "--set", "camera.width=20", "--observations", "5", "--out", str(d / "a.onnx")],
     lambda d: ["inspect", str(d / "missing.onnx")],
