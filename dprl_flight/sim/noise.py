@@ -172,8 +172,10 @@ class NoiseModel:
         self._sp_log1m = np.zeros(num)
         self._g_sigma = np.zeros(num, np.float32)
         self._level_rngs = [self._level_rng(st) for st in self.states]
-        self._set_levels(np.arange(num))
-        self.new_episode(np.arange(num))
+        if self.randomized:
+            self.new_episode(np.arange(num))  # draws each drone's first level, then sets its stages from it
+        else:
+            self._set_levels(np.arange(num))
 
     @staticmethod
     def _level_rng(state: np.ndarray) -> np.random.Generator:
