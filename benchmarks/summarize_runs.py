@@ -1,11 +1,14 @@
 """Per-seed figures of training runs from their eval.csv, as JSON: final and best SR, and time to a target SR.
 
     python benchmarks/summarize_runs.py runs/fast runs/fast-noisy [--target 0.85] [--steps 50000 100000 150000]
+                                        [--from-step 60000] [--averaged]
 
 A run folder with seed*/ subfolders is summarised per seed and as the mean over seeds. "Time to target" is the
 first evaluation whose held-out SR reaches the target: its env steps and its wall-clock (training + evaluation time,
 as the trainer records it). "Picked on train" is the evaluation with the best training-world SR and the held-out SR
-there: the checkpoint one would keep without peeking at the held-out worlds.
+there: the checkpoint one would keep without peeking at the held-out worlds. "From step" is the late-run steadiness:
+the mean held-out SR over the evaluations from that step on, and the mean change between consecutive ones.
+`--averaged` reads the averaged actor's columns (ema_*, runs with train.actor_ema) instead of the actor's.
 """
 
 from __future__ import annotations
@@ -28,8 +31,13 @@ def _rows(path: Path) -> list[dict]:
     return out
 
 
-def summarize_seed(path: Path, target: float, at_steps: list[int], which: str = "heldout") -> dict:
+def summarize_seed(path: Path, target: float, at_steps: list[int], from_step: int = 60_000,
+                   prefix: str = "") -> dict:
     rows = _rows(path / "eval.csv")
+    if f"{prefix}heldout_sr" not in rows[0]:
+        raise SystemExit(f"summarize_runs: {path / 'eval.csv'} has no {prefix}heldout_sr column"
+                         + (" (the run was trained without train.actor_ema)" if prefix else ""))
+    which, train = f"{prefix}heldout", f"{prefix}train"
     sr = f"{which}_sr"
     best = max(rows, key=lambda r: (r[sr], r[f"{which}_aer"]))
     hit = next((r for r in rows if r[sr] >= target), None)
@@ -42,11 +50,17 @@ def summarize_seed(path: Path, target: float, at_steps: list[int], which: str = 
             f"first_step_sr_ge_{target}": int(hit["step"]) if hit else None,
             f"wall_min_to_sr_ge_{target}": round(hit["wall_s"] / 60, 1) if hit else None,
             "sr_at_steps": at, "wall_min_total": round(rows[-1]["wall_s"] / 60, 1)}
-    if "train_sr" in rows[0]:
+    late = [r[sr] for r in rows if r["step"] >= from_step]
+    if late:
+        out["mean_sr_from_step"] = round(sum(late) / len(late), 3)
+        out["mean_abs_change_from_step"] = round(sum(abs(b - a) for a, b in zip(late, late[1:]))
+                                                 / max(len(late) - 1, 1), 3)
+    if f"{train}_sr" in rows[0]:
         # the best held-out SR above is picked on the held-out worlds themselves, so it is optimistic; picking on the
         # training world (as best.pt now is) and reading the held-out SR there is the unbiased figure
-        pick = max(rows, key=lambda r: (r["train_sr"], r["train_aer"]))
-        out.update({"picked_on_train_step": int(pick["step"]), "picked_on_train_train_sr": round(pick["train_sr"], 3),
+        pick = max(rows, key=lambda r: (r[f"{train}_sr"], r[f"{train}_aer"]))
+        out.update({"picked_on_train_step": int(pick["step"]),
+                    "picked_on_train_train_sr": round(pick[f"{train}_sr"], 3),
                     "picked_on_train_heldout_sr": round(pick[sr], 3)})
     return out
 
@@ -56,11 +70,15 @@ def main(argv=None) -> int:
     p.add_argument("runs", nargs="+", type=Path)
     p.add_argument("--target", type=float, default=0.85)
     p.add_argument("--steps", type=int, nargs="*", default=[50_000, 100_000, 150_000])
+    p.add_argument("--from-step", type=int, default=60_000,
+                   help="late-run steadiness over the evaluations from this step on (default 60000)")
+    p.add_argument("--averaged", action="store_true", help="the averaged actor's figures (eval.csv ema_* columns)")
     args = p.parse_args(argv)
     out = {}
     for run in args.runs:
         seeds = sorted(d for d in run.glob("seed*") if (d / "eval.csv").exists()) or [run]
-        per = [summarize_seed(d, args.target, args.steps) for d in seeds]
+        per = [summarize_seed(d, args.target, args.steps, args.from_step, "ema_" if args.averaged else "")
+               for d in seeds]
         mean = lambda k: round(sum(s[k] for s in per) / len(per), 3)
         at_mean = {}
         for s in args.steps:
@@ -70,6 +88,8 @@ def main(argv=None) -> int:
                          "mean_sr_at_steps": at_mean, "mean_picked_on_train_heldout_sr":
                              mean("picked_on_train_heldout_sr") if all("picked_on_train_heldout_sr" in s for s in per)
                              else None,
+                         "mean_sr_from_step": mean("mean_sr_from_step")
+                             if all("mean_sr_from_step" in s for s in per) else None,
                          "seeds_reaching_target": sum(s[f"first_step_sr_ge_{args.target}"] is not None for s in per)}
     print(json.dumps(out, indent=2))
     return 0
