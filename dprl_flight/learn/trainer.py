@@ -264,9 +264,8 @@ class Trainer:
         actors = {"": a.actor} | ({"ema_": a.actor_ema} if a.actor_ema is not None else {})
         if a.actor_ema is not None and len(self.buffer) >= 2:
             # its own BatchNorm statistics, on a sample of the training layouts' observations (never the test worlds)
-            seen = self.buffer.sample_observations(t.actor_ema_refit, np.random.default_rng([self.cfg.seed,
-                                                                                            self.env_steps]),
-                                                   ("depth", "state"))
+            rng = np.random.default_rng([self.cfg.seed, self.env_steps])
+            seen = self.buffer.sample_observations(t.actor_ema_refit, rng, ("depth", "state"))
             a.refit_averaged_actor(seen["depth"], seen["state"])
         row = {"step": self.env_steps, "wall_s": round(self.wall_s, 1), "updates": a.updates}
         for prefix, actor in actors.items():
