@@ -43,8 +43,8 @@ def summarize_seed(path: Path, target: float, at_steps: list[int], from_step: in
     hit = next((r for r in rows if r[sr] >= target), None)
     at = {int(s): next((round(r[sr], 3) for r in rows if int(r["step"]) == s), None) for s in at_steps}
     out = {"run": str(path), "evaluations": len(rows), "last_step": int(rows[-1]["step"]),
-            "final_sr": round(rows[-1][sr], 3), "final_train_sr": round(rows[-1]["train_sr"], 3)
-            if "train_sr" in rows[-1] else None,
+            "final_sr": round(rows[-1][sr], 3), "final_train_sr": round(rows[-1][f"{train}_sr"], 3)
+            if f"{train}_sr" in rows[-1] else None,
             "best_sr": round(best[sr], 3), "best_step": int(best["step"]),
             "best_asse": round(best[f"{which}_asse"], 1), "best_aer": round(best[f"{which}_aer"], 1),
             f"first_step_sr_ge_{target}": int(hit["step"]) if hit else None,

@@ -38,6 +38,7 @@ def test_actor_and_averaged_actor_figures(tmp_path, capsys):
     assert summarize_runs.main([str(tmp_path / "run"), "--from-step", "60000"]) == 0
     actor = json.loads(capsys.readouterr().out)["run"]["seeds"][0]
     assert actor["evaluations"] == 4 and actor["final_sr"] == 0.80 and actor["best_sr"] == 0.86
+    assert actor["final_train_sr"] == 0.95
     assert actor["first_step_sr_ge_0.85"] == 60000 and actor["wall_min_to_sr_ge_0.85"] == 30.0
     assert actor["mean_sr_from_step"] == pytest.approx((0.86 + 0.70 + 0.80) / 3, abs=1e-3)
     assert actor["mean_abs_change_from_step"] == pytest.approx((0.16 + 0.10) / 2, abs=1e-3)
@@ -47,6 +48,7 @@ def test_actor_and_averaged_actor_figures(tmp_path, capsys):
     assert summarize_runs.main([str(tmp_path / "run"), "--averaged"]) == 0
     averaged = json.loads(capsys.readouterr().out)["run"]["seeds"][0]
     assert averaged["final_sr"] == 0.80 and averaged["best_sr"] == 0.90 and averaged["best_step"] == 100000
+    assert averaged["final_train_sr"] == 0.70
     assert averaged["mean_sr_from_step"] == pytest.approx(0.80, abs=1e-3)
     assert averaged["picked_on_train_step"] == 60000 and averaged["picked_on_train_heldout_sr"] == 0.70
 
