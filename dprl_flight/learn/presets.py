@@ -3,9 +3,10 @@
 
 from __future__ import annotations
 
-# what `fast` and its control share (they must differ only in what the critic sees)
+# what `fast` and its control share (they must differ only in what the critic sees). The averaged actor
+# (actor_ema) only ever runs in evaluations: training is bit-identical with or without it.
 _FAST = ["camera.width=50", "camera.height=40", "train.num_envs=8", "train.updates_per_step=2", "train.n_step=3",
-         "train.total_steps=150000", "train.eval_interval=10000", "train.eval_episodes=100"]
+         "train.total_steps=150000", "train.eval_interval=10000", "train.eval_episodes=100", "train.actor_ema=0.001"]
 
 PRESETS: dict[str, tuple[str, list[str]]] = {
     "dprl": ("the paper's DPRL: privileged critic (own CNN on clean depth + clean state), 3 envs",
@@ -20,7 +21,8 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
                  ["train.privileged=clean", "train.num_envs=3", "dynamics.action_space=forward",
                   "observation.state_layout=planar6"]),
     "fast": ("DPRL tuned for a 2-core CPU: compact privileged MLP critic, 50x40 depth (the paper's camera, half "
-             "the pixels each way), 8 envs, 1 update per 4 transitions, 3-step returns",
+             "the pixels each way), 8 envs, 1 update per 4 transitions, 3-step returns, an averaged actor scored "
+             "beside the actor (export it with dprl-export onnx --averaged)",
              ["train.privileged=compact", *_FAST]),
     "fast-noisy": ("control for `fast`: the same compact critic on the actor's noisy inputs (no privileged "
                    "information), d_o from the noisy depth",

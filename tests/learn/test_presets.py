@@ -23,6 +23,10 @@ def test_fast_and_its_noisy_control_differ_only_in_what_the_critic_sees():
     assert noisy == fast
 
 
+def test_fast_scores_an_averaged_actor():
+    assert load_config(None, [], base_overrides=preset_overrides("fast")).train.actor_ema == 0.001
+
+
 def test_fast_dr_is_fast_with_randomised_depth_noise_only():
     fast = load_config(None, [], base_overrides=preset_overrides("fast"))
     dr = load_config(None, [], base_overrides=preset_overrides("fast-dr"))
