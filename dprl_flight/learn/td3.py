@@ -7,7 +7,9 @@ with. Everything else is Fujimoto et al.'s TD3: clipped double Q, delayed policy
 
 Actions inside the learner are normalised to [-1, 1] (the actor's tanh output); the env gets them mapped onto the
 action ranges (ActionScale). BatchNorm: the online networks train in train mode; target networks always run in eval
-mode with running statistics copied from the online networks at every soft update.
+mode with running statistics copied from the online networks at every soft update. The averaged actor
+(train.actor_ema, evaluation only) averages the parameters alone: its statistics are re-estimated for its own
+weights (refit_batchnorm).
 """
 
 from __future__ import annotations

@@ -3,7 +3,8 @@
 A run folder holds:
     config.toml        the resolved config
     progress.csv       every `log_interval` env steps: speeds, recent training success and return, losses
-    eval.csv           every `eval_interval` env steps: SR / ASSE / AER on held-out worlds (and the training world)
+    eval.csv           every `eval_interval` env steps: SR / ASSE / AER on held-out worlds (and the training world),
+                       with train.actor_ema also the averaged actor's (ema_* columns)
     tb/                the same scalars for TensorBoard
     checkpoint.pt      written atomically every `checkpoint_interval` env steps, at the end, and on SIGINT/SIGTERM
     best.pt            the checkpoint at the evaluation with the best training-world SR so far (held-out SR when
