@@ -176,11 +176,13 @@ def plot_main(argv) -> int:
     p.add_argument("runs", nargs="+", type=Path, help="run folders (or folders of seed runs)")
     p.add_argument("--out", type=Path, required=True, help="PNG to write")
     p.add_argument("--which", default="heldout", choices=["heldout", "train"], help="evaluation set to draw")
+    p.add_argument("--averaged", action="store_true",
+                   help="also draw each run's averaged actor (eval.csv ema_* columns, train.actor_ema), dashed")
     args = p.parse_args(argv)
     from dprl_flight.eval.plots import plot_learning_curves
 
     try:
-        path = plot_learning_curves(args.runs, args.out, which=args.which)
+        path = plot_learning_curves(args.runs, args.out, which=args.which, averaged=args.averaged)
     except (OSError, ValueError) as exc:
         print(f"dprl-train plot: error: {exc}", file=sys.stderr)
         return 2

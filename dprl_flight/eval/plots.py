@@ -224,30 +224,48 @@ def _read_eval_csv(path: Path) -> dict[str, np.ndarray]:
     return cols
 
 
-def plot_learning_curves(runs, path, which: str = "heldout") -> Path:
-    """SR and AER against env steps, one line per run; a folder of seed*/ runs is drawn as the mean over seeds with
-    a min-max band (like the paper's figures). `which`: the `heldout` or the `train` evaluation set."""
-    path = Path(path)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+def learning_curves(runs, which: str = "heldout", averaged: bool = False) -> list[dict]:
+    """What plot_learning_curves draws, per run (and, with `averaged`, per run's averaged actor: the eval.csv ema_*
+    columns): label, style, steps, and for `sr` (%) and `aer` the mean, min and max over its seeds."""
+    out = []
     for run in map(Path, runs):
         seeds = sorted(p for p in run.glob("seed*") if (p / "eval.csv").exists())
-        sources = seeds or [run]
         curves = []
-        for src in sources:
+        for src in seeds or [run]:
             if not (src / "eval.csv").exists():
                 raise ValueError(f"{src}: no eval.csv (not a training run folder?)")
             curves.append(_read_eval_csv(src / "eval.csv"))
         label = run.name + (f" ({len(seeds)} seeds)" if seeds else "")
-        for ax, key, scale in ((axes[0], f"{which}_sr", 100.0), (axes[1], f"{which}_aer", 1.0)):
-            if not all(key in c for c in curves):
-                raise ValueError(f"{run}: eval.csv has no column {key}")
-            n = min(len(c["step"]) for c in curves)
-            steps = curves[0]["step"][:n]
-            values = np.stack([c[key][:n] for c in curves]) * scale
-            line, = ax.plot(steps, np.nanmean(values, axis=0), label=label)
-            if len(curves) > 1:
-                ax.fill_between(steps, np.nanmin(values, axis=0), np.nanmax(values, axis=0), alpha=0.2,
-                                color=line.get_color())
+        n = min(len(c["step"]) for c in curves)
+        for prefix, suffix, style in (("", "", "-"),) + ((("ema_", ", averaged actor", "--"),) if averaged else ()):
+            entry = {"run": str(run), "label": label + suffix, "style": style, "step": curves[0]["step"][:n]}
+            for metric, scale in (("sr", 100.0), ("aer", 1.0)):
+                key = f"{prefix}{which}_{metric}"
+                if not all(key in c for c in curves):
+                    raise ValueError(f"{run}: eval.csv has no column {key}"
+                                     + (" (trained without train.actor_ema)" if prefix else ""))
+                values = np.stack([c[key][:n] for c in curves]) * scale
+                entry[metric] = {"mean": np.nanmean(values, axis=0), "min": np.nanmin(values, axis=0),
+                                 "max": np.nanmax(values, axis=0), "seeds": len(curves)}
+            out.append(entry)
+    return out
+
+
+def plot_learning_curves(runs, path, which: str = "heldout", averaged: bool = False) -> Path:
+    """SR and AER against env steps, one line per run; a folder of seed*/ runs is drawn as the mean over seeds with
+    a min-max band (like the paper's figures). `which`: the `heldout` or the `train` evaluation set; `averaged`:
+    also each run's averaged actor (train.actor_ema), dashed."""
+    path = Path(path)
+    curves = learning_curves(runs, which, averaged)  # before the figure: a bad run folder leaves no file
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    colors = {}  # a run's averaged actor in its actor's colour
+    for c in curves:
+        for ax, metric in ((axes[0], "sr"), (axes[1], "aer")):
+            m = c[metric]
+            line, = ax.plot(c["step"], m["mean"], c["style"], label=c["label"], color=colors.get(c["run"]))
+            colors.setdefault(c["run"], line.get_color())
+            if m["seeds"] > 1:
+                ax.fill_between(c["step"], m["min"], m["max"], alpha=0.2, color=line.get_color())
     axes[0].set_ylabel("success rate (%)")
     axes[0].set_ylim(-2, 102)
     axes[1].set_ylabel("average episode reward")

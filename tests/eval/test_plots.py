@@ -74,3 +74,35 @@ def test_depth_png_rejects_bad_shape(tmp_path):
         save_depth_png(np.zeros((2, 3, 4)), tmp_path / "x.png")
     with pytest.raises(ValueError, match="upscale"):
         save_depth_png(np.zeros((8, 10)), tmp_path / "x.png", upscale=0)
+
+
+def _eval_csv(folder, rows, with_ema=True):
+    folder.mkdir(parents=True)
+    cols = ["step", "heldout_sr", "heldout_aer"] + (["ema_heldout_sr", "ema_heldout_aer"] if with_ema else [])
+    lines = [",".join(cols)] + [",".join(str(v) for v in r[:len(cols)]) for r in rows]
+    (folder / "eval.csv").write_text("\n".join(lines) + "\n")
+
+
+def test_learning_curves_are_the_mean_and_range_over_seeds_for_the_actor_and_its_average(tmp_path):
+    from dprl_flight.eval.plots import learning_curves, plot_learning_curves
+
+    # step, heldout_sr, heldout_aer, ema_heldout_sr, ema_heldout_aer
+    _eval_csv(tmp_path / "run" / "seed0", [(10000, 0.2, 10, 0.1, 5), (20000, 0.6, 30, 0.8, 40)])
+    _eval_csv(tmp_path / "run" / "seed1", [(10000, 0.4, 20, 0.3, 15), (20000, 0.8, 50, 0.9, 60),
+                                           (30000, 0.9, 60, 0.9, 70)])  # drawn up to the shortest seed
+    actor, averaged = learning_curves([tmp_path / "run"], averaged=True)
+    assert (actor["label"], averaged["label"]) == ("run (2 seeds)", "run (2 seeds), averaged actor")
+    assert (actor["style"], averaged["style"]) == ("-", "--")
+    np.testing.assert_array_equal(actor["step"], [10000, 20000])
+    np.testing.assert_allclose(actor["sr"]["mean"], [30, 70])
+    np.testing.assert_allclose(actor["sr"]["min"], [20, 60])
+    np.testing.assert_allclose(actor["aer"]["max"], [20, 50])
+    np.testing.assert_allclose(averaged["sr"]["mean"], [20, 85])
+    np.testing.assert_allclose(averaged["aer"]["mean"], [10, 50])
+    assert len(learning_curves([tmp_path / "run"])) == 1  # the average only on request
+    _png(plot_learning_curves([tmp_path / "run"], tmp_path / "c.png", averaged=True), 800, 300)
+
+    _eval_csv(tmp_path / "plain", [(10000, 0.2, 10)], with_ema=False)
+    with pytest.raises(ValueError, match=r"no column ema_heldout_sr \(trained without train.actor_ema\)"):
+        plot_learning_curves([tmp_path / "plain"], tmp_path / "p.png", averaged=True)
+    assert not (tmp_path / "p.png").exists()
