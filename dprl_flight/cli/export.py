@@ -16,7 +16,7 @@ from dprl_flight.config import ConfigError
 
 EPILOG = """examples:
   dprl-export onnx runs/fast/checkpoint.pt --out actor.onnx
-  dprl-export onnx runs/fast-ema/best.pt --averaged --out averaged.onnx
+  dprl-export onnx runs/fast/checkpoint.pt --averaged --out averaged.onnx
   dprl-export onnx --random --out untrained.onnx --set camera.width=64
   dprl-export inspect actor.onnx
 

@@ -196,16 +196,11 @@ class TD3:
             soft_update(self.actor_target, self.actor, t.tau)
             soft_update(self.critic_target, self.critic, t.tau)
             if self.actor_ema is not None:
-                # parameters only: its BatchNorm statistics are re-estimated for its own weights (refit_averaged_actor)
+                # parameters only: its BatchNorm statistics are re-estimated for its own weights (refit_batchnorm)
                 soft_update(self.actor_ema, self.actor, t.actor_ema, copy_buffers=False)
             out["actor_loss"] = actor_loss.item()
         self.last.update(out)
         return out
-
-    def refit_averaged_actor(self, depth_u8: np.ndarray, state: np.ndarray) -> None:
-        """Re-estimates the averaged actor's BatchNorm statistics on these actor observations (the trainer passes a
-        sample of the replay buffer before each evaluation)."""
-        refit_batchnorm(self.actor_ema, depth_u8, state)
 
     # --------------------------------------------------------------------------------------- checkpoints
 

@@ -36,7 +36,7 @@ from dprl_flight.eval.metrics import evaluate_policy
 from dprl_flight.learn.buffer import ReplayBuffer
 from dprl_flight.learn.collectors import make_collector
 from dprl_flight.learn.features import buffer_fields
-from dprl_flight.learn.td3 import TD3, policy_actions
+from dprl_flight.learn.td3 import TD3, policy_actions, refit_batchnorm
 from dprl_flight.observation import action_dim
 from dprl_flight.sim.world import generate_worlds
 
@@ -267,7 +267,7 @@ class Trainer:
             # its own BatchNorm statistics, on a sample of the training layouts' observations (never the test worlds)
             rng = np.random.default_rng([self.cfg.seed, self.env_steps])
             seen = self.buffer.sample_observations(t.actor_ema_refit, rng, ("depth", "state"))
-            a.refit_averaged_actor(seen["depth"], seen["state"])
+            refit_batchnorm(a.actor_ema, seen["depth"], seen["state"])
         row = {"step": self.env_steps, "wall_s": round(self.wall_s, 1), "updates": a.updates}
         for prefix, actor in actors.items():
             policy = lambda obs, priv, actor=actor: policy_actions(actor, obs["depth"], obs["state"], a.scale)
