@@ -9,7 +9,8 @@ A run folder holds:
     checkpoint.pt      written atomically every `checkpoint_interval` env steps, at the end, and on SIGINT/SIGTERM
     best.pt            the checkpoint at the evaluation with the best training-world SR so far (held-out SR when
                        the training world is not evaluated; ties: the higher AER);
-                       TD3's deterministic SR swings between evaluations, so this is the one to export
+                       TD3's deterministic SR swings between evaluations, so this is the actor to export (with
+                       train.actor_ema, the final checkpoint's averaged actor swings less and usually scores higher)
     buffer.npz         the replay buffer, only with train.save_buffer (otherwise a resumed run refills it with
                        `learning_starts` transitions from the current policy before updating again)
     summary.json       final figures
@@ -348,7 +349,6 @@ class Trainer:
             collector.close()
             if bar is not None:
                 bar.close()
-        path = self.save_checkpoint()
         final = None
         if status == "finished" and last_eval is not None and last_eval["step"] == self.env_steps:
             final = last_eval  # the interval evaluation just ran on this very state: no second, duplicate row
@@ -357,7 +357,9 @@ class Trainer:
             logger.row("eval", final, self.env_steps)
             self._keep_if_best(final)
             print(_eval_line(final))
-            self.save_checkpoint()  # again: the evaluation re-estimated the averaged actor's statistics, if any
+        # after the final evaluation, so that it holds the averaged actor's statistics that were scored; a kill during
+        # that evaluation still loses at most one checkpoint interval
+        path = self.save_checkpoint()
         logger.close()
         summary = {"status": status, "env_steps": self.env_steps, "updates": self.agent.updates,
                    "episodes": self.episodes, "wall_s": round(self.wall_s, 1), "checkpoint": str(path),
