@@ -1,7 +1,7 @@
 """Per-seed figures of training runs from their eval.csv, as JSON: final and best SR, and time to a target SR.
 
     python benchmarks/summarize_runs.py runs/fast runs/fast-noisy [--target 0.85] [--steps 50000 100000 150000]
-                                        [--from-step 60000] [--averaged]
+                                        [--from-step 60000] [--averaged] [--pool NAME]
 
 A run folder with seed*/ subfolders is summarised per seed and as the mean over seeds. "Time to target" is the
 first evaluation whose held-out SR reaches the target: its env steps and its wall-clock (training + evaluation time,
@@ -9,6 +9,8 @@ as the trainer records it). "Picked on train" is the evaluation with the best tr
 there: the checkpoint one would keep without peeking at the held-out worlds. "From step" is the late-run steadiness:
 the mean held-out SR over the evaluations from that step on, and the mean change between consecutive ones.
 `--averaged` reads the averaged actor's columns (ema_*, runs with train.actor_ema) instead of the actor's.
+`--pool NAME` adds an entry NAME with the means over every seed of all the given folders (one experiment's seeds
+trained in several batches).
 """
 
 from __future__ import annotations
@@ -65,6 +67,23 @@ def summarize_seed(path: Path, target: float, at_steps: list[int], from_step: in
     return out
 
 
+def _means(per: list[dict], args) -> dict:
+    """The seeds' figures and their means over seeds (None where a seed lacks the figure)."""
+    def mean(key):
+        vals = [s.get(key) for s in per]
+        return round(sum(vals) / len(vals), 3) if all(v is not None for v in vals) else None
+
+    at_mean = {}
+    for step in args.steps:
+        vals = [s["sr_at_steps"][step] for s in per]
+        at_mean[step] = round(sum(vals) / len(vals), 3) if all(v is not None for v in vals) else None
+    return {"seeds": per, "mean_final_sr": mean("final_sr"), "mean_final_train_sr": mean("final_train_sr"),
+            "mean_best_sr": mean("best_sr"), "mean_sr_at_steps": at_mean,
+            "mean_picked_on_train_heldout_sr": mean("picked_on_train_heldout_sr"),
+            "mean_sr_from_step": mean("mean_sr_from_step"),
+            "seeds_reaching_target": sum(s[f"first_step_sr_ge_{args.target}"] is not None for s in per)}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path)
@@ -73,24 +92,20 @@ def main(argv=None) -> int:
     p.add_argument("--from-step", type=int, default=60_000,
                    help="late-run steadiness over the evaluations from this step on (default 60000)")
     p.add_argument("--averaged", action="store_true", help="the averaged actor's figures (eval.csv ema_* columns)")
+    p.add_argument("--pool", metavar="NAME", help="also an entry NAME: the means over the seeds of all the folders")
     args = p.parse_args(argv)
+    if args.pool in {run.name for run in args.runs}:
+        p.error(f"--pool {args.pool}: already the name of one of the folders; choose another")
     out = {}
+    pooled = []
     for run in args.runs:
         seeds = sorted(d for d in run.glob("seed*") if (d / "eval.csv").exists()) or [run]
         per = [summarize_seed(d, args.target, args.steps, args.from_step, "ema_" if args.averaged else "")
                for d in seeds]
-        mean = lambda k: round(sum(s[k] for s in per) / len(per), 3)
-        at_mean = {}
-        for s in args.steps:
-            vals = [x["sr_at_steps"][s] for x in per]
-            at_mean[s] = round(sum(vals) / len(vals), 3) if all(v is not None for v in vals) else None
-        out[run.name] = {"seeds": per, "mean_final_sr": mean("final_sr"), "mean_best_sr": mean("best_sr"),
-                         "mean_sr_at_steps": at_mean, "mean_picked_on_train_heldout_sr":
-                             mean("picked_on_train_heldout_sr") if all("picked_on_train_heldout_sr" in s for s in per)
-                             else None,
-                         "mean_sr_from_step": mean("mean_sr_from_step")
-                             if all("mean_sr_from_step" in s for s in per) else None,
-                         "seeds_reaching_target": sum(s[f"first_step_sr_ge_{args.target}"] is not None for s in per)}
+        out[run.name] = _means(per, args)
+        pooled += per
+    if args.pool:
+        out[args.pool] = _means(pooled, args)
     print(json.dumps(out, indent=2))
     return 0
 

@@ -22,14 +22,14 @@ ROWS = [(20000, 600, 0.40, 10, 0.50, 11, 0.30, 9, 0.40, 9),
         (150000, 4500, 0.80, 65, 0.95, 70, 0.80, 75, 0.70, 60)]  # the final evaluation repeats the last one
 
 
-def _write(folder: Path, with_ema: bool = True) -> None:
+def _write(folder: Path, with_ema: bool = True, rows=ROWS) -> None:
     folder.mkdir(parents=True)
     cols = ["step", "wall_s", "heldout_sr", "heldout_aer", "heldout_asse", "train_sr", "train_aer"]
     cols += ["ema_heldout_sr", "ema_heldout_aer", "ema_heldout_asse", "ema_train_sr", "ema_train_aer"] if with_ema else []
     with (folder / "eval.csv").open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(cols)
-        for s, t, h, ha, tr, ta, eh, eha, et, eta in ROWS:
+        for s, t, h, ha, tr, ta, eh, eha, et, eta in rows:
             w.writerow([s, t, h, ha, 100, tr, ta] + ([eh, eha, 100, et, eta] if with_ema else []))
 
 
@@ -57,3 +57,21 @@ def test_averaged_on_a_run_without_one_names_the_file(tmp_path):
     _write(tmp_path / "plain", with_ema=False)
     with pytest.raises(SystemExit, match=r"plain/eval.csv has no ema_heldout_sr column .*train.actor_ema"):
         summarize_runs.main([str(tmp_path / "plain"), "--averaged"])
+
+
+def test_pool_means_over_the_seeds_of_several_folders(tmp_path, capsys):
+    _write(tmp_path / "batch1" / "seed0")
+    _write(tmp_path / "batch2" / "seed3", with_ema=False)
+    # a third seed whose final training-world SR is 0.85 instead of 0.95
+    rows = [r[:4] + (0.85,) + r[5:] if r[0] == 150000 else r for r in ROWS]
+    _write(tmp_path / "batch2" / "seed4", with_ema=False, rows=rows)
+    args = [str(tmp_path / "batch1"), str(tmp_path / "batch2"), "--pool", "all"]
+    assert summarize_runs.main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [len(out[k]["seeds"]) for k in ("batch1", "batch2", "all")] == [1, 2, 3]
+    assert out["batch2"]["mean_final_train_sr"] == pytest.approx(0.90, abs=1e-3)
+    assert out["all"]["mean_final_train_sr"] == pytest.approx((0.95 + 0.95 + 0.85) / 3, abs=1e-3)
+    assert out["all"]["mean_final_sr"] == pytest.approx(0.80, abs=1e-3)
+    with pytest.raises(SystemExit):
+        summarize_runs.main([str(tmp_path / "batch1"), "--pool", "batch1"])
+    assert "already the name of one of the folders" in capsys.readouterr().err
