@@ -67,16 +67,14 @@ def summarize_seed(path: Path, target: float, at_steps: list[int], from_step: in
     return out
 
 
+def _average(values: list) -> float | None:
+    return round(sum(values) / len(values), 3) if all(v is not None for v in values) else None
+
+
 def _means(per: list[dict], args) -> dict:
     """The seeds' figures and their means over seeds (None where a seed lacks the figure)."""
-    def mean(key):
-        vals = [s.get(key) for s in per]
-        return round(sum(vals) / len(vals), 3) if all(v is not None for v in vals) else None
-
-    at_mean = {}
-    for step in args.steps:
-        vals = [s["sr_at_steps"][step] for s in per]
-        at_mean[step] = round(sum(vals) / len(vals), 3) if all(v is not None for v in vals) else None
+    mean = lambda key: _average([s.get(key) for s in per])
+    at_mean = {step: _average([s["sr_at_steps"][step] for s in per]) for step in args.steps}
     return {"seeds": per, "mean_final_sr": mean("final_sr"), "mean_final_train_sr": mean("final_train_sr"),
             "mean_best_sr": mean("best_sr"), "mean_sr_at_steps": at_mean,
             "mean_picked_on_train_heldout_sr": mean("picked_on_train_heldout_sr"),
