@@ -1,5 +1,6 @@
 """The training loop: resumable checkpoints (round trip, counters, logs), checkpoint errors, the run folder's
-config.toml, and a SIGTERM'd `dprl-train` process that checkpoints, exits 143 and resumes."""
+config.toml, a SIGTERM'd `dprl-train` process that checkpoints, exits 143 and resumes, and a seed's run repeating bit
+for bit."""
 
 from __future__ import annotations
 
@@ -195,6 +196,28 @@ def test_sigterm_checkpoints_exits_143_and_resumes(tmp_path):
     summary2 = json.loads((out / "summary.json").read_text())
     assert summary2["status"] == "finished" and summary2["env_steps"] >= saved_steps + 40
     assert summary2["updates"] >= summary["updates"]
+
+
+def test_a_seed_repeats_bit_for_bit_in_fresh_processes(tmp_path):
+    """What the README promises: the same seed, config and CPU, one torch thread, the inline collector -> the same
+    run, bf16 autocast (the `fast` presets') included. In fresh processes, as dprl-train runs: inside one process the
+    first run's float reductions depend on how torch's thread pool was first started (measured: after a
+    torch.get_num_threads() at 2 threads the first run differs, later ones do not)."""
+    timing = {"wall_s", "env_steps_per_s", "updates_per_s"}
+
+    def train(name: str):
+        out = tmp_path / name
+        cmd = _cli(out, "train.total_steps=800", "train.bf16=true", "train.checkpoint_interval=400", "seed=3")
+        done = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=180)
+        assert done.returncode == 0, done.stdout + done.stderr
+        rows = [{k: v for k, v in r.items() if k not in timing} for r in _rows(out / "progress.csv")]
+        return rows, torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=False)["agent"]["actor"]
+
+    rows_a, actor_a = train("a")
+    rows_b, actor_b = train("b")
+    assert int(rows_a[-1]["updates"]) > 0 and float(rows_a[-1]["critic_loss"]) > 0  # it did learn
+    assert rows_a == rows_b
+    assert all(torch.equal(actor_a[k], actor_b[k]) for k in actor_a)
 
 
 # ------------------------------------------------------------------------------------------------ best.pt
