@@ -284,6 +284,7 @@ class Trainer:
               f"buffer {self.buffer.describe()}" + (f", resumed at {self.env_steps} steps" if self.resumes else ""))
         self._eval_worlds = eval_worlds(cfg)
         logger = _Logger(self.out)
+        # Env states are not checkpointed: fresh seeds per resume keep a resumed run from replaying its first episodes.
         collector = make_collector(dataclasses.replace(cfg, seed=cfg.seed + 100 * self.resumes), self.buffer,
                                    seed=cfg.seed + 100 * self.resumes, curriculum_level=self.curriculum_level)
         self.collector = collector
