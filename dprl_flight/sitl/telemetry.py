@@ -26,10 +26,10 @@ def system_status(state) -> int:
     return MAV.MAV_STATE_ACTIVE if state.armed else MAV.MAV_STATE_STANDBY
 
 
-def build(v, mid: int):
-    """The message `mid` of vehicle `v` (a SitlVehicle) as of now, or None when it is not available (a position
-    before the EKF is ready)."""
-    mav, s = v.mav, v.state
+def build(v, mid: int, mav=None):
+    """The message `mid` of vehicle `v` (a SitlVehicle) as of now, encoded with `mav` (default: the encoder of the
+    vehicle's server), or None when it is not available (a position before the EKF is ready)."""
+    mav, s = (v.mav if mav is None else mav), v.state
     boot_ms = int(v.time * 1000) & 0xFFFFFFFF
     ned = frames.enu_to_ned(v.position)
     vned = frames.enu_to_ned(v.velocity)

@@ -14,6 +14,12 @@ can arm, which honour SET_POSITION_TARGET_LOCAL_NED, what the refusals answer, t
 streams. `SitlVehicle` holds the explicit state (mode, armed, landed, crashed, ekf_ready, failsafe), logs every change
 on stdout, and turns the current mode's behaviour into a world-frame [vx, vy, vz, yaw_rate] command for its dynamics.
 
+The MAVLink side (the connection, message dispatch, COMMAND_ACK, PARAM, stream scheduling, the real-time loop) is
+`dprl_flight.sitl.server.MavlinkServer`; the telemetry messages are built by `dprl_flight.sitl.telemetry`. The server
+drives the vehicle through `arm`, `disarm`, `request_mode`, `request_takeoff`, `note_setpoint` / `accept_setpoint`
+(world frame) and `advance`; the vehicle sends only STATUSTEXTs, through its server. `SitlVehicle` constructs its
+server and delegates `handle`, `poll`, `run`, `stop` and `close` to it, so it is still the one object to start.
+
 Dynamics. The vehicle flies the configured backend (`dynamics.backend`: the light model, or the JSBSim F450), built
 with make_dynamics(..., ground="land") at the SITL's physics rate, and only through its interface: `step`, `stop` (at
 rest, motors idle), `settle_on_ground` and `set_dt`. Home is the start point on the ground at the backend's
@@ -25,7 +31,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import sys
-import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Callable
@@ -35,8 +40,8 @@ import numpy as np
 from dprl_flight import frames
 from dprl_flight.config import Config
 from dprl_flight.fly.dialects import MAV, TYPE_MASK_VELOCITY_YAW_RATE
-from dprl_flight.sitl import telemetry
-from dprl_flight.sitl.rules import RULES, STREAM_GROUPS, AutopilotRules
+from dprl_flight.sitl.rules import RULES, AutopilotRules
+from dprl_flight.sitl.server import TYPE_MASK_POSITION, MavlinkServer
 from dprl_flight.sitl.telemetry import HOME_LAT, HOME_LON
 from dprl_flight.sim.dynamics import make_dynamics
 from dprl_flight.sim.world import World
@@ -49,26 +54,6 @@ __all__ = [
     "HOME_LAT",
     "HOME_LON",
 ]
-
-# ------------------------------------------------------------------------------------------ MAVLink numbers
-# From pymavlink (MAV.*), as in the bridge; only the project's own numbers are defined here.
-FORCE_MAGIC = 21196  # param2 of ARM_DISARM that skips the checks (both autopilots)
-
-KNOWN_MESSAGES = tuple(getattr(MAV, f"MAVLINK_MSG_ID_{name}") for name in (
-    "HEARTBEAT", "SYS_STATUS", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "VFR_HUD",
-    "AUTOPILOT_VERSION", "HOME_POSITION", "EXTENDED_SYS_STATE"))
-
-# SET_POSITION_TARGET_LOCAL_NED type_mask bits (a set bit means "ignore this field").
-IGNORE_POS = MAV.POSITION_TARGET_TYPEMASK_X_IGNORE | MAV.POSITION_TARGET_TYPEMASK_Y_IGNORE | \
-    MAV.POSITION_TARGET_TYPEMASK_Z_IGNORE
-IGNORE_VEL = MAV.POSITION_TARGET_TYPEMASK_VX_IGNORE | MAV.POSITION_TARGET_TYPEMASK_VY_IGNORE | \
-    MAV.POSITION_TARGET_TYPEMASK_VZ_IGNORE
-IGNORE_ACC = MAV.POSITION_TARGET_TYPEMASK_AX_IGNORE | MAV.POSITION_TARGET_TYPEMASK_AY_IGNORE | \
-    MAV.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-IGNORE_YAW, IGNORE_YAW_RATE = MAV.POSITION_TARGET_TYPEMASK_YAW_IGNORE, MAV.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
-TYPE_MASK_POSITION = IGNORE_VEL | IGNORE_ACC | IGNORE_YAW | IGNORE_YAW_RATE  # position only
-assert TYPE_MASK_POSITION == 3576
-
 
 # Limits of the simulated vehicle (not of the policy): a setpoint is clipped to these, then the model's lag and
 # acceleration limit (cfg.dynamics) shape the response.
@@ -101,11 +86,12 @@ class SitlState:
 
 
 class SitlVehicle:
-    """One simulated multirotor behind a MAVLink endpoint.
+    """One simulated multirotor behind a MAVLink endpoint (its `server`, a MavlinkServer).
 
-    `step(dt)` advances the simulation (rules, control, physics, collisions, telemetry), `handle(msg)` applies one
-    received pymavlink message, `poll()` receives and handles everything pending, `run(max_time)` is the real-time
-    loop. With `connection_string=None` there is no link: outgoing messages are appended to `self.sent` (tests).
+    `advance(dt)` advances the simulation (rules, control, physics, collisions); `step(dt)` advances it and sends
+    the telemetry that is due. `handle(msg)`, `poll()`, `run(max_time)`, `stop()` and `close()` are the server's
+    (applying one received pymavlink message, receiving everything pending, the real-time loop). With
+    `connection_string=None` there is no link: outgoing messages are appended to `self.sent` (tests).
     """
 
     def __init__(self, cfg: Config, world: World | None = None, autopilot: str = "ardupilot",
@@ -162,35 +148,12 @@ class SitlVehicle:
         self.acc_filtered = np.zeros(3)
         self._ignored_setpoints = 0
         self._next_status_line = 1.0
-        self._stop = False
-        self.gcs_sysid: int | None = None
-        # telemetry: message id -> interval (s), and when each is next due
-        self.streams: dict[int, float] = {MAV.MAVLINK_MSG_ID_HEARTBEAT: 1.0, MAV.MAVLINK_MSG_ID_SYS_STATUS: 1.0}
-        for mid, hz in self.rules.default_streams.items():
-            self.streams[mid] = 1.0 / hz
-        self._next_due: dict[int, float] = {mid: 0.0 for mid in self.streams}
-
-        self.sent: list = []
-        self.conn = connection
-        if self.conn is None and connection_string is not None:
-            # dprl_flight.fly.transport: each datagram parsed on its own (garbage costs only that datagram), streams
-            # resynchronised; a bad connection string is a ValueError naming --mavlink
-            from dprl_flight.fly.transport import open_transport
-
-            self.conn = open_transport(connection_string, self.sysid, 1)
-        self._link_reported: dict | None = None
-        self._link_reported_at = -math.inf
-        if self.conn is not None:
-            self.mav = self.conn.mav
-        else:
-            from pymavlink import mavutil
-
-            self.mav = mavutil.mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=1)
+        self.server: MavlinkServer = MavlinkServer(self, connection_string, connection=connection)  # attaches itself
         self.log(f"{self.rules.name} SITL sysid {self.sysid} on {connection_string or '<no link>'}; "
                  f"start ENU {self.position.round(2).tolist()} heading {heading_deg:g} deg; "
                  f"rate {self.rate:g} Hz, speedup {self.speedup:g}, EKF ready after {self.ekf_delay:g} s"
                  + (f"; world {world.name!r} ({len(world.cylinders)} cylinders)" if world is not None else ""))
-        self.log(f"state: {self._state_text()}")
+        self.log(f"state: {self.state_text()}")
 
     # ---------------------------------------------------------------------------------------------- views
     @property
@@ -217,7 +180,7 @@ class SitlVehicle:
     def log(self, text: str) -> None:
         self._out(f"[sitl {self.time:8.2f}] {text}")
 
-    def _state_text(self) -> str:
+    def state_text(self) -> str:
         s = self.state
         return (f"mode={s.mode} armed={s.armed} landed={s.landed} crashed={s.crashed} ekf_ready={s.ekf_ready}"
                 f" failsafe={s.failsafe}")
@@ -232,7 +195,7 @@ class SitlVehicle:
 
     def statustext(self, severity: int, text: str) -> None:
         self.log(f"STATUSTEXT[{severity}] {text}")
-        self._send(self.mav.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
+        self.server.send_statustext(severity, text)
 
     # ---------------------------------------------------------------------------------------------- control
     def start_hold(self, position: np.ndarray | None = None) -> None:
@@ -270,7 +233,9 @@ class SitlVehicle:
             self.hold_position = self.position.copy()
             self.hold_yaw = self.yaw
 
-    def _request_mode(self, mode: str | None, reason: str) -> int:
+    def request_mode(self, mode: str | None, reason: str) -> int:
+        """A mode change asked over the link (SET_MODE, DO_SET_MODE, NAV_LAND, ...): checked by the rules, then
+        entered; returns the MAV_RESULT. `mode` None: a mode number this dialect does not have."""
         if mode is None:  # a mode number this dialect does not have
             self.log(f"mode change refused: unknown mode ({reason})")
             return self.rules.rejected
@@ -283,6 +248,59 @@ class SitlVehicle:
         else:
             self.log(f"mode change to {mode} refused ({reason})")
         return result
+
+    def request_takeoff(self, param7: float) -> int:
+        """NAV_TAKEOFF (param7: the altitude as the dialect reads it); returns the MAV_RESULT."""
+        result, text = self.rules.takeoff(self, param7)
+        if text:
+            self.statustext(MAV.MAV_SEVERITY_CRITICAL, text)
+        if result == MAV.MAV_RESULT_ACCEPTED:
+            self._landed_since = self.time
+            self.log(f"takeoff to {self.takeoff_altitude:.2f} m")
+        else:
+            self.log("takeoff refused")
+        return result
+
+    def note_setpoint(self) -> bool:
+        """A setpoint arrived: counted for the setpoint-stream rules (PX4's > 2 Hz) in every mode. Returns whether
+        the current mode honours setpoints (otherwise it is ignored, and the ignored ones are logged now and then)."""
+        t = self.time
+        self.setpoint_times.append(t)
+        self.last_setpoint_time = t
+        s = self.state
+        if s.mode not in self.rules.setpoint_modes or s.crashed:
+            self._ignored_setpoints += 1
+            if self._ignored_setpoints in (1, 10, 100) or self._ignored_setpoints % 1000 == 0:
+                self.log(f"setpoint ignored in {s.mode} ({self._ignored_setpoints} so far)")
+            return False
+        return True
+
+    def accept_setpoint(self, velocity, yaw_rate: float = 0.0, *, yaw: float | None = None,
+                        position=None, use_velocity: bool = True) -> None:
+        """Fly a setpoint already in the world frame (ENU): `velocity` [vx, vy, vz] (m/s, zeros when unused),
+        `yaw_rate` (rad/s, counter-clockwise), `yaw` the heading to hold (None: none), `position` the point to fly
+        to (None: a velocity setpoint), with `velocity` as its feed-forward when `use_velocity`. Clipped to the
+        vehicle's limits; a non-finite position is dropped, the velocity and yaw parts kept (as before the split)."""
+        vel = np.asarray(velocity, float)
+        rate = float(yaw_rate)
+        self.yaw_target = yaw
+        self.velocity_command[:] = [vel[0], vel[1], vel[2], rate]
+        n = math.hypot(vel[0], vel[1])
+        if n > MAX_SPEED_XY:
+            self.velocity_command[:2] *= MAX_SPEED_XY / n
+        self.velocity_command[2] = min(max(vel[2], -MAX_SPEED_Z), MAX_SPEED_Z)
+        self.velocity_command[3] = min(max(rate, -MAX_YAW_RATE), MAX_YAW_RATE)
+        if position is not None:
+            target = np.asarray(position, float)
+            if not np.all(np.isfinite(target)):
+                return
+            self.position_target = target
+            self.position_feedforward = self.velocity_command[:3].copy() if use_velocity else np.zeros(3)
+            self.control = "position"
+        else:
+            self.control = "velocity"
+            self.last_velocity_setpoint_time = self.time
+            self.setpoint_timed_out = False
 
     def arm(self, force: bool = False) -> int:
         if self.state.armed:
@@ -374,6 +392,12 @@ class SitlVehicle:
     # ---------------------------------------------------------------------------------------------- stepping
     def step(self, dt: float | None = None) -> None:
         """Advance the simulation by `dt` seconds (default: one physics period) and send what is due."""
+        self.advance(dt)
+        self.server.send_due()
+
+    def advance(self, dt: float | None = None) -> None:
+        """Advance the simulation by `dt` seconds (default: one physics period): EKF, rules, control, physics,
+        collisions. Sends nothing but the STATUSTEXTs of what happens."""
         dt = self.dt if dt is None else float(dt)
         if dt != self.model.cfg.dt:
             self.model.set_dt(dt, substeps=max(1, math.ceil(dt / 0.01 - 1e-9)))
@@ -385,7 +409,6 @@ class SitlVehicle:
         if not self.state.crashed:
             self.rules.supervise(self)
             self._physics(dt)
-        self._send_due()
         if self.verbose and self.time >= self._next_status_line:
             self._next_status_line += 1.0
             p, v = self.position, self.velocity
@@ -456,302 +479,48 @@ class SitlVehicle:
         self.control = "idle"
         self.set_state(crashed=True, armed=False)
 
-    # ---------------------------------------------------------------------------------------------- receiving
-    def poll(self, max_messages: int = 500) -> int:
-        """Receive and handle every pending message (non-blocking); returns how many were handled."""
-        if self.conn is None:
-            return 0
-        if not hasattr(self.conn, "receive"):  # a pymavlink connection passed in by the caller
-            return self._poll_pymavlink(max_messages)
-        n = 0
-        try:
-            packets = self.conn.receive(max_messages)
-        except Exception as exc:  # a broken link must never stop the vehicle
-            self.log(f"receive error ignored: {exc!r}")
-            return 0
-        for packet in packets:
-            for msg in packet.messages:
-                try:
-                    self.handle(msg)
-                except Exception as exc:
-                    self.log(f"error handling {msg.get_type()} ignored: {exc!r}")
-                n += 1
-        self._report_link()
-        return n
-
-    def _report_link(self, period: float = 5.0) -> None:
-        """One log line, at most every `period` wall seconds, when the link dropped something since the last."""
-        stats = getattr(self.conn, "stats", None)
-        if not stats or not stats.get("bytes_dropped"):
-            return
-        drops = {k: v for k, v in stats.items() if k != "frames"}
-        if drops == self._link_reported:
-            return
-        now = time.monotonic()
-        if now - self._link_reported_at < period:
-            return
-        self._link_reported, self._link_reported_at = drops, now
-        self.log(f"link: {stats['datagrams_dropped']} bad datagrams, {stats['bytes_dropped']} B dropped, "
-                 f"{stats['frames_dropped']} bad frames, {stats['frames']} frames received")
-
-    def _poll_pymavlink(self, max_messages: int) -> int:
-        n = 0
-        for _ in range(max_messages):
-            try:
-                msg = self.conn.recv_match(blocking=False)
-            except Exception as exc:  # a malformed datagram must never stop the vehicle
-                self.log(f"receive error ignored: {exc!r}")
-                continue
-            if msg is None:
-                break
-            try:
-                self.handle(msg)
-            except Exception as exc:
-                self.log(f"error handling {msg.get_type()} ignored: {exc!r}")
-            n += 1
-        return n
-
-    def _for_us(self, msg) -> bool:
-        target = getattr(msg, "target_system", 0)
-        return target in (0, self.sysid)
-
+    # ---------------------------------------------------------------------------------------------- the server's
+    # SitlVehicle starts its own MavlinkServer; these keep the one-object interface (tests, dprl-sitl).
     def handle(self, msg) -> None:
-        """Apply one received pymavlink message."""
-        kind = msg.get_type()
-        if kind == "BAD_DATA":
-            return
-        if kind == "HEARTBEAT":
-            if msg.type == MAV.MAV_TYPE_GCS and self.gcs_sysid is None:
-                self.gcs_sysid = msg.get_srcSystem()
-                self.log(f"GCS sysid {self.gcs_sysid} connected")
-            return
-        if not self._for_us(msg):
-            return
-        if kind == "COMMAND_LONG":
-            self._command_ack(msg.command, self._handle_command(
-                msg.command, msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7))
-        elif kind == "COMMAND_INT":
-            self._command_ack(msg.command, self._handle_command(
-                msg.command, msg.param1, msg.param2, msg.param3, msg.param4, msg.x / 1e7, msg.y / 1e7, msg.z))
-        elif kind == "SET_MODE":
-            mode = self.rules.mode_from_custom(msg.custom_mode) if msg.base_mode & 1 else None
-            result = self._request_mode(mode, "SET_MODE")
-            self._command_ack(self.rules.set_mode_ack_command, result)
-        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
-            self._handle_setpoint(msg)
-        elif kind == "REQUEST_DATA_STREAM":
-            group = STREAM_GROUPS.get(msg.req_stream_id, ())
-            for mid in group:
-                self._set_interval(mid, 1.0 / msg.req_message_rate if msg.start_stop and msg.req_message_rate > 0
-                                   else None)
-        elif kind == "PARAM_REQUEST_LIST":
-            for i, name in enumerate(self.rules.params):
-                self._send_param(name, i)
-        elif kind == "PARAM_REQUEST_READ":
-            name = _text(msg.param_id)
-            names = list(self.rules.params)
-            if name not in self.rules.params and 0 <= msg.param_index < len(names):
-                name = names[msg.param_index]
-            if name in self.rules.params:
-                self._send_param(name, names.index(name))
-        elif kind == "PARAM_SET":
-            name = _text(msg.param_id)
-            if name in self.rules.params and math.isfinite(msg.param_value):
-                self.rules.params[name] = float(msg.param_value)
-                self.log(f"param {name} = {msg.param_value:g}")
-                self._send_param(name, list(self.rules.params).index(name))
+        """Apply one received pymavlink message (MavlinkServer.handle)."""
+        self.server.handle(msg)
 
-    def _handle_command(self, command, p1, p2, p3, p4, p5, p6, p7) -> int:
-        d = self.rules
-        if command == MAV.MAV_CMD_COMPONENT_ARM_DISARM:
-            force = int(round(p2)) == FORCE_MAGIC
-            if int(round(p1)) == 1:
-                return self.arm(force)
-            if int(round(p1)) == 0:
-                return self.disarm("command", force)
-            return MAV.MAV_RESULT_DENIED
-        if command == MAV.MAV_CMD_DO_SET_MODE:
-            return self._request_mode(d.mode_from_do_set_mode(p1, p2, p3), "DO_SET_MODE")
-        if command == MAV.MAV_CMD_NAV_TAKEOFF:
-            result, text = d.takeoff(self, p7)
-            if text:
-                self.statustext(MAV.MAV_SEVERITY_CRITICAL, text)
-            if result == MAV.MAV_RESULT_ACCEPTED:
-                self._landed_since = self.time
-                self.log(f"takeoff to {self.takeoff_altitude:.2f} m")
-            else:
-                self.log("takeoff refused")
-            return result
-        if command == MAV.MAV_CMD_NAV_LAND:
-            return self._request_mode("LAND" if d.name == "ardupilot" else "AUTO.LAND", "NAV_LAND")
-        if command == MAV.MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            return self._request_mode("RTL" if d.name == "ardupilot" else "AUTO.RTL", "NAV_RETURN_TO_LAUNCH")
-        if command == MAV.MAV_CMD_SET_MESSAGE_INTERVAL:
-            mid, interval_us = int(p1), p2
-            if mid not in KNOWN_MESSAGES:
-                return MAV.MAV_RESULT_FAILED
-            if interval_us < 0:
-                self._set_interval(mid, None)
-            elif interval_us == 0:
-                hz = {MAV.MAVLINK_MSG_ID_HEARTBEAT: 1.0, MAV.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
-                      **d.default_streams}.get(mid, 4.0)
-                self._set_interval(mid, 1.0 / hz)
-            else:
-                self._set_interval(mid, max(interval_us / 1e6, self.dt))
-            return MAV.MAV_RESULT_ACCEPTED
-        if command == MAV.MAV_CMD_GET_MESSAGE_INTERVAL:
-            mid = int(p1)
-            interval = self.streams.get(mid)
-            self._send(self.mav.message_interval_encode(mid, -1 if interval is None else int(interval * 1e6)))
-            return MAV.MAV_RESULT_ACCEPTED
-        if command in (MAV.MAV_CMD_REQUEST_MESSAGE, MAV.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
-            capabilities = command == MAV.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES
-            mid = MAV.MAVLINK_MSG_ID_AUTOPILOT_VERSION if capabilities else int(p1)
-            msg = telemetry.build(self, mid) if mid in KNOWN_MESSAGES else None
-            if msg is None:
-                return MAV.MAV_RESULT_FAILED
-            self._send(msg)
-            return MAV.MAV_RESULT_ACCEPTED
-        return MAV.MAV_RESULT_UNSUPPORTED
+    def poll(self, max_messages: int = 500) -> int:
+        """Receive and handle every pending message (MavlinkServer.poll)."""
+        return self.server.poll(max_messages)
 
-    def _handle_setpoint(self, msg) -> None:
-        t = self.time
-        self.setpoint_times.append(t)
-        self.last_setpoint_time = t
-        s, d = self.state, self.rules
-        if s.mode not in d.setpoint_modes or s.crashed:
-            self._ignored_setpoints += 1
-            if self._ignored_setpoints in (1, 10, 100) or self._ignored_setpoints % 1000 == 0:
-                self.log(f"setpoint ignored in {s.mode} ({self._ignored_setpoints} so far)")
-            return
-        frame, mask = msg.coordinate_frame, msg.type_mask
-        if frame not in d.setpoint_frames:
-            self.log(f"setpoint ignored: frame {frame} unsupported")
-            return
-        use_pos = (mask & IGNORE_POS) != IGNORE_POS
-        use_vel = (mask & IGNORE_VEL) != IGNORE_VEL
-        use_yaw = not mask & IGNORE_YAW
-        use_rate = not mask & IGNORE_YAW_RATE
-        if not use_pos and not use_vel:
-            self.log(f"setpoint ignored: type_mask {mask} has neither position nor velocity")
-            return
-        yaw = self.yaw
-        body = frame in (MAV.MAV_FRAME_BODY_NED, MAV.MAV_FRAME_BODY_OFFSET_NED)
-
-        def to_world(ned) -> np.ndarray:  # a NED vector in the setpoint's frame -> world ENU
-            if body:  # heading-rotated (gravity-aligned) body frame, as measured on ArduCopter
-                return frames.heading_to_world(frames.body_ned_to_heading(ned), yaw)
-            return frames.ned_to_enu(ned)
-
-        vel = to_world([msg.vx, msg.vy, msg.vz]) if use_vel else np.zeros(3)
-        if not np.all(np.isfinite(vel)):
-            return
-        self.yaw_target = None
-        if use_yaw and math.isfinite(msg.yaw):
-            if frame == MAV.MAV_FRAME_BODY_OFFSET_NED:  # yaw relative to the current heading (NED: clockwise)
-                self.yaw_target = float(frames.wrap_angle(yaw + frames.yaw_rate_ned_to_enu(msg.yaw)))
-            else:
-                self.yaw_target = float(frames.yaw_ned_to_enu(msg.yaw))
-        rate = float(frames.yaw_rate_ned_to_enu(msg.yaw_rate)) if use_rate and math.isfinite(msg.yaw_rate) else 0.0
-        self.velocity_command[:] = [vel[0], vel[1], vel[2], rate]
-        n = math.hypot(vel[0], vel[1])
-        if n > MAX_SPEED_XY:
-            self.velocity_command[:2] *= MAX_SPEED_XY / n
-        self.velocity_command[2] = min(max(vel[2], -MAX_SPEED_Z), MAX_SPEED_Z)
-        self.velocity_command[3] = min(max(rate, -MAX_YAW_RATE), MAX_YAW_RATE)
-        if use_pos:
-            xyz = [msg.x, msg.y, msg.z]
-            if frame == MAV.MAV_FRAME_LOCAL_NED:
-                target = frames.ned_to_enu(xyz)
-            else:  # offsets from the current position
-                target = self.position + to_world(xyz)
-            if not np.all(np.isfinite(target)):
-                return
-            self.position_target = target
-            self.position_feedforward = self.velocity_command[:3].copy() if use_vel else np.zeros(3)
-            self.control = "position"
-        else:
-            self.control = "velocity"
-            self.last_velocity_setpoint_time = t
-            self.setpoint_timed_out = False
-
-    # ---------------------------------------------------------------------------------------------- sending
-    def _send(self, msg) -> None:
-        if self.conn is None:
-            self.sent.append(msg)
-            if len(self.sent) > 10_000:
-                del self.sent[:5_000]
-            return
-        try:
-            self.conn.mav.send(msg)
-        except OSError:
-            pass  # no peer yet / unreachable: UDP semantics, keep flying
-
-    def _command_ack(self, command: int, result: int) -> None:
-        self._send(self.mav.command_ack_encode(command, result))
-
-    def _send_param(self, name: str, index: int) -> None:
-        params = self.rules.params
-        self._send(self.mav.param_value_encode(name.encode()[:16], float(params[name]), MAV.MAV_PARAM_TYPE_REAL32,
-                                               len(params), index))
-
-    def _set_interval(self, mid: int, interval: float | None) -> None:
-        if interval is None:
-            self.streams.pop(mid, None)
-            self._next_due.pop(mid, None)
-        else:
-            self.streams[mid] = float(interval)
-            self._next_due[mid] = self.time
-        self.log(f"stream {mid}: " + ("off" if interval is None else f"{1.0 / interval:g} Hz"))
-
-    def _send_due(self) -> None:
-        for mid, interval in list(self.streams.items()):
-            due = self._next_due.get(mid, self.time)
-            if self.time + 1e-9 >= due:
-                self._next_due[mid] = due + interval if self.time - due < interval else self.time + interval
-                msg = telemetry.build(self, mid)
-                if msg is not None:
-                    self._send(msg)
-
-    # ---------------------------------------------------------------------------------------------- main loop
     def stop(self) -> None:
         """Ask run() to return after the current step (signal-handler safe)."""
-        self._stop = True
+        self.server.stop()
 
     def run(self, max_time: float | None = None) -> None:
-        """Fixed-rate loop: receive, step, send, sleep to keep simulated time = wall time * speedup.
-
-        `max_time`: wall-clock seconds after which it returns (None: until stop())."""
-        wall_dt = self.dt / self.speedup
-        t0 = time.monotonic()
-        n = 0
-        while not self._stop:
-            self.poll()
-            self.step(self.dt)
-            n += 1
-            now = time.monotonic()
-            if max_time is not None and now - t0 >= max_time:
-                self.log(f"max time {max_time:g} s reached")
-                break
-            delay = t0 + n * wall_dt - now
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -0.5:  # far behind (machine busy): resynchronise instead of racing to catch up
-                t0 = now - n * wall_dt
-        self.log(f"stopped: {self._state_text()}")
+        """The real-time loop (MavlinkServer.run): `max_time` wall-clock seconds, or until stop()."""
+        self.server.run(max_time)
 
     def close(self) -> None:
-        if self.conn is not None:
-            try:
-                self.conn.close()
-            except Exception:
-                pass
+        self.server.close()
 
+    @property
+    def sent(self) -> list:
+        """What the server sent while it has no link."""
+        return self.server.sent
 
-def _text(value) -> str:
-    if isinstance(value, bytes):
-        value = value.decode("ascii", "replace")
-    return str(value).split("\x00", 1)[0]
+    @property
+    def mav(self):
+        """The server's MAVLink encoder."""
+        return self.server.mav
+
+    @property
+    def conn(self):
+        return self.server.conn
+
+    @property
+    def streams(self) -> dict[int, float]:
+        return self.server.streams
+
+    @property
+    def gcs_sysid(self) -> int | None:
+        return self.server.gcs_sysid
 
 
 if __name__ == "__main__":  # pragma: no cover
