@@ -90,6 +90,13 @@ class CameraConfig:
     body, it rolls and pitches with the vehicle (docs/camera.md)."""
     mount_pitch_deg: float = 0.0
     """The camera's fixed tilt on its mount (degrees, positive up); with `level` a gimbal holds that tilt."""
+    mount_pitch_range_deg: tuple[float, ...] = ()
+    """Domain randomisation: each episode draws the mount pitch uniformly from [lo, hi] (degrees) instead of
+    mount_pitch_deg, as mounts are never exactly where the CAD says; empty: always mount_pitch_deg."""
+
+    def fixed(self) -> "CameraConfig":
+        """This camera without the mount randomisation (what evaluations fly)."""
+        return dataclasses.replace(self, mount_pitch_range_deg=())
 
     @property
     def vfov_deg(self) -> float:
@@ -141,15 +148,21 @@ class NoiseConfig:
     occlusion_threshold: float = 1.0
     """Stereo: the smallest disparity jump (capture pixels) between horizontal neighbours that makes an occlusion."""
 
+    stereo_fraction: float = 0.0
+    """Domain randomisation of the sensor model (with model `paper`): each episode draws the stereo model with this
+    probability (needs camera.stereo_baseline > 0), so that one policy meets both noise textures; 0: never."""
+
     def fixed(self) -> "NoiseConfig":
         """This noise without the randomisation: what evaluations use, so that every run is scored alike."""
-        return dataclasses.replace(self, level_range=(1.0, 1.0), blur_kernels=())
+        return dataclasses.replace(self, level_range=(1.0, 1.0), blur_kernels=(), stereo_fraction=0.0)
 
 
 @dataclass
 class DynamicsConfig:
-    """Vehicle dynamics: command ranges and action frame (every backend), the light model's lags and limits, and the
-    backend choice with the JSBSim aircraft and its controller gains (docs/dynamics.md)."""
+    """Vehicle dynamics: command ranges and action frame (every backend), the light model's lags and limits (their
+    defaults fitted to the JSBSim F450's closed loop: benchmarks/fit_light_to_jsbsim.py), its optional attitude model
+    and domain randomisation, and the backend choice with the JSBSim aircraft and its controller gains
+    (docs/dynamics.md)."""
 
     dt: float = 0.1
     """One action is held for this long (seconds)."""
@@ -164,16 +177,44 @@ class DynamicsConfig:
     action_frame: Literal["heading", "world"] = "heading"
     """`heading`: velocities in the yaw-rotated, gravity-aligned frame (x forward, y left, z up), rotated to the
     world at the start of each action like an autopilot's BODY_NED setpoint; `world`: world-frame velocities."""
-    velocity_time_constant: float = 0.3
-    """First-order lag of the velocity response (seconds)."""
-    yaw_rate_time_constant: float = 0.15
-    """First-order lag of the yaw-rate response (seconds)."""
-    max_acceleration: float = 4.0
-    """Limit on the norm of the commanded-tracking acceleration (m/s^2)."""
-    max_yaw_acceleration: float = 2.0
-    """Limit on the yaw acceleration (rad/s^2)."""
+    velocity_time_constant: float = 0.2
+    """Light model: first-order lag of the horizontal velocity response (seconds)."""
+    vertical_time_constant: float = 0.175
+    """Light model: first-order lag of the vertical velocity response (seconds)."""
+    yaw_rate_time_constant: float = 0.06
+    """Light model: first-order lag of the yaw-rate response (seconds)."""
+    max_acceleration: float = 4.75
+    """Light model: limit on the norm of the horizontal tracking acceleration (m/s^2)."""
+    max_vertical_acceleration: float = 4.0
+    """Light model: limit on the vertical tracking acceleration, up and down (m/s^2)."""
+    max_yaw_acceleration: float = 5.0
+    """Light model: limit on the yaw acceleration (rad/s^2)."""
     latency: float = 0.0
-    """Command latency (seconds, < dt): the previous command holds for this long into each action."""
+    """Light model: command latency (seconds, <= 1): a command acts this long after its action starts, the previous
+    ones holding until then (a link's and companion computer's delay; 0: the simulator's commands arrive at once)."""
+    velocity_delay: float = 0.09
+    """Light model: dead time of the velocity response on top of `latency` (seconds): a multirotor tilts before it
+    accelerates; the yaw rate has none."""
+    attitude_model: bool = False
+    """Light model: model roll and pitch, as the tilt that produces the tracking acceleration (a multirotor
+    accelerates by tilting its thrust), followed with a first-order lag; a body-fixed camera then tilts with it.
+    Off: roll = pitch = 0 (the paper's level world)."""
+    tilt_time_constant: float = 0.025
+    """Light model with attitude_model: first-order lag of roll and pitch behind their set-points (seconds)."""
+    max_tilt_deg: float = 35.0
+    """Light model with attitude_model: the largest roll / pitch (degrees)."""
+    time_constant_scale: tuple[float, float] = (1.0, 1.0)
+    """Domain randomisation (light model): each episode multiplies every time constant above by one factor drawn
+    uniformly from [lo, hi]; (1, 1): off."""
+    acceleration_scale: tuple[float, float] = (1.0, 1.0)
+    """Domain randomisation (light model): each episode multiplies the horizontal and yaw acceleration limits by a
+    factor drawn from [lo, hi]; (1, 1): off."""
+    thrust_margin_scale: tuple[float, float] = (1.0, 1.0)
+    """Domain randomisation (light model): each episode multiplies the upward acceleration limit by a factor from
+    [lo, hi] (a heavier vehicle, or weaker batteries, climb less hard); (1, 1): off."""
+    latency_range: tuple[float, ...] = ()
+    """Domain randomisation (light model): each episode draws its latency uniformly from [lo, hi] seconds instead of
+    `latency`; empty: always `latency`."""
     action_space: Literal["velocity", "forward"] = "velocity"
     """The policy's action: `velocity` is the paper's 4-D [vx, vy, vz, yaw_rate]; `forward` its 3-D ablation
     [forward speed along the heading in [0, vxy_max], vz, yaw_rate] (no lateral motion; needs action_frame
@@ -206,6 +247,17 @@ class DynamicsConfig:
     """Rate loop integral gains (roll and pitch, yaw) (per rad)."""
     jsbsim_rate_d: float = 0.002
     """Rate loop derivative gain on the measured roll / pitch rates (s per rad/s)."""
+
+    @property
+    def randomized(self) -> bool:
+        """Whether any light-model randomisation field is on."""
+        return (self.time_constant_scale != (1.0, 1.0) or self.acceleration_scale != (1.0, 1.0)
+                or self.thrust_margin_scale != (1.0, 1.0) or len(self.latency_range) > 0)
+
+    def fixed(self) -> "DynamicsConfig":
+        """These dynamics without the randomisation (what evaluations fly)."""
+        return dataclasses.replace(self, time_constant_scale=(1.0, 1.0), acceleration_scale=(1.0, 1.0),
+                                   thrust_margin_scale=(1.0, 1.0), latency_range=())
 
     @property
     def action_high(self) -> tuple[float, float, float, float]:
@@ -596,10 +648,29 @@ def _check_values(cfg: Config) -> None:
     need(n.occlusion_threshold >= 0, "noise.occlusion_threshold", "must be >= 0")
     need(d.dt > 0, "dynamics.dt", "must be positive")
     need(d.substeps >= 1, "dynamics.substeps", "must be >= 1")
-    for key in ("vxy_max", "vz_max", "yaw_rate_max", "velocity_time_constant", "yaw_rate_time_constant",
-                "max_acceleration", "max_yaw_acceleration"):
+    for key in ("vxy_max", "vz_max", "yaw_rate_max", "velocity_time_constant", "vertical_time_constant",
+                "yaw_rate_time_constant", "tilt_time_constant", "max_acceleration", "max_vertical_acceleration",
+                "max_yaw_acceleration"):
         need(getattr(d, key) > 0, f"dynamics.{key}", "must be positive")
-    need(0 <= d.latency < d.dt, "dynamics.latency", f"must be in [0, dt={d.dt})")
+    need(0 <= d.latency <= 1.0 and 0 <= d.velocity_delay <= 1.0, "dynamics.latency/velocity_delay",
+         "must be in [0, 1] seconds")
+    need(d.backend != "jsbsim" or d.latency < d.dt, "dynamics.latency",
+         f"the jsbsim backend holds at most the previous command: must be < dt={d.dt}")
+    need(0 < d.max_tilt_deg < 80, "dynamics.max_tilt_deg", "must be in (0, 80)")
+    for key in ("time_constant_scale", "acceleration_scale", "thrust_margin_scale"):
+        lo, hi = getattr(d, key)
+        need(0 < lo <= hi, f"dynamics.{key}", f"must be [lo, hi] with 0 < lo <= hi, got {lo}, {hi}")
+    need(len(d.latency_range) in (0, 2) and (not d.latency_range or 0 <= d.latency_range[0] <= d.latency_range[1] <= 1),
+         "dynamics.latency_range", "must be empty or [lo, hi] seconds with 0 <= lo <= hi <= 1")
+    need(d.backend == "light" or not d.randomized, "dynamics.backend",
+         "the dynamics randomisation fields (time_constant_scale, acceleration_scale, thrust_margin_scale, "
+         "latency_range) apply to the light backend only")
+    need(len(c.mount_pitch_range_deg) in (0, 2) and (not c.mount_pitch_range_deg or -90.0 < c.mount_pitch_range_deg[0]
+                                                      <= c.mount_pitch_range_deg[1] < 90.0),
+         "camera.mount_pitch_range_deg", "must be empty or [lo, hi] with -90 < lo <= hi < 90")
+    need(0 <= n.stereo_fraction <= 1, "noise.stereo_fraction", "must be in [0, 1]")
+    need(n.stereo_fraction == 0 or (n.model == "paper" and c.stereo_baseline > 0), "noise.stereo_fraction",
+         "needs noise.model = 'paper' and a stereo camera (camera.stereo_baseline > 0)")
     need(bool(d.jsbsim_aircraft.strip()), "dynamics.jsbsim_aircraft", "must name an aircraft")
     need(d.jsbsim_rate_hz >= 200, "dynamics.jsbsim_rate_hz", "must be >= 200 (Hz)")
     need(abs(d.dt * d.jsbsim_rate_hz - round(d.dt * d.jsbsim_rate_hz)) < 1e-6, "dynamics.jsbsim_rate_hz",

@@ -290,8 +290,8 @@ def test_config_error_is_value_error():
 @pytest.mark.parametrize(
     "override, key",
     [
-        ("dynamics.latency=0.1", "dynamics.latency"),  # latency == dt
-        ("dynamics.latency=0.2", "dynamics.latency"),
+        ("dynamics.latency=1.5", "dynamics.latency"),  # delays may exceed dt (the light model), not 1 s
+        ("dynamics.velocity_delay=-0.1", "dynamics.latency/velocity_delay"),
         ("dynamics.latency=-0.01", "dynamics.latency"),
         ("noise.motion_blur_kernel=4", "noise.motion_blur_kernel"),  # even
         ("noise.motion_blur_kernel=0", "noise.motion_blur_kernel"),
@@ -326,7 +326,12 @@ def test_range_validation_accepts_boundaries():
 
 def test_validate_on_constructed_config():
     cfg = Config()
-    cfg.dynamics.latency = cfg.dynamics.dt
+    cfg.dynamics.latency = 2.0
+    with pytest.raises(ConfigError, match="dynamics.latency"):
+        cfg.validate()
+    cfg = Config()
+    cfg.dynamics.backend = "jsbsim"
+    cfg.dynamics.latency = cfg.dynamics.dt  # the jsbsim backend holds only the previous command
     with pytest.raises(ConfigError, match="dynamics.latency"):
         cfg.validate()
 

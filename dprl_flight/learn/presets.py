@@ -8,6 +8,17 @@ from __future__ import annotations
 _FAST = ["camera.width=50", "camera.height=40", "train.num_envs=8", "train.updates_per_step=2", "train.n_step=3",
          "train.total_steps=150000", "train.eval_interval=10000", "train.eval_episodes=100", "train.actor_ema=0.001"]
 
+# OAK-D Pro W stereo (75 mm baseline, 0.08 px subpixel sigma, 1/8 px steps, 95 px search at its 1280 px capture),
+# expressed at the paper camera's 320 px capture (every disparity quantity scales with the focal length: / 4), so that
+# the image the policy sees keeps the paper camera's geometry; docs/depth_sensors.md
+STEREO_ON_PAPER_CAMERA = ["camera.stereo_baseline=0.075", "camera.disparity_sigma=0.02", "camera.disparity_step=0.03125",
+                          "camera.max_disparity=23.75"]
+_REAL = ["dynamics.attitude_model=true", "camera.mount=body", "dynamics.time_constant_scale=[0.7, 1.4]",
+         "dynamics.acceleration_scale=[0.7, 1.2]", "dynamics.thrust_margin_scale=[0.8, 1.1]",
+         "dynamics.latency_range=[0.0, 0.05]", "camera.mount_pitch_range_deg=[-5.0, 5.0]",
+         "noise.level_range=[0.5, 2.0]", "noise.blur_kernels=[1, 3, 5]", "noise.stereo_fraction=0.5",
+         *STEREO_ON_PAPER_CAMERA]
+
 PRESETS: dict[str, tuple[str, list[str]]] = {
     "dprl": ("the paper's DPRL: privileged critic (own CNN on clean depth + clean state), 3 envs",
              ["train.privileged=clean", "train.num_envs=3"]),
@@ -30,6 +41,12 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
     "fast-dr": ("`fast` with depth-noise domain randomisation (per episode: noise level 0.5-2x, blur 1/3/5 px), for "
                 "actors meant for a real camera: they keep their SR on clean or unblurred depth",
                 ["train.privileged=compact", *_FAST, "noise.level_range=[0.5, 2.0]", "noise.blur_kernels=[1, 3, 5]"]),
+    "fast-real": ("`fast` for actors meant for a real drone (docs/dynamics.md): the light model's attitude model with a "
+                  "body-fixed camera, and domain randomisation per episode of the dynamics (time constants 0.7-1.4x, "
+                  "acceleration limits 0.7-1.2x, thrust margin 0.8-1.1x, link latency 0-50 ms), the camera mount "
+                  "pitch (-5 to +5 deg), the depth noise (level 0.5-2x, blur 1/3/5 px) and the sensor model (half "
+                  "of the episodes a stereo camera: OAK-D Pro W parameters on the paper camera's geometry)",
+                  ["train.privileged=compact", *_FAST, *_REAL]),
     "smoke": ("a one-minute run for tests and the demo (compact critic, 2 000 steps)",
               ["train.privileged=compact", "train.num_envs=4", "train.updates_per_step=1", "train.total_steps=2000",
                "train.learning_starts=500", "train.batch_size=64", "train.eval_interval=2000",

@@ -57,8 +57,9 @@ def eval_seed(cfg: Config) -> int:
 
 
 def eval_config(cfg: Config) -> Config:
-    """The config evaluations fly: the run's own, with its depth noise at a fixed level (no randomisation)."""
-    return dataclasses.replace(cfg, noise=cfg.noise.fixed())
+    """The config evaluations fly: the run's own without its domain randomisation (noise at a fixed level, the
+    nominal dynamics and camera mount), so that every run is scored alike."""
+    return dataclasses.replace(cfg, noise=cfg.noise.fixed(), dynamics=cfg.dynamics.fixed(), camera=cfg.camera.fixed())
 
 
 def eval_worlds(cfg: Config) -> dict[str, list]:

@@ -227,12 +227,12 @@ def _render_one(cyl, ncyl, x, y, z, yaw, roll, pitch, mount_pitch, fx, fy, max_r
 @nb.njit(cache=True, parallel=True)
 def render_batch_body_kernel(cyl, ncyl, poses, attitude, index, mount_pitch, fx, fy, max_range, out, profile,
                              level_scratch, dmin, order):
-    """Like render_batch_kernel with attitude (N, >= 2) [roll, pitch, ...] per drone and the mount pitch (rad);
+    """Like render_batch_kernel with attitude (N, >= 2) [roll, pitch, ...] and the mount pitch (N,) (rad) per drone;
     level_scratch (N, 1, W), dmin / order (N, K) scratch."""
     for m in nb.prange(index.shape[0]):
         n = index[m]
         _render_one(cyl[n], ncyl[n], poses[n, 0], poses[n, 1], poses[n, 2], poses[n, 3], attitude[n, 0],
-                    attitude[n, 1], mount_pitch, fx, fy, max_range, out[n], profile[n], level_scratch[n], dmin[n],
+                    attitude[n, 1], mount_pitch[n], fx, fy, max_range, out[n], profile[n], level_scratch[n], dmin[n],
                     order[n], False)
 
 
@@ -297,6 +297,8 @@ class BatchCamera:
     def __init__(self, cfg: CameraConfig, cylinders_per_drone: list[np.ndarray]):
         self.cfg = cfg
         self.num = len(cylinders_per_drone)
+        # per drone: camera.mount_pitch_range_deg redraws it each episode (the env writes it)
+        self.mount_pitch = np.full(self.num, math.radians(cfg.mount_pitch_deg))
         self.set_worlds(cylinders_per_drone)
         self.depth = np.empty((self.num, cfg.height, cfg.width), dtype=np.float32)
         self.profile = np.empty((self.num, cfg.width), dtype=np.float32)
@@ -316,8 +318,8 @@ class BatchCamera:
 
     @property
     def tilted(self) -> bool:
-        """Whether render goes through the attitude-aware kernel (mount "body" or a mount pitch)."""
-        return self.cfg.mount == "body" or self.cfg.mount_pitch_deg != 0.0
+        """Whether render goes through the attitude-aware kernel (mount "body" or a mount pitch, fixed or drawn)."""
+        return self.cfg.mount == "body" or self.cfg.mount_pitch_deg != 0.0 or len(self.cfg.mount_pitch_range_deg) > 0
 
     def render(self, poses: np.ndarray, index: np.ndarray | None = None, attitude: np.ndarray | None = None
                ) -> np.ndarray:
@@ -348,7 +350,7 @@ class BatchCamera:
         att = np.zeros((self.num, 2))
         if cfg.mount == "body" and attitude is not None:
             att = np.ascontiguousarray(np.asarray(attitude, dtype=np.float64)[:, :2])
-        mount_pitch = math.radians(cfg.mount_pitch_deg)
+        mount_pitch = self.mount_pitch
         if cfg.render == "resize":
             import cv2
 

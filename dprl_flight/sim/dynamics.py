@@ -5,10 +5,15 @@ Per drone the state is position (3), velocity (3), yaw and yaw rate, in the worl
 of the action (as PX4 and ArduPilot do with a BODY_NED velocity setpoint when it arrives) and then held.
 Within one action of `dt` seconds the model integrates `substeps` semi-implicit Euler steps of
 
-    a = clip_norm((v_cmd - v) / tau_v, a_max),        yaw_acc = clip((r_cmd - r) / tau_r, +-yaw_acc_max)
+    a_xy = clip_norm((v_xy_cmd - v_xy) / tau_v, a_max),    a_z = clip((vz_cmd - vz) / tau_z, +-a_z_max),
+    yaw_acc = clip((r_cmd - r) / tau_r, +-yaw_acc_max)
 
-With `latency` > 0 the previous command stays in force for the first `latency` seconds of each action.
-Parameters: DynamicsConfig (time constants, limits); a later issue fits them to the JSBSim backend.
+A command acts `latency` seconds (the link's) after its action starts, and `velocity_delay` more seconds later on the
+velocity axes (the dead time of a multirotor's velocity loop, which must tilt before it accelerates; the yaw rate
+has none); until then the commands before it stay in force (delays may exceed one action). With
+`attitude_model` roll and pitch follow, with a first-order lag, the tilt whose thrust gives that acceleration.
+Parameters: DynamicsConfig; their defaults are fitted to the JSBSim F450 (benchmarks/fit_light_to_jsbsim.py,
+docs/dynamics.md). Domain randomisation redraws them per drone and episode (`randomize`).
 
 The backend seam: every vehicle model is a `DynamicsBackend` (reset a batch, step a batch of commands over one
 action, read position, velocity, attitude, body rates and ground contact), chosen by `dynamics.backend` through
@@ -27,35 +32,64 @@ import numpy as np
 
 from dprl_flight.config import DynamicsConfig
 
+G = 9.80665  # m/s^2
+
 
 @nb.njit(cache=True)
-def _integrate(pos, vel, yaw, yaw_rate, cmd_world, prev_cmd_world, n_latency, substeps, h, tau_v, tau_r, a_max,
-               yaw_acc_max):
-    # a lag integrated with a step longer than its time constant would overshoot: cap the step
-    hv = min(h, tau_v)
-    hr = min(h, tau_r)
+def _in_force(history, n, delay, k, substeps):
+    """Row of `history` (N, H, 4; row j: the command issued j actions ago) in force at substep k of this action
+    when commands take `delay` substeps to act: the latest one issued at or before k - delay."""
+    if delay <= k:
+        return 0
+    return min((delay - k + substeps - 1) // substeps, history.shape[1] - 1)
+
+
+@nb.njit(cache=True)
+def _integrate(pos, vel, yaw, yaw_rate, tilt, tilt_rate, history, n_latency, n_delay_v, substeps, h,
+               tau_v, tau_z, tau_r, tau_t, a_xy, a_up, a_down, yaw_acc_max, tilt_max, attitude_on):
+    """Per-drone parameters are arrays (N,): each drone may have its own (domain randomisation). Commands act
+    n_latency substeps late (yaw rate) or n_latency + n_delay_v substeps late (velocity)."""
     for n in range(pos.shape[0]):
+        # a lag integrated with a step longer than its time constant would overshoot: cap the step
+        hv = min(h, tau_v[n])
+        hz = min(h, tau_z[n])
+        hr = min(h, tau_r[n])
+        kt = min(h / tau_t[n], 1.0)
         for k in range(substeps):
-            cmd = prev_cmd_world[n] if k < n_latency else cmd_world[n]
-            ax = (cmd[0] - vel[n, 0]) / tau_v
-            ay = (cmd[1] - vel[n, 1]) / tau_v
-            az = (cmd[2] - vel[n, 2]) / tau_v
-            norm = math.sqrt(ax * ax + ay * ay + az * az)
-            if norm > a_max:
-                f = a_max / norm
+            cmd = history[n, _in_force(history, n, n_latency[n] + n_delay_v[n], k, substeps)]
+            ax = (cmd[0] - vel[n, 0]) / tau_v[n]
+            ay = (cmd[1] - vel[n, 1]) / tau_v[n]
+            norm = math.sqrt(ax * ax + ay * ay)
+            if norm > a_xy[n]:
+                f = a_xy[n] / norm
                 ax *= f
                 ay *= f
-                az *= f
+            az = max(-a_down[n], min(a_up[n], (cmd[2] - vel[n, 2]) / tau_z[n]))
             vel[n, 0] += ax * hv
             vel[n, 1] += ay * hv
-            vel[n, 2] += az * hv
-            racc = (cmd[3] - yaw_rate[n]) / tau_r
-            racc = max(-yaw_acc_max, min(yaw_acc_max, racc))
+            vel[n, 2] += az * hz
+            r_cmd = history[n, _in_force(history, n, n_latency[n], k, substeps), 3]
+            racc = (r_cmd - yaw_rate[n]) / tau_r[n]
+            racc = max(-yaw_acc_max[n], min(yaw_acc_max[n], racc))
             yaw_rate[n] += racc * hr
             pos[n, 0] += vel[n, 0] * h
             pos[n, 1] += vel[n, 1] * h
             pos[n, 2] += vel[n, 2] * h
             yaw[n] += yaw_rate[n] * h
+            if attitude_on:
+                # the tilt whose thrust gives this acceleration (as the F450's controller asks for it), lagged
+                c, s = math.cos(yaw[n]), math.sin(yaw[n])
+                a_f = c * ax + s * ay
+                a_r = s * ax - c * ay  # rightward (the heading frame's -y)
+                fz = max(G + az, 0.2 * G)
+                pitch_d = max(-tilt_max, min(tilt_max, math.atan2(-a_f, fz)))
+                roll_d = max(-tilt_max, min(tilt_max, math.atan2(a_r, math.sqrt(a_f * a_f + fz * fz))))
+                d_roll = (roll_d - tilt[n, 0]) * kt
+                d_pitch = (pitch_d - tilt[n, 1]) * kt
+                tilt[n, 0] += d_roll
+                tilt[n, 1] += d_pitch
+                tilt_rate[n, 0] = d_roll / h
+                tilt_rate[n, 1] = d_pitch / h
         yaw[n] = (yaw[n] + math.pi) % (2 * math.pi) - math.pi
 
 
@@ -119,6 +153,10 @@ class DynamicsBackend:
             changes["substeps"] = int(substeps)
         self.cfg = dataclasses.replace(self.cfg, **changes)
 
+    def randomize(self, index, rng: np.random.Generator) -> None:
+        """Draw the model parameters of drones `index` for their next episode (domain randomisation); backends
+        without randomisation do nothing (the config refuses randomisation fields for them)."""
+
     def command_to_world(self, action: np.ndarray) -> np.ndarray:
         """(N, 4) command in the configured action frame -> velocities in the world frame (yaw rate unchanged)."""
         if self.cfg.action_frame == "world":
@@ -132,26 +170,80 @@ class DynamicsBackend:
 
 class MultirotorModel(DynamicsBackend):
     """The `light` backend: a batch of N light multirotors; arrays are public and updated in place by `step`.
-    It has no attitude model: roll = pitch = 0, body rates [0, 0, -yaw_rate] (FRD), contact where z <= 0."""
+    Without `attitude_model`: roll = pitch = 0, body rates [0, 0, -yaw_rate] (FRD). With it: roll and pitch follow
+    the tilt of the tracking acceleration (first order), body rates [roll rate, pitch rate, -yaw_rate] (small-angle).
+    Ground contact where z <= 0. Each drone has its own copy of the lags and limits (`params`), which `randomize`
+    redraws per episode from the config's domain-randomisation ranges."""
+
+    PARAMS = ("tau_v", "tau_z", "tau_r", "tau_t", "a_xy", "a_up", "a_down", "yaw_acc", "latency", "delay_v")
 
     def __init__(self, cfg: DynamicsConfig, num: int, ground: str = "end"):
         self.cfg = cfg
         self.ground = ground  # the light model never applies the ground itself: settle_on_ground does
+        self.has_attitude = bool(cfg.attitude_model)
         self.position = np.zeros((num, 3))
         self.velocity = np.zeros((num, 3))
         self.yaw = np.zeros(num)
         self.yaw_rate = np.zeros(num)
-        self.command_world = np.zeros((num, 4))  # the command in force, velocities in the world frame
+        self.tilt = np.zeros((num, 2))  # [roll, pitch] rad
+        self.tilt_rate = np.zeros((num, 2))
+        self.params = {k: np.full(num, v, dtype=np.float64) for k, v in self.nominal_params(cfg).items()}
+        # the last commands (row 0: this action's), velocities in the world frame, for the latency and dead time
+        self.history = np.zeros((num, self.history_length(cfg), 4))
+
+    @staticmethod
+    def history_length(cfg: DynamicsConfig) -> int:
+        """Commands to keep: enough for the longest delay the config can draw (latency + velocity dead time)."""
+        longest = max([cfg.latency, *cfg.latency_range]) + cfg.velocity_delay * cfg.time_constant_scale[1]
+        return int(math.ceil(longest / cfg.dt - 1e-9)) + 1
+
+    @property
+    def command_world(self) -> np.ndarray:
+        """The latest command, velocities in the world frame (N, 4)."""
+        return self.history[:, 0]
+
+    def set_dt(self, dt: float, substeps: int | None = None) -> None:
+        super().set_dt(dt, substeps)
+        rows = self.history_length(self.cfg)  # a shorter action needs more of them for the same delay
+        kept = self.history[:, :rows]
+        self.history = np.concatenate([kept, np.repeat(kept[:, -1:], rows - kept.shape[1], axis=1)], axis=1)
+
+    @staticmethod
+    def nominal_params(cfg: DynamicsConfig) -> dict[str, float]:
+        return {"tau_v": cfg.velocity_time_constant, "tau_z": cfg.vertical_time_constant,
+                "tau_r": cfg.yaw_rate_time_constant, "tau_t": cfg.tilt_time_constant, "a_xy": cfg.max_acceleration,
+                "a_up": cfg.max_vertical_acceleration, "a_down": cfg.max_vertical_acceleration,
+                "yaw_acc": cfg.max_yaw_acceleration, "latency": cfg.latency, "delay_v": cfg.velocity_delay}
+
+    def randomize(self, index, rng: np.random.Generator) -> None:
+        """Draw the lags and limits of drones `index` for their next episode from the randomisation ranges (no
+        draws, and the nominal values, where randomisation is off)."""
+        c = self.cfg
+        if not c.randomized:
+            return
+        nominal = self.nominal_params(c)
+        p = self.params
+        for i in np.atleast_1d(index):
+            tc, acc, thrust = (rng.uniform(*c.time_constant_scale), rng.uniform(*c.acceleration_scale),
+                               rng.uniform(*c.thrust_margin_scale))
+            for k in ("tau_v", "tau_z", "tau_r", "tau_t", "delay_v"):
+                p[k][i] = nominal[k] * tc
+            p["a_xy"][i] = nominal["a_xy"] * acc
+            p["yaw_acc"][i] = nominal["yaw_acc"] * acc
+            p["a_up"][i] = nominal["a_up"] * thrust
+            p["latency"][i] = rng.uniform(*c.latency_range) if c.latency_range else nominal["latency"]
 
     @property
     def attitude(self) -> np.ndarray:
         out = np.zeros((len(self.yaw), 3))
+        out[:, :2] = self.tilt
         out[:, 2] = self.yaw
         return out
 
     @property
     def body_rates(self) -> np.ndarray:
         out = np.zeros((len(self.yaw), 3))
+        out[:, :2] = self.tilt_rate
         out[:, 2] = -self.yaw_rate  # FRD body z points down: counter-clockwise seen from above is negative r
         return out
 
@@ -165,12 +257,16 @@ class MultirotorModel(DynamicsBackend):
         self.velocity[index] = 0.0
         self.yaw[index] = yaw
         self.yaw_rate[index] = 0.0
-        self.command_world[index] = 0.0
+        self.history[index] = 0.0
+        self.tilt[index] = 0.0
+        self.tilt_rate[index] = 0.0
 
     def stop(self, index: int) -> None:
         self.velocity[index] = 0.0
         self.yaw_rate[index] = 0.0
-        self.command_world[index] = 0.0
+        self.history[index] = 0.0
+        self.tilt[index] = 0.0
+        self.tilt_rate[index] = 0.0
 
     def settle_on_ground(self, index: int, z_ground: float) -> bool:
         """Below `z_ground`: put it back on the ground, keep only an upward vertical velocity."""
@@ -182,14 +278,16 @@ class MultirotorModel(DynamicsBackend):
 
     def step(self, action: np.ndarray) -> None:
         """Advance all drones by one action period; `action` (N, 4) must already be inside the ranges."""
-        c = self.cfg
+        c, p = self.cfg, self.params
         cmd_world = self.command_to_world(action)
         h = c.dt / c.substeps
-        n_latency = int(round(c.latency / h))
-        _integrate(self.position, self.velocity, self.yaw, self.yaw_rate, cmd_world, self.command_world, n_latency,
-                   c.substeps, h, c.velocity_time_constant, c.yaw_rate_time_constant, c.max_acceleration,
-                   c.max_yaw_acceleration)
-        self.command_world = cmd_world
+        n_latency = np.rint(p["latency"] / h).astype(np.int64)
+        n_delay_v = np.rint(p["delay_v"] / h).astype(np.int64)
+        self.history[:, 1:] = self.history[:, :-1]
+        self.history[:, 0] = cmd_world
+        _integrate(self.position, self.velocity, self.yaw, self.yaw_rate, self.tilt, self.tilt_rate, self.history,
+                   n_latency, n_delay_v, c.substeps, h, p["tau_v"], p["tau_z"], p["tau_r"], p["tau_t"],
+                   p["a_xy"], p["a_up"], p["a_down"], p["yaw_acc"], math.radians(c.max_tilt_deg), self.has_attitude)
 
 
 # name -> "module:class" (imported on first use, so that the light backend never imports jsbsim)

@@ -111,6 +111,8 @@ class NavVectorEnv(VectorEnv):
         self._episode_rngs = [np.random.default_rng(c.spawn(1)[0]) for c in children]
         self.noise = NoiseModel(self.cfg.noise, self.num_envs, [c.spawn(2)[1] for c in children],
                                 camera=self.cfg.camera)
+        # domain randomisation of dynamics and mount: streams of their own, so that goals stay those of a fixed run
+        self._randomisation_rngs = [np.random.default_rng(c.spawn(1)[0]) for c in children]
 
     # --------------------------------------------------------------------------------------- gymnasium API
 
@@ -200,6 +202,10 @@ class NavVectorEnv(VectorEnv):
             else:
                 yaw = float(rng.uniform(-np.pi, np.pi))
             self.model.reset(i, self.start[i], yaw)
+            self.model.randomize(i, self._randomisation_rngs[i])
+            if cfg.camera.mount_pitch_range_deg:
+                self.camera.mount_pitch[i] = np.radians(self._randomisation_rngs[i].uniform(
+                    *cfg.camera.mount_pitch_range_deg))
         dist = np.linalg.norm(self.goal[idx] - self.start[idx], axis=1)
         self.prev_goal_distance[idx] = dist
         self.start_goal_distance[idx] = np.maximum(dist, 1e-6)
@@ -244,17 +250,16 @@ class NavVectorEnv(VectorEnv):
         uint8). For a level camera that is the upper half; a tilted one (a body-fixed camera, a mount pitch) moves
         the horizon through the image, so there each pixel's ray is turned to the world and its elevation tested."""
         cam = self.cfg.camera
-        if cam.mount == "level" and cam.mount_pitch_deg == 0.0:
+        if not self.camera.tilted:
             upper = self.depth_u8[:, 0, : cam.height // 2].astype(np.float32)
             ranges = (1.0 - upper / 255.0) * cam.max_range * self._upper_norms
             return ranges.reshape(self.num_envs, -1).min(axis=1)
         ranges = (1.0 - self.depth_u8[:, 0].astype(np.float32) / 255.0) * cam.max_range * self._ray_norms
         u, v = self._ray_u, self._ray_v
         att = self.model.attitude if cam.mount == "body" else np.zeros((self.num_envs, 3))
-        mount = np.radians(cam.mount_pitch_deg)
         out = np.empty(self.num_envs)
         for n in range(self.num_envs):
-            rot = camera_rotation(float(att[n, 0]), float(att[n, 1]), 0.0, mount)  # yaw does not tilt a ray
+            rot = camera_rotation(float(att[n, 0]), float(att[n, 1]), 0.0, float(self.camera.mount_pitch[n]))  # yaw does not tilt a ray
             up = rot[2, 0] - rot[2, 1] * u[None, :] - rot[2, 2] * v[:, None]
             above = ranges[n][up >= 0.0]
             out[n] = above.min() if above.size else cam.max_range  # looking at the ground only: nothing above

@@ -260,15 +260,16 @@ class NoiseModel:
 
     def __init__(self, cfg: NoiseConfig, num: int, seeds: list, camera: CameraConfig | None = None):
         """`camera`: the stereo camera's parameters, needed by `cfg.model = "stereo"` only."""
-        if cfg.model == "stereo" and (camera is None or camera.stereo_baseline <= 0):
-            raise ValueError('noise.model = "stereo" needs the stereo camera: NoiseModel(..., camera=cfg.camera) '
-                             "with camera.stereo_baseline > 0")
+        if (cfg.model == "stereo" or cfg.stereo_fraction > 0) and (camera is None or camera.stereo_baseline <= 0):
+            raise ValueError('noise.model = "stereo" (or a stereo_fraction) needs the stereo camera: '
+                             "NoiseModel(..., camera=cfg.camera) with camera.stereo_baseline > 0")
         self.cfg = cfg
         self.camera = camera
         self.num = num
         self.table = normal_quantile_table()
         self.states = np.stack([seed_state(s) for s in seeds]) if num else np.zeros((0, 1), np.uint64)
-        self.randomized = cfg.level_range != (1.0, 1.0) or len(cfg.blur_kernels) > 0
+        self.randomized = cfg.level_range != (1.0, 1.0) or len(cfg.blur_kernels) > 0 or cfg.stereo_fraction > 0
+        self.stereo = np.full(num, cfg.model == "stereo")  # this episode's sensor model per drone
         self.level = np.ones(num, np.float32)  # this episode's noise level per drone (1 without randomisation)
         self.blur_k = np.full(num, cfg.motion_blur_kernel if cfg.motion_blur else 1, np.int64)
         self._sp_log1m = np.zeros(num)
@@ -299,6 +300,8 @@ class NoiseModel:
             self.level[i] = rng.uniform(*c.level_range)
             if c.blur_kernels and c.motion_blur:  # a stage switched off stays off
                 self.blur_k[i] = c.blur_kernels[int(rng.integers(len(c.blur_kernels)))]
+            if c.stereo_fraction > 0:
+                self.stereo[i] = rng.random() < c.stereo_fraction
         self._set_levels(np.atleast_1d(index))
 
     def _set_levels(self, index: np.ndarray) -> None:
@@ -306,7 +309,7 @@ class NoiseModel:
         for i in index:
             self._sp_log1m[i] = _log1m(min(c.salt_pepper_p * self.level[i], 1.0)) if c.salt_pepper else 0.0
             self._g_sigma[i] = c.gaussian_sigma * self.level[i]
-            if c.model == "stereo":
+            if c.model == "stereo" or c.stereo_fraction > 0:
                 self._inv_log1m[i] = _log1m(min(c.invalid_fraction * self.level[i], 1.0))
                 self._d_sigma[i] = self.camera.disparity_sigma * self.level[i]
 
@@ -318,17 +321,28 @@ class NoiseModel:
         camera reports it (0: no data); noisy_u8 is its encoding by the sensor rule (observation.sensor_depth)."""
         c = self.cfg
         index = np.arange(self.num) if index is None else np.ascontiguousarray(index, dtype=np.int64)
-        if c.model == "stereo":
-            cam = self.camera
-            fb = stereo_focal_baseline(cam)
-            if noisy_m is None:
-                noisy_m = np.empty(depth_m.shape, np.float32)
-            stereo_noise_kernel(depth_m, depth_scale(max_range), index, self.states, self.table, np.float32(fb),
-                                np.float32(depth_m.shape[2] / cam.capture_width), np.float32(fb / cam.max_disparity),
-                                np.float32(max_range), self._d_sigma, np.float32(cam.disparity_step),
-                                self._inv_log1m, np.float32(c.occlusion_threshold if c.occlusion else -1.0),
-                                clean_u8, noisy_u8, noisy_m)
-            return
+        if c.stereo_fraction > 0:  # sensor-model randomisation: each drone's episode has drawn its model
+            stereo = self.stereo[index]
+            self._apply_stereo(depth_m, max_range, clean_u8, noisy_u8, index[stereo], noisy_m)
+            self._apply_paper(depth_m, max_range, clean_u8, noisy_u8, index[~stereo])
+        elif c.model == "stereo":
+            self._apply_stereo(depth_m, max_range, clean_u8, noisy_u8, index, noisy_m)
+        else:
+            self._apply_paper(depth_m, max_range, clean_u8, noisy_u8, index)
+
+    def _apply_stereo(self, depth_m, max_range, clean_u8, noisy_u8, index, noisy_m) -> None:
+        c, cam = self.cfg, self.camera
+        fb = stereo_focal_baseline(cam)
+        if noisy_m is None:
+            noisy_m = np.empty(depth_m.shape, np.float32)
+        stereo_noise_kernel(depth_m, depth_scale(max_range), index, self.states, self.table, np.float32(fb),
+                            np.float32(depth_m.shape[2] / cam.capture_width), np.float32(fb / cam.max_disparity),
+                            np.float32(max_range), self._d_sigma, np.float32(cam.disparity_step),
+                            self._inv_log1m, np.float32(c.occlusion_threshold if c.occlusion else -1.0),
+                            clean_u8, noisy_u8, noisy_m)
+
+    def _apply_paper(self, depth_m, max_range, clean_u8, noisy_u8, index) -> None:
+        c = self.cfg
         depth_noise_kernel(depth_m, depth_scale(max_range), index, self.states, self.table, self._sp_log1m,
                            c.gaussian and c.gaussian_sigma > 0, np.float32(c.gaussian_mean), self._g_sigma,
                            self.blur_k, clean_u8, noisy_u8)

@@ -24,6 +24,11 @@ from tests.learn.conftest import hand_batch, tiny_config
 # n_step 1 and 3, with AVX2 kernels and with ATEN_CPU_CAPABILITY=default, scored 100 % held-out at an evaluation by
 # 2 000 steps, while untrained actors score 0 %.
 LEARN = ["world.goal_circle_radius=6", "episode.max_steps=40", "train.total_steps=2400", "train.eval_interval=400"]
+# The light model's fitted default has a 0.09 s velocity dead time (docs/dynamics.md): an action then acts mostly in
+# the next step, and 1-step TD3 credits the wrong action. Measured on this task (AVX2 CPU): with the dead time, 3-step
+# returns reach 100 % on 6 of 6 seeds by 2 000 steps while 1-step returns fail on 5 of 6; without it both learn. So the
+# 1-step case runs without the dead time (it tests the learner's 1-step path) and the 3-step case on the defaults.
+WITHOUT_DEAD_TIME = {1: ["dynamics.velocity_delay=0"], 3: []}
 
 
 @pytest.mark.parametrize("n_step", [1, 3])
@@ -34,7 +39,7 @@ def test_td3_learns_the_tiny_task(tmp_path, n_step):
     Not pinned to a seed's rounding: see LEARN for the measurement over seeds and CPU kernels."""
     from dprl_flight.learn.trainer import load_checkpoint
 
-    cfg = tiny_config(*LEARN, f"train.n_step={n_step}")
+    cfg = tiny_config(*LEARN, f"train.n_step={n_step}", *WITHOUT_DEAD_TIME[n_step])
     worlds = eval_worlds(cfg)["heldout"]
     per_world = max(1, round(cfg.train.eval_episodes / len(worlds)))  # as Trainer.evaluate
     torch.manual_seed(cfg.seed)

@@ -11,7 +11,11 @@ import pytest
 from dprl_flight.config import DynamicsConfig
 from dprl_flight.sim.dynamics import MultirotorModel
 
-FREE = DynamicsConfig(max_acceleration=1e6, max_yaw_acceleration=1e6)  # lags only, no binding limits
+# the lag arithmetic below is checked at round numbers, without the fitted defaults' velocity dead time
+PLAIN = DynamicsConfig(velocity_time_constant=0.3, vertical_time_constant=0.3, yaw_rate_time_constant=0.15,
+                       max_acceleration=4.0, max_vertical_acceleration=4.0, max_yaw_acceleration=2.0, velocity_delay=0.0)
+FREE = dataclasses.replace(PLAIN, max_acceleration=1e6, max_vertical_acceleration=1e6,
+                           max_yaw_acceleration=1e6)  # lags only, no binding limits
 
 
 def _model(cfg: DynamicsConfig, n=1, yaw=0.0):
@@ -28,7 +32,7 @@ def _hold(m: MultirotorModel, action, steps: int):
 
 def test_reset_and_ranges():
     # the command ranges themselves are observation.command_bounds (tests/test_observation.py)
-    m = _model(DynamicsConfig(), n=2, yaw=0.5)
+    m = _model(PLAIN, n=2, yaw=0.5)
     np.testing.assert_array_equal(m.position, [[0, 0, 5], [0, 0, 5]])
     np.testing.assert_array_equal(m.velocity, 0)
     np.testing.assert_array_equal(m.yaw, 0.5)
@@ -65,7 +69,7 @@ def test_step_response_exact_discrete():
 
 
 def test_acceleration_limit_binding():
-    cfg = dataclasses.replace(DynamicsConfig(), action_frame="world")
+    cfg = dataclasses.replace(PLAIN, action_frame="world")
     assert 2.0 / cfg.velocity_time_constant > cfg.max_acceleration  # the limit binds at the start
     m = _model(cfg)
     m.step(np.array([[2.0, 0, 0, 0]]))
@@ -75,43 +79,45 @@ def test_acceleration_limit_binding():
     assert m.position[0, 0] == pytest.approx(cfg.max_acceleration * h * h * sum(range(1, cfg.substeps + 1)))
 
 
-def test_acceleration_limit_is_on_the_norm():
-    cfg = dataclasses.replace(DynamicsConfig(), action_frame="world", substeps=1)
+def test_acceleration_limit_is_on_the_horizontal_norm_and_the_vertical_apart():
+    cfg = dataclasses.replace(PLAIN, action_frame="world", substeps=1, velocity_time_constant=0.3,
+                              vertical_time_constant=0.3, max_acceleration=4.0, max_vertical_acceleration=3.0)
     m = _model(cfg)
     m.step(np.array([[3.0, 3.0, 2.0, 0]]))
     acc = m.velocity[0] / cfg.dt
-    assert np.linalg.norm(acc) == pytest.approx(cfg.max_acceleration)
-    np.testing.assert_allclose(acc / np.linalg.norm(acc), np.array([3, 3, 2]) / math.sqrt(22))
+    assert np.linalg.norm(acc[:2]) == pytest.approx(4.0)
+    np.testing.assert_allclose(acc[:2] / np.linalg.norm(acc[:2]), np.array([1, 1]) / math.sqrt(2))
+    assert acc[2] == pytest.approx(3.0)  # 2 / 0.3 = 6.7 m/s^2 asked, the vertical limit given
 
 
 def test_heading_frame_rotates_command():
-    m = _model(dataclasses.replace(DynamicsConfig(), action_frame="heading"), yaw=math.pi / 2)
+    m = _model(dataclasses.replace(PLAIN, action_frame="heading"), yaw=math.pi / 2)
     _hold(m, [1, 0, 0, 0], 20)
     assert m.position[0, 1] > 1.0  # forward = world +y
     assert abs(m.position[0, 0]) < 1e-9
     assert m.velocity[0, 1] == pytest.approx(1.0, rel=0.01)
     # lateral command (+y = left): at yaw pi/2, left is world -x
-    m = _model(dataclasses.replace(DynamicsConfig(), action_frame="heading"), yaw=math.pi / 2)
+    m = _model(dataclasses.replace(PLAIN, action_frame="heading"), yaw=math.pi / 2)
     _hold(m, [0, 1, 0, 0], 20)
     assert m.position[0, 0] < -1.0 and abs(m.position[0, 1]) < 1e-9
 
 
 def test_world_frame_ignores_yaw():
-    m = _model(dataclasses.replace(DynamicsConfig(), action_frame="world"), yaw=math.pi / 2)
+    m = _model(dataclasses.replace(PLAIN, action_frame="world"), yaw=math.pi / 2)
     _hold(m, [1, 0, 0, 0], 20)
     assert m.position[0, 0] > 1.0
     assert abs(m.position[0, 1]) < 1e-9
 
 
 def test_command_to_world():
-    m = _model(dataclasses.replace(DynamicsConfig(), action_frame="heading"), n=2)
+    m = _model(dataclasses.replace(PLAIN, action_frame="heading"), n=2)
     m.yaw[:] = [math.pi / 2, -math.pi / 4]
     out = m.command_to_world(np.array([[1.0, 0, 0.5, 0.1], [1.0, 1.0, 0, -0.1]]))
     np.testing.assert_allclose(out, [[0, 1, 0.5, 0.1], [math.sqrt(2), 0, 0, -0.1]], atol=1e-12)
 
 
 def test_yaw_rate_integrates():
-    m = _model(DynamicsConfig())
+    m = _model(PLAIN)
     _hold(m, [0, 0, 0, 0.3], 30)  # 3 s
     assert m.yaw_rate[0] == pytest.approx(0.3, rel=0.01)
     # the lag (tau 0.15 s) costs about 0.3 * 0.15 rad against an instant response
@@ -120,13 +126,13 @@ def test_yaw_rate_integrates():
     y0 = m.yaw[0]
     _hold(m, [0, 0, 0, 0.3], 1)
     assert m.yaw[0] - y0 == pytest.approx(0.03, rel=0.01)
-    m = _model(DynamicsConfig())
+    m = _model(PLAIN)
     _hold(m, [0, 0, 0, -0.3], 30)
     assert m.yaw[0] == pytest.approx(-(0.3 * 3.0 - 0.3 * 0.15), abs=0.01)
 
 
 def test_yaw_acceleration_limit():
-    cfg = dataclasses.replace(DynamicsConfig(), max_yaw_acceleration=0.5)
+    cfg = dataclasses.replace(PLAIN, max_yaw_acceleration=0.5)
     m = _model(cfg)
     m.step(np.array([[0, 0, 0, 0.3]]))
     assert m.yaw_rate[0] == pytest.approx(0.5 * cfg.dt, rel=1e-12)
@@ -166,7 +172,7 @@ def test_latency_zero_vs_positive_differ():
 
 
 def test_yaw_wrapped():
-    m = _model(DynamicsConfig())
+    m = _model(PLAIN)
     m.yaw[0] = math.pi - 0.001
     m.yaw_rate[0] = 0.3
     m.step(np.array([[0, 0, 0, 0.3]]))
@@ -183,7 +189,7 @@ def test_yaw_wrapped():
 
 
 def test_batch_independent():
-    cfg = dataclasses.replace(DynamicsConfig(), action_frame="heading")
+    cfg = dataclasses.replace(PLAIN, action_frame="heading")
     m = MultirotorModel(cfg, 3)
     m.reset(np.arange(3), np.zeros((3, 3)) + [0, 0, 5], np.array([0.0, 1.0, -2.0]))
     acts = np.array([[1.0, 0, 0, 0], [0, 2, 0.5, 0.1], [-3, 0, -2, -0.3]])
@@ -202,14 +208,14 @@ def test_registry_builds_the_light_backend_and_names_an_unknown_one():
     from dprl_flight.sim.dynamics import BACKENDS, DynamicsBackend, backend_class, make_dynamics
 
     assert set(BACKENDS) >= {"light", "jsbsim"}
-    m = make_dynamics(DynamicsConfig(), 2)
+    m = make_dynamics(PLAIN, 2)
     assert type(m) is MultirotorModel and isinstance(m, DynamicsBackend)
     with pytest.raises(ValueError, match="dynamics.backend"):
         backend_class("nope")
 
 
 def test_light_backend_reports_level_attitude_yaw_rate_and_contact():
-    m = MultirotorModel(DynamicsConfig(), 2)
+    m = MultirotorModel(PLAIN, 2)
     m.reset(slice(0, 2), np.array([[0.0, 0.0, 5.0], [1.0, 2.0, 0.0]]), np.array([0.5, -1.0]))
     m.step(np.array([[0.0, 0.0, 0.0, 0.3], [0.0, 0.0, 0.0, 0.0]]))
     np.testing.assert_array_equal(m.attitude[:, :2], 0.0)
@@ -247,7 +253,9 @@ def test_light_backend_stop_settle_on_ground_and_set_dt_for_the_sitl():
     np.testing.assert_array_equal(m.position[1], before)
     m.set_dt(0.02, substeps=2)
     assert m.cfg.dt == 0.02 and m.cfg.substeps == 2
-    m.step(np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 1.0, 0.0]]))
+    for _ in range(6):  # 0.12 s: past the velocity dead time (0.09 s)
+        m.step(np.array([[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 1.0, 0.0]]))
+    assert m.history.shape[1] == 6  # 0.09 s of delay at 0.02 s actions
     assert m.velocity[1, 2] > 0.0 and m.position[1, 2] > 3.0
     with pytest.raises(ValueError, match="ground"):
-        make_dynamics(DynamicsConfig(), 1, ground="bounce")
+        make_dynamics(PLAIN, 1, ground="bounce")
