@@ -1,6 +1,7 @@
 """Fly an exported policy through the whole deployment path several times and print the outcomes as JSON.
 
     python benchmarks/sitl_flights.py actor.onnx [--flights 6] [--radius 65] [--out DIR] [--noisy-depth]
+        [--dynamics light|jsbsim]
 
 For each flight: a `dprl-sitl` vehicle on 127.0.0.1 (ArduPilot and PX4 dialects in turn) on the training world,
 `dprl-fly` with the policy towards a goal on the circle of `--radius` metres around the start (bearings evenly
@@ -43,13 +44,15 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait(timeout=5)
 
 
-def fly_once(policy: Path, goal_enu, autopilot: str, out: Path, max_time: float, noisy: bool) -> dict:
+def fly_once(policy: Path, goal_enu, autopilot: str, out: Path, max_time: float, noisy: bool,
+             dynamics: str = "light") -> dict:
     port = _free_udp_port()
     tag = f"{autopilot}-{round(math.degrees(math.atan2(goal_enu[1], goal_enu[0]))) % 360:03d}"
     sitl_log = open(out / f"sitl-{tag}.log", "w")
     sitl = subprocess.Popen([sys.executable, "-m", "dprl_flight.cli.sitl", "--mavlink", f"udpin:127.0.0.1:{port}",
                              "--autopilot", autopilot, "--world", str(WORLD), "--ekf-delay", "1",
-                             "--max-time", str(max_time + 120)], cwd=ROOT, stdout=sitl_log, stderr=subprocess.STDOUT)
+                             "--dynamics", dynamics, "--max-time", str(max_time + 120)], cwd=ROOT, stdout=sitl_log,
+                            stderr=subprocess.STDOUT)
     mcap = out / f"flight-{tag}.mcap"
     try:
         time.sleep(1.0)
@@ -93,6 +96,8 @@ def main(argv=None) -> int:
     p.add_argument("--height", type=float, default=5.0, help="goal height (m)")
     p.add_argument("--max-time", type=float, default=60.0, help="seconds of policy flight per flight")
     p.add_argument("--noisy-depth", action="store_true", help="the training noise on the simulated depth")
+    p.add_argument("--dynamics", choices=("light", "jsbsim"), default="light",
+                   help="the SITL vehicle's dynamics (jsbsim: the F450, six degrees of freedom)")
     p.add_argument("--out", type=Path, default=Path("sitl_flights"))
     args = p.parse_args(argv)
     if not args.policy.is_file():
@@ -104,10 +109,10 @@ def main(argv=None) -> int:
         bearing = 2 * math.pi * k / args.flights + math.pi / 2  # the first goal due north
         goal = [start[0] + args.radius * math.cos(bearing), start[1] + args.radius * math.sin(bearing), args.height]
         flights.append(fly_once(args.policy, goal, ("ardupilot", "px4")[k % 2], args.out, args.max_time,
-                                args.noisy_depth))
+                                args.noisy_depth, args.dynamics))
         print(json.dumps(flights[-1]), file=sys.stderr, flush=True)
     result = {"policy": str(args.policy), "world": str(WORLD.relative_to(ROOT)), "radius_m": args.radius,
-              "noisy_depth": args.noisy_depth, "flights": flights,
+              "noisy_depth": args.noisy_depth, "dynamics": args.dynamics, "flights": flights,
               "reached": sum(f["reached_goal"] for f in flights), "of": len(flights)}
     (args.out / "sitl_flights.json").write_text(json.dumps(result, indent=2))
     print(json.dumps(result, indent=2))
