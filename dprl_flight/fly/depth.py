@@ -55,7 +55,8 @@ class SimDepth:
     def __init__(self, cfg: Config, world: World, noisy: bool = False, seed: int = 0, clock: Clock | None = None):
         self.cfg, self.world, self.noisy = cfg, world, noisy
         self.clock = clock or SystemClock()
-        self.noise = NoiseModel(cfg.noise, 1, [seed], camera=cfg.camera) if noisy else None
+        # the training noise at its nominal level: a flight draws no domain randomisation
+        self.noise = NoiseModel(cfg.noise.fixed(), 1, [seed], camera=cfg.camera) if noisy else None
 
     @property
     def uses_attitude(self) -> bool:

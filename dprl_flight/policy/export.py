@@ -74,7 +74,7 @@ def policy_contract(cfg: Config, run_id: str = "", noise_free_inputs: bool = Fal
                        "command_fields": list(COMMAND_FIELDS), "action_space": d.action_space},
         },
         "camera": {"width": int(c.width), "height": int(c.height), "hfov_deg": float(c.hfov_deg),
-                   "vfov_deg": float(c.vfov_deg), "max_range": float(c.max_range), "mounting": "level, forward"},
+                   "vfov_deg": float(c.vfov_deg), "max_range": float(c.max_range), "mounting": mounting(c)},
         "noise_free_inputs": bool(noise_free_inputs),
         "training_noise": to_dict(cfg.noise),
         "config": to_dict(cfg),
@@ -82,6 +82,13 @@ def policy_contract(cfg: Config, run_id: str = "", noise_free_inputs: bool = Fal
         "run_id": str(run_id),
         "opset": int(opset),
     }
+
+
+def mounting(camera) -> str:
+    """The camera's mounting in words: "level, forward" (gimballed level, the paper's) or "body, forward" (fixed to the
+    body, it rolls and pitches with it), with ", pitch P deg up" for a mount pitch."""
+    text = f"{camera.mount}, forward"
+    return text + (f", pitch {camera.mount_pitch_deg:g} deg up" if camera.mount_pitch_deg else "")
 
 
 def _dumps(contract: dict) -> str:

@@ -3,6 +3,8 @@ loud failure without a file left behind, checkpoints, and the dprl-export CLI.""
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 from pathlib import Path
 
@@ -92,6 +94,10 @@ def test_export_small_camera_checker_metadata_and_verification(tmp_path):
     cam = contract["camera"]
     assert (cam["width"], cam["height"], cam["hfov_deg"], cam["max_range"]) == (20, 16, 120.0, 50.0)
     assert cam["vfov_deg"] == pytest.approx(cfg.camera.vfov_deg) and cam["mounting"] == "level, forward"
+    from dprl_flight.policy.export import mounting
+
+    body = dataclasses.replace(cfg.camera, mount="body", mount_pitch_deg=-5.0)
+    assert mounting(body) == "body, forward, pitch -5 deg up"  # what a body-fixed, tilted camera's policy expects
     assert contract["noise_free_inputs"] is False
     assert contract["training_noise"] == to_dict(cfg.noise)
     assert contract["config_hash"] == config_hash(cfg) and contract["run_id"] == "unit-run"
