@@ -26,8 +26,9 @@ from tests.learn.conftest import hand_batch, tiny_config
 LEARN = ["world.goal_circle_radius=6", "episode.max_steps=40", "train.total_steps=2400", "train.eval_interval=400"]
 # The light model's fitted default has a 0.09 s velocity dead time (docs/dynamics.md): an action then acts mostly in
 # the next step, and 1-step TD3 credits the wrong action. Measured on this task (AVX2 CPU): with the dead time, 3-step
-# returns reach 100 % on 6 of 6 seeds by 2 000 steps while 1-step returns fail on 5 of 6; without it both learn. So the
-# 1-step case runs without the dead time (it tests the learner's 1-step path) and the 3-step case on the defaults.
+# returns reach 100 % on 6 of 6 seeds by 2 000 steps while 1-step returns fail on 5 of 6; without it both learn on 6
+# of 6 (docs/results/tiny_task_dead_time.json). So the 1-step case runs without the dead time (it tests the learner's
+# 1-step path) and the 3-step case on the defaults.
 WITHOUT_DEAD_TIME = {1: ["dynamics.velocity_delay=0"], 3: []}
 
 
