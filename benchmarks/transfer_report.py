@@ -6,6 +6,7 @@
 
 Settings (only what the setting names changes; the actor's image, state and action contract stay as trained):
   a  light model (the fitted defaults, no attitude), level camera, the paper's depth noise
+  a+ light model with its tilt model, body-fixed camera, the paper's depth noise (the cheap stand-in for b)
   b  JSBSim F450 under the project's cascaded controller, body-fixed camera, the paper's depth noise
   c  JSBSim F450, body-fixed camera, a stereo depth sensor (OAK-D Pro W parameters on the paper camera's geometry,
      learn/presets.py STEREO_ON_PAPER_CAMERA)
@@ -42,6 +43,7 @@ from dprl_flight.sim.world import generate_worlds  # noqa: E402
 
 SETTINGS = {
     "a": "light, level camera, paper noise",
+    "a+": "light with its tilt model, body-fixed camera, paper noise",
     "b": "JSBSim F450, body-fixed camera, paper noise",
     "c": "JSBSim F450, body-fixed camera, stereo sensor",
 }
@@ -55,6 +57,9 @@ def setting_config(trained: Config, setting: str) -> Config:
     dyn = DynamicsConfig(**{k: getattr(cfg.dynamics, k) for k in CONTRACT})
     cam = dataclasses.replace(cfg.camera, mount="level", mount_pitch_deg=0.0)
     noise = dataclasses.replace(cfg.noise, model="paper")
+    if setting == "a+":
+        dyn = dataclasses.replace(dyn, attitude_model=True)
+        cam = dataclasses.replace(cam, mount="body")
     if setting in ("b", "c"):
         dyn = dataclasses.replace(dyn, backend="jsbsim")
         cam = dataclasses.replace(cam, mount="body")
@@ -128,7 +133,7 @@ def markdown(results: dict, args) -> str:
 
 
 def figure(results: dict, path: Path) -> None:
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.2))
     keys = list(SETTINGS)
     width = 0.8 / max(1, len(results))
     for j, (name, res) in enumerate(results.items()):
