@@ -19,7 +19,10 @@ Map. A 2-D log-odds occupancy grid over the horizontal plane (obstacles are vert
 cells over +-`half_extent` around the goal. Each step, per image column, the median planar depth of the
 `horizon_rows` rows just above the horizon (a level camera: those rays are nearly horizontal and never see the
 ground) is one horizontal ray: cells along it up to the hit (less `clear_margin`) get `miss` (ray clearing), the hit
-cell gets `hit`, rays beyond `map_range` clear up to it. Numba kernels, all drones in one call.
+cell gets `hit`, rays beyond `map_range` clear up to it. The paper noise's motion blur averages neighbouring columns,
+so at an object's edge a column reads a depth between object and background: such a column marks no hit and no ray
+clears beyond its nearer neighbour (else the edges of obstacles are eroded, and at 50x40 a path grazes them).
+Numba kernels, all drones in one call.
 
 Planner. Every `replan_steps` steps (<= 0.5 s at the env's 10 Hz), or at once when the path ahead crosses a cell
 closer than `block_distance` to an occupied one: a chamfer distance field of the occupied cells, A* (8-connected)
@@ -115,18 +118,28 @@ def _update_maps(logodds, drones, px, py, yaw, ranges, slopes, res, half, map_ra
     """Integrate one frame per drone: ranges (N, W) planar depth of each column's ray, slopes (W,) its lateral slope
     (left positive); px, py, yaw (N,) the estimated pose in the map frame."""
     g = logodds.shape[1]
+    width = ranges.shape[1]
     for k in range(len(drones)):
         n = drones[k]
         c, s = math.cos(yaw[n]), math.sin(yaw[n])
-        for j in range(ranges.shape[1]):
+        for j in range(width):
             d = ranges[n, j]
+            left = ranges[n, j - 1] if j > 0 else d
+            right = ranges[n, j + 1] if j < width - 1 else d
+            near, far = min(left, right), max(left, right)
+            # the motion blur averages neighbouring columns: at an object's edge a column reads a depth between the
+            # object and the background. Such a column marks no hit, and no ray clears beyond the nearest of its
+            # neighbours, so that an edge is never cleared away.
+            jump = max(1.0, 0.1 * d)
+            mixed = near + jump < d < far - jump
             a = slopes[j]
             norm = math.sqrt(1.0 + a * a)
             dist = d * norm  # horizontal range along the ray
             ux = (c - s * a) / norm
             uy = (s + c * a) / norm
-            is_hit = d < 0.98 * max_range and dist < map_range
-            clear_to = dist - margin if is_hit else min(dist, map_range)
+            is_hit = d < 0.98 * max_range and dist < map_range and not mixed
+            clear_to = min(d, near) * norm - margin if min(d, near) < 0.98 * max_range else map_range
+            clear_to = min(clear_to, map_range)
             last = -1
             t = 0.0
             step = 0.5 * res

@@ -60,12 +60,17 @@ def test_goes_around_a_cylinder_on_the_straight_line_without_coming_within_the_c
     assert all(e["steps"] > 40.0 / cfg.dynamics.vxy_max / cfg.dynamics.dt for e in m["per_episode"])
 
 
-def test_the_map_marks_a_rendered_cylinder_and_clears_the_free_space_in_front():
+@pytest.mark.parametrize("blur", [False, True])
+def test_the_map_marks_a_rendered_cylinder_and_clears_the_free_space_in_front(blur):
     cfg = load_config(None, ["noise.state=false"])  # the 100x80 camera: more columns on the cylinder
     cyl = np.array([[15.0, 3.0, 2.5, 15.0]])
     goal = np.array([[40.0, 0.0, 5.0]])
     pose = (0.0, 0.0, 5.0, 0.0)  # yaw 0: the map frame (x = the first heading, origin at the goal) is world - goal
-    depth = encode_depth(render_depth(cyl, pose, cfg.camera), cfg.camera.max_range)[None, None]
+    metres = render_depth(cyl, pose, cfg.camera)
+    if blur:  # the paper noise's 3-pixel horizontal motion blur: its edge columns read between cylinder and sky
+        padded = np.pad(metres, ((0, 0), (1, 1)), mode="edge")
+        metres = (padded[:, :-2] + padded[:, 1:-1] + padded[:, 2:]) / 3
+    depth = encode_depth(metres, cfg.camera.max_range)[None, None]
     state = build_state([0.0, 0.0, 5.0], [0.0, 0.0, 0.0], 0.0, 0.0, goal, cfg)
     planner = MapBuildingPlanner(cfg)
     for _ in range(3):
