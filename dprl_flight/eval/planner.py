@@ -371,7 +371,7 @@ class MapBuildingPlanner:
     """The map-building planner as a policy for evaluate_policy: `planner(obs, priv) -> actions` (N, 4).
 
     Reads `obs["depth"]`, `obs["state"]` and `priv["goal"]` only (see the module docstring). `planning_times`:
-    the seconds of every replan (distance field + A* + smoothing), `replans` their count.
+    the seconds of every replan (distance field + A* + smoothing); `map_times`: of every batch map update.
     """
 
     def __init__(self, cfg: Config, params: PlannerParams | None = None):
@@ -390,6 +390,7 @@ class MapBuildingPlanner:
         self.rows = slice(max(0, h2 - self.p.horizon_rows), h2)
         self.grid = int(round(2 * self.p.half_extent / self.p.resolution))
         self.planning_times: list[float] = []
+        self.map_times: list[float] = []
         self.n = 0
 
     # -------------------------------------------------------------------------------------------- state
@@ -544,12 +545,14 @@ class MapBuildingPlanner:
             self._allocate(n)
         self._estimate(state, goal)
         cam = self.cfg.camera
+        t0 = time.perf_counter()
         depth = decode_depth(np.asarray(obs["depth"])[:, 0, self.rows], cam.max_range)
         ranges = np.median(depth, axis=1).astype(np.float64)  # (N, W)
         p = self.p
         _update_maps(self.logodds, np.arange(n), self.pos[:, 0].copy(), self.pos[:, 1].copy(), self.yaw, ranges,
                      self.slopes, p.resolution, p.half_extent, p.map_range, cam.max_range, p.hit, p.miss,
                      p.clear_margin, p.logodds_min, p.logodds_max)
+        self.map_times.append(time.perf_counter() - t0)
         out = np.zeros((n, 4))
         for i in range(n):
             self.since_plan[i] += 1
@@ -562,8 +565,12 @@ class MapBuildingPlanner:
         return out
 
     def planning_stats(self) -> dict:
-        """Mean and p95 of the planning time per replan (ms) and the replan count."""
+        """Mean and p95 of the planning time per replan (ms), the replan count, and the mean time of one map update
+        of the whole batch (ms, `map_update_ms`: depth decoding, column medians and the grid update)."""
         t = np.asarray(self.planning_times) * 1e3
-        if len(t) == 0:
-            return {"replans": 0, "mean_ms": float("nan"), "p95_ms": float("nan")}
-        return {"replans": int(len(t)), "mean_ms": float(t.mean()), "p95_ms": float(np.percentile(t, 95))}
+        m = np.asarray(self.map_times[1:]) * 1e3  # the first call may compile
+        out = {"replans": int(len(t)), "mean_ms": float("nan"), "p95_ms": float("nan"),
+               "map_update_ms": float(m.mean()) if len(m) else float("nan")}
+        if len(t):
+            out.update(mean_ms=float(t.mean()), p95_ms=float(np.percentile(t, 95)))
+        return out
