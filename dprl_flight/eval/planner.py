@@ -28,8 +28,9 @@ Planner. Every `replan_steps` steps (<= 0.5 s at the env's 10 Hz), or at once wh
 closer than `block_distance` to an occupied one: a chamfer distance field of the occupied cells, A* (8-connected)
 from the estimated position to the goal with a cost per metre of 1 + a clearance penalty (steep inside
 `block_distance`, quadratic out to `soft_distance`); unknown space counts as free (optimistic), which is safe
-because the vehicle only flies where the camera looks. The path is shortened by line-of-sight shortcuts that never
-go nearer to an obstacle than the A* path did (smoothing). Planning time is recorded per replan.
+because the vehicle only flies where the camera looks; the last plan's cells cost `hysteresis` less, so that the
+route does not flip between two near-equal ways round an obstacle. The path is shortened by line-of-sight shortcuts
+that never go nearer to an obstacle than the A* path did (smoothing). Planning time is recorded per replan.
 
 Controller. Pure pursuit of a point `lookahead` metres along the path: yaw rate `yaw_gain` times the heading error,
 clipped to +-dynamics.yaw_rate_max, so the camera turns toward the direction of travel; horizontal speed up to
@@ -83,7 +84,7 @@ class PlannerParams:
     """The clearance penalty falls to 0 here (m)."""
     soft_weight: float = 3.0
     """Extra cost per metre at block_distance (quadratic falloff to soft_distance)."""
-    block_weight: float = 60.0
+    block_weight: float = 1000.0
     """Extra cost per metre inside block_distance (finite, so that a drone inside it can plan its way out)."""
     replan_steps: int = 4
     """Replan every this many steps (0.4 s at 10 Hz), and at once when the path ahead is blocked."""
@@ -105,6 +106,8 @@ class PlannerParams:
     """Gain of the position correction by the measured goal offset (per step)."""
     reset_jump: float = 4.5
     """A measured position this far from the estimate (m) means a new episode (the autoreset moved the drone)."""
+    hysteresis: float = 0.2
+    """The last plan's cells (and their neighbours) cost this fraction less: a new route must be clearly better."""
     max_expansions: int = 200_000
     """A* gives up after this many expansions (then flies the best partial path)."""
 
@@ -247,9 +250,10 @@ def _heap_pop(hk, hv, size):
 
 
 @nb.njit(cache=True, nogil=True)
-def _astar(dist, res, si, sj, gi, gj, block, soft, soft_w, block_w, max_expansions):
+def _astar(dist, res, si, sj, gi, gj, block, soft, soft_w, block_w, max_expansions, previous, discount):
     """8-connected A* on the clearance cost; (K, 2) cells from start to goal (to the expanded cell nearest the goal
-    when the search gives up) and whether the goal was reached."""
+    when the search gives up) and whether the goal was reached. previous (M, 2): the last plan's cells, whose
+    neighbourhood (1 cell) costs `discount` less (hysteresis: no flip-flop between two near-equal routes)."""
     g0, g1 = dist.shape
     n = g0 * g1
     cost = np.full(n, np.inf)
@@ -259,6 +263,11 @@ def _astar(dist, res, si, sj, gi, gj, block, soft, soft_w, block_w, max_expansio
     hk = np.empty(cap)
     hv = np.empty(cap, dtype=np.int64)
     start, goal = si * g1 + sj, gi * g1 + gj
+    factor = np.ones(n)
+    for k in range(len(previous)):
+        for a in range(max(0, previous[k, 0] - 1), min(g0, previous[k, 0] + 2)):
+            for b in range(max(0, previous[k, 1] - 1), min(g1, previous[k, 1] + 2)):
+                factor[a * g1 + b] = 1.0 - discount
     cost[start] = 0.0
     size = _heap_push(hk, hv, 0, 0.0, start)
     di = np.array([-1, -1, -1, 0, 0, 1, 1, 1])
@@ -291,7 +300,7 @@ def _astar(dist, res, si, sj, gi, gj, block, soft, soft_w, block_w, max_expansio
             if closed[nc]:
                 continue
             step = (r2 if di[k] != 0 and dj[k] != 0 else 1.0) * res
-            new = cost[c] + step * (1.0 + _penalty(dist[ni, nj], block, soft, soft_w, block_w))
+            new = cost[c] + step * factor[nc] * (1.0 + _penalty(dist[ni, nj], block, soft, soft_w, block_w))
             if new < cost[nc] and size < cap:
                 cost[nc] = new
                 parent[nc] = c
@@ -408,6 +417,7 @@ class MapBuildingPlanner:
         self.goal = np.full((n, 3), np.nan)
         self.paths: list[np.ndarray | None] = [None] * n
         self.path_cells: list[np.ndarray | None] = [None] * n
+        self.plan_cells = [np.zeros((0, 2), dtype=np.int64) for _ in range(n)]
         self.since_plan = np.zeros(n, dtype=np.int64)
         self.steps = np.zeros(n, dtype=np.int64)
 
@@ -416,6 +426,7 @@ class MapBuildingPlanner:
         self.logodds[i] = 0.0
         self.dist[i] = np.inf
         self.paths[i] = self.path_cells[i] = None
+        self.plan_cells[i] = np.zeros((0, 2), dtype=np.int64)
         self.since_plan[i] = 0
         self.steps[i] = 0
 
@@ -473,7 +484,8 @@ class MapBuildingPlanner:
         si, sj = self._cell(self.pos[i])
         gi, gj = self._cell((0.0, 0.0))
         cells, _ = _astar(self.dist[i], p.resolution, si, sj, gi, gj, p.block_distance, p.soft_distance,
-                          p.soft_weight, p.block_weight, p.max_expansions)
+                          p.soft_weight, p.block_weight, p.max_expansions, self.plan_cells[i], p.hysteresis)
+        self.plan_cells[i] = cells
         keep = _shortcut(cells, self.dist[i]) if len(cells) > 2 else np.arange(len(cells))
         pts = self._centre(cells[keep].astype(np.float64))
         pts[0] = self.pos[i]
