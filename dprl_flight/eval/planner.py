@@ -28,8 +28,8 @@ Planner. Every `replan_steps` steps (<= 0.5 s at the env's 10 Hz), or at once wh
 closer than `block_distance` to an occupied one: a chamfer distance field of the occupied cells, A* (8-connected)
 from the estimated position to the goal with a cost per metre of 1 + a clearance penalty (steep inside
 `block_distance`, quadratic out to `soft_distance`); unknown space counts as free (optimistic), which is safe
-because the vehicle only flies where the camera looks; the last plan's cells cost `hysteresis` less, so that the
-route does not flip between two near-equal ways round an obstacle. The path is shortened by line-of-sight shortcuts
+because the vehicle only flies where the camera looks; optionally the last plan's cells cost `hysteresis` less
+(against routes that flip between two near-equal ways round an obstacle). The path is shortened by line-of-sight shortcuts
 that never go nearer to an obstacle than the A* path did (smoothing). Planning time is recorded per replan.
 
 Controller. Pure pursuit of a point `lookahead` metres along the path: yaw rate `yaw_gain` times the heading error,
@@ -84,7 +84,7 @@ class PlannerParams:
     """The clearance penalty falls to 0 here (m)."""
     soft_weight: float = 3.0
     """Extra cost per metre at block_distance (quadratic falloff to soft_distance)."""
-    block_weight: float = 1000.0
+    block_weight: float = 60.0
     """Extra cost per metre inside block_distance (finite, so that a drone inside it can plan its way out)."""
     replan_steps: int = 4
     """Replan every this many steps (0.4 s at 10 Hz), and at once when the path ahead is blocked."""
@@ -106,8 +106,9 @@ class PlannerParams:
     """Gain of the position correction by the measured goal offset (per step)."""
     reset_jump: float = 4.5
     """A measured position this far from the estimate (m) means a new episode (the autoreset moved the drone)."""
-    hysteresis: float = 0.2
-    """The last plan's cells (and their neighbours) cost this fraction less: a new route must be clearly better."""
+    hysteresis: float = 0.0
+    """The last plan's cells (and their neighbours) cost this fraction less, so that a new route must be clearly
+    better (0: off). 0.2 cured one timeout from flip-flopping routes but lowered the clearance: no net SR gain."""
     max_expansions: int = 200_000
     """A* gives up after this many expansions (then flies the best partial path)."""
 
