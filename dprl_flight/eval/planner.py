@@ -29,8 +29,9 @@ closer than `block_distance` to an occupied one: a chamfer distance field of the
 from the estimated position to the goal with a cost per metre of 1 + a clearance penalty (steep inside
 `block_distance`, quadratic out to `soft_distance`); unknown space counts as free (optimistic), which is safe
 because the vehicle only flies where the camera looks; optionally the last plan's cells cost `hysteresis` less
-(against routes that flip between two near-equal ways round an obstacle). The path is shortened by line-of-sight shortcuts
-that never go nearer to an obstacle than the A* path did (smoothing). Planning time is recorded per replan.
+(against routes that flip between two near-equal ways round an obstacle). The path is shortened by line-of-sight
+shortcuts that never go nearer to an obstacle than the A* path did (smoothing). Planning time is recorded per
+replan.
 
 Controller. Pure pursuit of a point `lookahead` metres along the path: yaw rate `yaw_gain` times the heading error,
 clipped to +-dynamics.yaw_rate_max, so the camera turns toward the direction of travel; horizontal speed up to
