@@ -794,6 +794,13 @@ def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] 
         except ConfigError as exc:
             raise ConfigError(f"{path}: {exc}") from None
         data = _deep_update(data, _expand_presets(file_data))
+    data = _apply_overrides(data, overrides, cls)
+    cfg = from_dict(cls, data)
+    cfg.validate()
+    return cfg
+
+
+def _apply_overrides(data: dict, overrides: typing.Sequence[str], cls: type) -> dict:
     for text in overrides:
         keys, value = parse_override(text)
         _merge(data, keys, value)
@@ -802,9 +809,14 @@ def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] 
             from_dict(cls, data)
         except ConfigError as exc:
             raise ConfigError(f"--set {text}: {exc}") from None
-    cfg = from_dict(cls, data)
-    cfg.validate()
-    return cfg
+    return data
+
+
+def apply_overrides(cfg: Any, overrides: typing.Sequence[str]) -> Any:
+    """A copy of `cfg` with `--set`-style overrides applied, validated; errors name the override."""
+    cfg_out = from_dict(type(cfg), _apply_overrides(to_dict(cfg), overrides, type(cfg)))
+    cfg_out.validate()
+    return cfg_out
 
 
 def _expand_presets(data: dict) -> dict:

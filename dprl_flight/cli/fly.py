@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from dprl_flight.fly.bridge import Bridge, ExitCode, FlyOptions, goal_problem, policy_metadata
+from dprl_flight.policy.runtime import policy_path
 
 EPILOG = """examples:
   dprl-sitl --mavlink udpin:127.0.0.1:14550 --world sim/worlds/paper_train.json &      # a test vehicle
@@ -38,7 +39,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dprl-fly", description=__doc__, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--mavlink", required=True, help="autopilot connection (pymavlink string)")
-    p.add_argument("--policy", required=True, type=Path, help="actor.onnx from dprl-export onnx")
+    p.add_argument("--policy", required=True, type=policy_path,
+                   help="actor.onnx from dprl-export onnx, or `pretrained` (the shipped model, models/README.md)")
     p.add_argument("--goal", required=True, type=float, nargs=3, metavar=("N", "E", "U"), help="goal, local metres")
     p.add_argument("--world", type=Path, help="world file: obstacles for --depth sim and the log, geofence bounds")
     p.add_argument("--depth", default="sim", help="depth source: sim | replay:FILE.mcap | udp:HOST:PORT (default sim)")

@@ -31,6 +31,17 @@ _REQUIRED = object()
 _MISSING = object()
 
 
+# The shipped models (models/ in the repository; docs in models/README.md), by name: `--policy pretrained`.
+MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
+SHIPPED_MODELS = {"pretrained": "pretrained.onnx"}
+
+
+def policy_path(spec: str | os.PathLike) -> Path:
+    """A shipped model's name (`pretrained`) -> its file under models/; anything else is taken as a path."""
+    name = os.fspath(spec)
+    return MODELS_DIR / SHIPPED_MODELS[name] if name in SHIPPED_MODELS else Path(name)
+
+
 class ContractError(ValueError):
     """The model's contract does not match what the caller needs (or the file is no dprl-flight policy);
     the message names each differing key with the model's and the expected value."""
@@ -311,6 +322,18 @@ class PolicyRuntime:
         out = self.session.run(self._output, {"depth": depth_to_network(depth_u8), "state": state})[0]
         self.last_action = np.asarray(out[0], dtype=np.float32)
         return action_to_command(self.last_action[None], self._cfg)[0].astype(np.float32)
+
+    def act_batch(self, depth_u8, state) -> np.ndarray:
+        """Commands (N, 4) float32 for a batch of observations (dprl-eval): depth_u8 (N, 1, H, W) uint8, state (N, S);
+        the same network and expansion as `act`."""
+        depth_u8, state = np.asarray(depth_u8), np.asarray(state, dtype=np.float32)
+        if depth_u8.dtype != np.uint8 or depth_u8.shape[1:] != (1, self.height, self.width):
+            raise ContractError(f"depth_u8 has shape {depth_u8.shape} / {depth_u8.dtype}, the model needs uint8 (N, 1, "
+                                f"{self.height}, {self.width})")
+        if state.shape != (len(depth_u8), self.state_dim):
+            raise ContractError(f"state has shape {state.shape}, the model needs ({len(depth_u8)}, {self.state_dim})")
+        out = self.session.run(self._output, {"depth": depth_to_network(depth_u8), "state": state})[0]
+        return action_to_command(np.asarray(out, dtype=np.float32), self._cfg).astype(np.float32)
 
     def step(self, depth_m, position_enu, velocity_enu, yaw, yaw_rate, goal_enu):
         """observe + act: (command (4,), depth_u8 (1, 1, H, W), state (1, S))."""
