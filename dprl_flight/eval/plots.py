@@ -25,7 +25,7 @@ from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Circle, Patch, Rectangle  # noqa: E402
 
-__all__ = ["plot_world", "save_depth_png", "save_depth_pair_png", "OUTCOME_MARKERS", "DEPTH_CMAP"]
+__all__ = ["plot_world", "plot_evaluation", "save_depth_png", "save_depth_pair_png", "OUTCOME_MARKERS", "DEPTH_CMAP"]
 
 DPI = 150
 DEPTH_CMAP = "viridis_r"  # reversed: small depth (near) is bright yellow, far is dark blue
@@ -279,3 +279,58 @@ def plot_learning_curves(runs, path, which: str = "heldout", averaged: bool = Fa
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return path
+
+
+def plot_evaluation(worlds, episodes: list[dict], path: str | os.PathLike, title: str = "", dt: float = 0.1) -> Path:
+    """dprl-eval's figure, as the paper draws its Figure 8: top-down, obstacles to scale, the episodes of the first
+    world (successes blue, failures red with the failure point marked), and altitude and speed over time of every
+    episode. `episodes`: run_episodes' records (trajectory (T, 3), speeds (T-1,), end, world)."""
+    path = _prepare(path)
+    world = worlds[0]
+    fig = plt.figure(figsize=(12, 6))
+    ax = fig.add_subplot(1, 2, 1)
+    alt, spd = fig.add_subplot(2, 2, 2), fig.add_subplot(2, 2, 4)
+    cyl = np.asarray(world.cylinders, dtype=np.float64).reshape(-1, 4)
+    if len(cyl):
+        ax.add_collection(PatchCollection([Circle((x, y), r) for x, y, r, _ in cyl], facecolor="#5d6d7e",
+                                          edgecolor="#2c3e50", linewidth=0.5, zorder=2))
+    b = np.asarray(world.bounds, dtype=np.float64)
+    ax.add_patch(Rectangle((b[0, 0], b[1, 0]), b[0, 1] - b[0, 0], b[1, 1] - b[1, 0], fill=False, zorder=1))
+    # failures drawn last, on top
+    episodes = sorted(episodes, key=lambda e: e["end"] != "success")
+    shown = [e for e in episodes if e["world"] == 0]
+    for e in episodes:
+        ok = e["end"] == "success"
+        colour = "tab:blue" if ok else "tab:red"
+        t = np.arange(len(e["trajectory"])) * dt
+        alt.plot(t, e["trajectory"][:, 2], color=colour, lw=0.6, alpha=0.5)
+        spd.plot(t[1:], e["speeds"], color=colour, lw=0.6, alpha=0.5)
+    for e in shown:
+        ok = e["end"] == "success"
+        tr = e["trajectory"]
+        ax.plot(tr[:, 0], tr[:, 1], color="tab:blue" if ok else "tab:red", lw=1.0, alpha=0.9, zorder=3)
+        if not ok:
+            ax.plot(tr[-1, 0], tr[-1, 1], marker="x", color="black", markersize=8, mew=2, zorder=4)
+    s = np.asarray(world.start, dtype=np.float64)
+    ax.plot(s[0], s[1], marker="^", color="tab:blue", markeredgecolor="black", markersize=10, zorder=5)
+    n_ok = sum(e["end"] == "success" for e in shown)
+    ax.legend(handles=[Line2D([], [], color="tab:blue", label=f"success ({n_ok})"),
+                       Line2D([], [], color="tab:red", label=f"failure ({len(shown) - n_ok})"),
+                       Line2D([], [], marker="x", color="black", linestyle="none", mew=2, label="failure point")],
+              loc="upper left", fontsize=8)
+    ax.set_aspect("equal")
+    ax.set_xlim(b[0, 0], b[0, 1])
+    ax.set_ylim(b[1, 0], b[1, 1])
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title((world.name or "world 0") + (f" (1 of {len(worlds)} worlds shown)" if len(worlds) > 1 else ""),
+                 fontsize=10)
+    alt.set_ylabel("altitude (m)")
+    spd.set_ylabel("speed (m/s)")
+    spd.set_xlabel("t (s)")
+    for a in (ax, alt, spd):
+        a.grid(alpha=0.3)
+    alt.set_title(f"all {len(episodes)} episodes (blue: success, red: failure)", fontsize=10)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    return _save(fig, path)

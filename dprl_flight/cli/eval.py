@@ -1,0 +1,182 @@
+"""dprl-eval: how good is a policy? Batched, paired evaluation episodes with the paper's metrics and a figure.
+
+    dprl-eval POLICY --worlds FILE.json|DIR|paper:SEEDS|random:SEEDS [--episodes N] [--seed S] --out DIR
+              [--averaged] [--set KEY=VALUE ...]
+    dprl-eval compare NAME=POLICY [NAME=POLICY ...] [--train-world FILE.json] [--random-worlds SPEC]
+              [--episodes N] [--seed S] --out DIR
+
+POLICY: an exported actor (.onnx, run by the same onnxruntime policy runtime as dprl-fly), a dprl-train checkpoint
+(.pt; --averaged for its averaged actor), or a name: `pretrained` (the shipped model, models/pretrained.onnx),
+`planner` (the map-building planner: it sees only the noisy depth and noisy state, builds its map as it flies),
+`map-planner` (the full-map planner, privileged: an upper reference). A learned policy flies in the config it was
+trained with (camera, noise, action contract: read from the model or checkpoint), without domain randomisation;
+--set may change the world, episode and dynamics backend, not that contract.
+
+Episodes: --episodes per world (compare: per world set, default 30 as in the paper), all in one batch (one drone
+per world). With the same worlds and --seed, episode
+(world, k) has the same goal and noise draws for every policy: `compare` reports paired SR differences.
+Writes DIR/<name>.json (metrics with the SR's 95 % Wilson interval, per-episode rows), DIR/<name>.md and
+DIR/<name>.png (top-down trajectories of the first world, successes blue, failures red with the failure point;
+altitude and speed over time). `compare` also writes DIR/table3.md: the paper's Table 3 layout (AER / ASSE / SR in
+the training world and in random worlds) beside the paper's own numbers.
+
+Exit status: 0 done, 2 a user mistake (bad policy, world set, override, flag), printed as one line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+PROG = "dprl-eval"
+
+EXAMPLES = """examples:
+  dprl-eval pretrained --worlds paper:3024-3033 --episodes 10 --out eval/pretrained
+  dprl-eval runs/fast/checkpoint.pt --averaged --worlds sim/worlds/paper_train.json --episodes 100 --out eval/fast
+  dprl-eval planner --worlds random:0-9 --episodes 10 --out eval/planner --set camera.width=50 --set camera.height=40
+  dprl-eval compare DPRL=pretrained TD3=runs/td3/checkpoint.pt planner=planner --out eval/table3
+"""
+
+
+def _eval_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__, epilog=EXAMPLES,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("policy", help="an .onnx file, a .pt checkpoint, or pretrained | planner | map-planner")
+    p.add_argument("--worlds", required=True, help="FILE.json, a folder of them, paper:SEEDS or random:SEEDS")
+    _common(p)
+    return p
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--episodes", type=int, default=10, help="episodes per world (default 10)")
+    p.add_argument("--seed", type=int, default=12345, help="evaluation seed: goals and noise draws (default 12345)")
+    p.add_argument("--out", type=Path, required=True, help="folder for the JSON, Markdown and PNG reports")
+    p.add_argument("--averaged", action="store_true", help="a checkpoint's averaged actor (train.actor_ema)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override (world, episode, dynamics backend; repeatable)")
+    p.add_argument("--no-figure", action="store_true", help="skip the PNG")
+
+
+def _compare_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"{PROG} compare", description="The paper's Table 3 for several policies: "
+                                "each evaluated in the training world and in random worlds, on the same episodes.",
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("policies", nargs="+", help="NAME=POLICY (POLICY as for dprl-eval)")
+    p.add_argument("--train-world", default="sim/worlds/paper_train.json", help="the training world (default: "
+                   "sim/worlds/paper_train.json)")
+    p.add_argument("--random-worlds", default="random:0-9", help="the random worlds (default random:0-9)")
+    _common(p)
+    p.set_defaults(episodes=30)
+    for action in p._actions:
+        if action.dest == "episodes":
+            action.help = "episodes per world set, spread over its worlds (default 30, as the paper)"
+    return p
+
+
+def _meta(args, spec: str, worlds) -> dict:
+    return {"worlds": spec, "num_worlds": len(worlds), "episodes_per_world": args.episodes, "seed": args.seed,
+            "overrides": list(args.overrides), "command": " ".join([PROG, *sys.argv[1:]])}
+
+
+def _line(name: str, m: dict) -> str:
+    lo, hi = m["sr_95"]
+    return (f"{name}: SR {100 * m['sr']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}] of {m['episodes']}, crash "
+            f"{100 * m['crash_rate']:.1f} %, ASSE {m['asse']:.0f}, AER {m['aer']:.1f}, {m['wall_s']} s")
+
+
+def run_eval(args) -> int:
+    from dprl_flight.eval.evaluate import evaluate, load_policy, load_world_set, write_report
+
+    policy, bind = load_policy(args.policy, args.overrides, averaged=args.averaged)
+    worlds = load_world_set(args.worlds, policy.cfg)
+    m, episodes = evaluate(policy, bind, worlds, args.episodes, args.seed)
+    write_report(args.out, policy.name, policy, m, episodes, worlds, _meta(args, args.worlds, worlds),
+                 figure=not args.no_figure)
+    print(_line(policy.name, m))
+    print(f"wrote {args.out}/{policy.name}.{{json,md{'' if args.no_figure else ',png'}}}")
+    return 0
+
+
+def run_compare(args) -> int:
+    from dprl_flight.eval.evaluate import (MARKDOWN_HEAD, PAPER_TABLE3, EvalError, evaluate, load_policy,
+                                           load_world_set, markdown_row, paired_sr_difference, write_report)
+
+    specs = []
+    for item in args.policies:
+        name, sep, spec = item.partition("=")
+        if not sep or not name or not spec:
+            raise EvalError(f"{item!r}: give NAME=POLICY, e.g. DPRL=pretrained")
+        specs.append((name, spec))
+    sets = {"training world": args.train_world, "random worlds": args.random_worlds}
+    results: dict = {}
+    episodes: dict = {}
+    for name, spec in specs:
+        for label, world_spec in sets.items():
+            policy, bind = load_policy(spec, args.overrides, averaged=args.averaged)
+            policy.name = name
+            worlds = load_world_set(world_spec, policy.cfg)
+            per_world = max(1, round(args.episodes / len(worlds)))  # --episodes per world set, as the paper's 30
+            m, eps = evaluate(policy, bind, worlds, per_world, args.seed)
+            tag = f"{name}-{'train' if label == 'training world' else 'random'}"
+            meta = dict(_meta(args, world_spec, worlds), episodes_per_world=per_world)
+            write_report(args.out, tag, policy, m, eps, worlds, meta, figure=not args.no_figure)
+            results.setdefault(label, {})[name] = m
+            episodes.setdefault(label, {})[name] = eps
+            print(_line(f"{name} ({label})", m), flush=True)
+    lines = [f"# Table 3 (the paper's layout): {args.episodes} episodes per world set, seed {args.seed}", "",
+             "| environment | method | AER | ASSE | SR [95 %] | paper: AER | ASSE | SR |",
+             "|---|---|---|---|---|---|---|---|"]
+    paper_names = {"dprl": "DPRL", "td3": "TD3"}
+    for label in sets:
+        for name, m in results[label].items():
+            paper = PAPER_TABLE3[label].get(paper_names.get(name.lower(), name), None)
+            ref = (f"{paper[0]:.3f} | {paper[1]:.1f} | {100 * paper[2]:.1f} %" if paper else "- | - | -")
+            lines.append(f"| {label} | {name} | {m['aer']:.1f} | {m['asse']:.1f} | {100 * m['sr']:.1f} % "
+                         f"[{100 * m['sr_95'][0]:.1f}, {100 * m['sr_95'][1]:.1f}] | {ref} |")
+        lines.append(f"| {label} | (paper) EGO-Planner-v2 | | | | {PAPER_TABLE3[label]['EGO-Planner-v2'][0]:.3f} | "
+                     f"{PAPER_TABLE3[label]['EGO-Planner-v2'][1]:.1f} | "
+                     f"{100 * PAPER_TABLE3[label]['EGO-Planner-v2'][2]:.1f} % |")
+    paired = {}
+    names = [n for n, _ in specs]
+    if len(names) > 1:
+        lines += ["", f"Paired SR differences against {names[0]} (same episodes; 95 % interval):", ""]
+        for label in sets:
+            for other in names[1:]:
+                d = paired_sr_difference(episodes[label][names[0]], episodes[label][other])
+                paired[f"{label}: {other} - {names[0]}"] = d
+                lines.append(f"- {label}: {other} - {names[0]}: {100 * d['difference']:+.1f} points "
+                             f"[{100 * d['difference_95'][0]:+.1f}, {100 * d['difference_95'][1]:+.1f}]")
+    lines += ["", "All metrics:", "", MARKDOWN_HEAD]
+    for label in sets:
+        for name, m in results[label].items():
+            lines.append(markdown_row(f"{name} ({label})", m))
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "table3.md").write_text("\n".join(lines) + "\n")
+    (args.out / "table3.json").write_text(json.dumps({"results": results, "paired": paired, "paper": PAPER_TABLE3,
+                                                      "sets": sets, "episodes_per_world": args.episodes,
+                                                      "seed": args.seed}, indent=1) + "\n")
+    print("\n".join(lines[:4 + sum(len(v) + 1 for v in results.values())]))
+    print(f"wrote {args.out}/table3.{{md,json}}")
+    return 0
+
+
+def main(argv=None) -> int:
+    from dprl_flight.eval.evaluate import EvalError
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    compare = bool(argv) and argv[0] == "compare"
+    parser = _compare_parser() if compare else _eval_parser()
+    args = parser.parse_args(argv[1:] if compare else argv)
+    if args.episodes < 1:
+        parser.error("--episodes must be at least 1")
+    try:
+        return run_compare(args) if compare else run_eval(args)
+    except EvalError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,347 @@
+"""dprl-eval's engine: policies by file or name, world sets by spec, batched paired episodes, metrics and reports.
+
+Policies (`load_policy`): an ONNX file (run through `dprl_flight.policy.runtime.PolicyRuntime`, the runtime dprl-fly
+flies, batched), a dprl-train checkpoint (`averaged`: its averaged actor), or a name: `pretrained` (the shipped
+model, models/pretrained.onnx), `planner` (the map-building planner: noisy depth and state only) and `map-planner`
+(the full-map planner, privileged: the upper reference). A learned policy brings its config from its contract or
+checkpoint (camera, noise, action contract); overrides that would change that contract are refused.
+
+World sets (`load_world_set`): FILE.json, a DIR of them, `paper:SEEDS` or `random:SEEDS` (generated; SEEDS like
+`0-9`, `3,5,8` or `0-4,7`).
+
+Episodes are paired: episode (world w, k) has the same goal and noise draws for every policy evaluated with the same
+worlds and seed (`run_episodes`), so two policies compare episode by episode (`paired_sr_difference`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from dprl_flight.config import Config, ConfigError, apply_overrides
+from dprl_flight.eval.metrics import paired_difference, wilson_interval
+from dprl_flight.sim.env import END_REASONS, NavVectorEnv
+from dprl_flight.sim.world import World, generate_worlds, load_world
+
+NAMED = ("pretrained", "planner", "map-planner")
+# the paper's Table 3 (AER, ASSE, SR): training environment and random environments, 30 episodes each
+PAPER_TABLE3 = {
+    "training world": {"DPRL": (33.685, 191.0, 0.86667), "TD3": (16.205, 202.0, 0.33333),
+                       "EGO-Planner-v2": (22.746, 399.625, 0.83333)},
+    "random worlds": {"DPRL": (31.617, 190.391, 0.76667), "TD3": (17.033, 196.875, 0.26667),
+                      "EGO-Planner-v2": (24.527, 374.0, 0.90)},
+}
+# config fields a learned policy's contract fixes: an override of one of them is refused
+CONTRACT_PREFIXES = ("camera.", "observation.", "dynamics.dt", "dynamics.vxy_max", "dynamics.vz_max",
+                     "dynamics.yaw_rate_max", "dynamics.action_frame", "dynamics.action_space", "noise.")
+
+
+class EvalError(ValueError):
+    """A user mistake in a policy, world set or override; the message names it."""
+
+
+# ------------------------------------------------------------------------------------------------ world sets
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-9' -> 0..9, '3,5,8' -> [3, 5, 8], '0-2,7' -> [0, 1, 2, 7]."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if "-" in part:
+                lo, hi = (int(x) for x in part.split("-", 1))
+                if hi < lo or lo < 0:
+                    raise ValueError
+                seeds.extend(range(lo, hi + 1))
+            else:
+                seeds.append(int(part))
+                if seeds[-1] < 0:
+                    raise ValueError
+    except ValueError:
+        raise EvalError(f"--worlds: {text!r} is not a seed list (like 0-9 or 3,5,8)") from None
+    if not seeds:
+        raise EvalError(f"--worlds: {text!r} names no seed")
+    return seeds
+
+
+def load_world_set(spec: str, cfg: Config) -> list[World]:
+    """The worlds a spec names (see the module docstring); a clear EvalError for a missing or bad one."""
+    for generator in ("paper", "random"):
+        if spec.startswith(generator + ":"):
+            return generate_worlds(generator, parse_seeds(spec[len(generator) + 1:]), cfg.world)
+    path = Path(spec)
+    if path.is_dir():
+        files = sorted(path.glob("*.json"))
+        if not files:
+            raise EvalError(f"--worlds: {path} holds no *.json world file")
+    elif path.is_file():
+        files = [path]
+    else:
+        raise EvalError(f"--worlds: {spec!r} is neither a world file, a folder of them, paper:SEEDS nor random:SEEDS")
+    worlds = []
+    for f in files:
+        try:
+            worlds.append(load_world(f))
+        except (ValueError, OSError) as exc:
+            raise EvalError(f"--worlds: {f}: {exc}") from None
+    return worlds
+
+
+# --------------------------------------------------------------------------------------------------- policies
+
+
+@dataclasses.dataclass
+class Policy:
+    """A batch policy for the env: `act(obs, privileged) -> (N, 4) actions`; `cfg` the config it flies in."""
+
+    name: str
+    kind: str  # "onnx", "checkpoint", "planner", "map-planner"
+    cfg: Config
+    act_fn: Callable
+    source: str = ""
+    stats: Callable | None = None  # extra figures for the report (the planner's planning times)
+    inference_s: float = 0.0
+    calls: int = 0
+    decisions: int = 0
+
+    def __call__(self, obs: dict, privileged: dict) -> np.ndarray:
+        t = time.perf_counter()
+        out = self.act_fn(obs, privileged)
+        self.inference_s += time.perf_counter() - t
+        self.calls += 1
+        self.decisions += len(out)
+        return out
+
+
+def _contract_overrides(overrides) -> list[str]:
+    return [o for o in overrides if o.split("=", 1)[0].strip().startswith(CONTRACT_PREFIXES)]
+
+
+def load_policy(spec: str, overrides=(), averaged: bool = False) -> tuple[Policy, Callable | None]:
+    """(policy, bind) for a file or a name. `bind(worlds)` completes a policy that needs the worlds (the
+    full-map planner) and is None for the others."""
+    from dprl_flight.learn.trainer import eval_config
+
+    overrides = list(overrides)
+    if spec in NAMED:
+        if spec == "pretrained":
+            from dprl_flight.policy.runtime import policy_path
+
+            path = policy_path(spec)
+            if not path.is_file():
+                raise EvalError(f"pretrained: {path} is missing from this checkout")
+            policy, bind = load_policy(str(path), overrides)
+            policy.name, policy.kind = "pretrained", "onnx"
+            return policy, bind
+        cfg = _config(Config(), overrides)
+        if spec == "planner":
+            from dprl_flight.eval.planner import MapBuildingPlanner
+
+            try:
+                planner = MapBuildingPlanner(cfg)
+            except ValueError as exc:
+                raise EvalError(f"planner: {exc}") from None
+            # the goal is all it is given of the privileged dict
+            return Policy("planner", "planner", cfg, lambda obs, priv: planner(obs, {"goal": priv["goal"]}),
+                          "map-building planner (noisy depth and state)", stats=planner.planning_stats), None
+        from dprl_flight.eval.scripted import MapPlanner
+
+        policy = Policy("map-planner", "map-planner", cfg, None, "full-map planner (privileged)")
+
+        def bind(worlds):
+            planner = MapPlanner(cfg, worlds)
+            policy.act_fn = lambda obs, priv: planner.act(priv)
+
+        return policy, bind
+    if averaged and not spec.endswith(".pt"):
+        raise EvalError("--averaged: only a checkpoint (.pt) has an averaged actor")
+    bad = _contract_overrides(overrides)
+    if bad:
+        raise EvalError(f"--set {bad[0]}: a learned policy brings its own camera, noise, observation and action "
+                        f"contract; this override would contradict it")
+    path = Path(spec)
+    if not path.is_file():
+        raise EvalError(f"{spec}: no such policy file (or name: {', '.join(NAMED)})")
+    if path.suffix == ".onnx":
+        from dprl_flight.policy.runtime import ContractError, PolicyRuntime
+
+        try:
+            runtime = PolicyRuntime(path)
+        except ContractError as exc:
+            raise EvalError(str(exc)) from None
+        cfg = _config(eval_config(runtime.cfg), overrides)
+        return Policy(path.stem, "onnx", cfg, lambda obs, priv: runtime.act_batch(obs["depth"], obs["state"]),
+                      str(path)), None
+    if path.suffix == ".pt":
+        from dprl_flight.learn.td3 import ActionScale, policy_actions
+        from dprl_flight.learn.trainer import CheckpointError
+        from dprl_flight.policy.export import actor_from_checkpoint
+
+        try:
+            actor, trained, run_id = actor_from_checkpoint(path, averaged=averaged)
+        except CheckpointError as exc:
+            raise EvalError(str(exc)) from None
+        cfg = _config(eval_config(trained), overrides)
+        scale = ActionScale(trained)
+        return Policy(path.parent.name + ("-averaged" if averaged else ""), "checkpoint", cfg,
+                      lambda obs, priv: policy_actions(actor, obs["depth"], obs["state"], scale), str(path)), None
+    raise EvalError(f"{spec}: a policy is an .onnx file, a .pt checkpoint or one of {', '.join(NAMED)}")
+
+
+def _config(cfg: Config, overrides) -> Config:
+    try:
+        return apply_overrides(cfg, list(overrides)).validate()
+    except ConfigError as exc:
+        raise EvalError(str(exc)) from None
+
+
+# --------------------------------------------------------------------------------------------------- episodes
+
+
+def batch_layout(worlds: list[World], episodes_per_world: int, batch: int = 20) -> tuple[list[World], int]:
+    """(the world of each drone of the batch, copies per world): about `batch` drones in all."""
+    copies = max(1, min(episodes_per_world, batch // len(worlds)))
+    return [w for w in worlds for _ in range(copies)], copies
+
+
+def run_episodes(policy: Callable, cfg: Config, worlds: list[World], episodes_per_world: int, seed: int,
+                 batch: int = 20) -> list[dict]:
+    """All episodes in one batch; per episode: world, k, end, steps, return, closest obstacle distance, goal,
+    trajectory (T, 3) and speeds (T-1,), path length, mean / max speed; sorted by (world, k).
+
+    Each world gets `copies` drones (so that the batch has about `batch` drones: one world's 100 episodes run 20 at a
+    time), each flying its share of the world's episodes in a row; episode k of a world is always flown by the same
+    copy in the same place of its sequence, so the same worlds, counts and seed give every policy the same goals."""
+    drones, copies = batch_layout(worlds, episodes_per_world, batch)
+    share = -(-episodes_per_world // copies)  # episodes per copy (the last copies may fly fewer)
+    env = NavVectorEnv(dataclasses.replace(cfg, seed=seed), worlds=drones)
+    obs, info = env.reset()
+    n = len(drones)
+    wanted = np.array([min(share, episodes_per_world - (i % copies) * share) for i in range(n)])
+    done_count = np.zeros(n, dtype=np.int64)
+    closest = np.full(n, np.inf)
+    tracks: list[list] = [[env.model.position[i].copy()] for i in range(n)]
+    speeds: list[list] = [[] for _ in range(n)]
+    episodes = []
+    while (done_count < wanted).any():
+        obs, _, term, trunc, info = env.step(policy(obs, info["privileged"]))
+        now = info.get("final_privileged", info["privileged"])  # before the autoreset of those that finished
+        closest = np.minimum(closest, now["obstacle_distance"])
+        for i in range(n):
+            tracks[i].append(now["position"][i].copy())
+            speeds[i].append(float(np.linalg.norm(now["velocity"][i])))
+        for i in np.flatnonzero(term | trunc):
+            if done_count[i] < wanted[i]:  # later episodes of fast drones would bias the mix
+                traj = np.array(tracks[i])
+                sp = np.array(speeds[i])
+                episodes.append({
+                    "world": int(i // copies), "k": int((i % copies) * share + done_count[i]),
+                    "end": END_REASONS[int(info["end_reason"][i])], "steps": int(info["episode_length"][i]),
+                    "return": float(info["episode_return"][i]), "closest": float(closest[i]),
+                    "goal": now["goal"][i].tolist(),
+                    "path_length": float(np.linalg.norm(np.diff(traj, axis=0), axis=1).sum()),
+                    "mean_speed": float(sp.mean()), "max_speed": float(sp.max()), "trajectory": traj, "speeds": sp})
+            done_count[i] += 1
+            closest[i] = np.inf
+            tracks[i] = [env.model.position[i].copy()]
+            speeds[i] = []
+    return sorted(episodes, key=lambda e: (e["world"], e["k"]))
+
+
+def metrics(episodes: list[dict], policy: Policy | None = None) -> dict:
+    """SR with its 95 % Wilson interval, ASSE, AER, the end rates, clearance, path length and speeds (successes),
+    and the policy's inference time per decision."""
+    n = len(episodes)
+    if n == 0:
+        raise EvalError("no episodes to score")
+    ok = [e for e in episodes if e["end"] == "success"]
+    mean = lambda xs: float(np.mean(xs)) if len(xs) else float("nan")  # noqa: E731
+    out = {"episodes": n, "successes": len(ok), "sr": len(ok) / n, "sr_95": list(wilson_interval(len(ok), n)),
+           "asse": mean([e["steps"] for e in ok]), "aer": mean([e["return"] for e in episodes])}
+    for reason in ("crash", "out_of_area", "timeout"):
+        out[f"{reason}_rate"] = sum(e["end"] == reason for e in episodes) / n
+    out["clearance"] = mean([e["closest"] for e in ok])
+    out["path_length"] = mean([e["path_length"] for e in ok])
+    out["mean_speed"] = mean([e["mean_speed"] for e in ok])
+    out["max_speed"] = max([e["max_speed"] for e in ok], default=float("nan"))
+    if policy is not None and policy.decisions:
+        out["inference_ms_per_decision"] = 1000.0 * policy.inference_s / policy.decisions
+        out["inference_ms_per_batch"] = 1000.0 * policy.inference_s / policy.calls
+    return out
+
+
+def paired_sr_difference(a: list[dict], b: list[dict]) -> dict:
+    """SR(b) - SR(a) over the episodes both have (keyed by world, k), with its 95 % interval."""
+    key = lambda e: (e["world"], e["k"])  # noqa: E731
+    common = sorted(set(map(key, a)) & set(map(key, b)))
+    if not common:
+        raise EvalError("the two evaluations share no episode (different worlds or episode counts)")
+    ea, eb = {key(e): e for e in a}, {key(e): e for e in b}
+    d, lo, hi = paired_difference([float(ea[k]["end"] == "success") for k in common],
+                                  [float(eb[k]["end"] == "success") for k in common])
+    return {"episodes": len(common), "difference": d, "difference_95": [lo, hi]}
+
+
+def evaluate(policy: Policy, bind, worlds: list[World], episodes_per_world: int, seed: int) -> tuple[dict, list]:
+    if bind is not None:
+        bind(batch_layout(worlds, episodes_per_world)[0])  # a planner on the map needs each drone's world
+    t0 = time.perf_counter()
+    episodes = run_episodes(policy, policy.cfg, worlds, episodes_per_world, seed)
+    m = metrics(episodes, policy)
+    if policy.stats is not None:
+        m["planner"] = policy.stats()
+    m["wall_s"] = round(time.perf_counter() - t0, 2)
+    return m, episodes
+
+
+# ---------------------------------------------------------------------------------------------------- reports
+
+
+def episodes_json(episodes: list[dict]) -> list[dict]:
+    """Episodes without their arrays (for JSON)."""
+    return [{k: v for k, v in e.items() if k not in ("trajectory", "speeds")} for e in episodes]
+
+
+def _fmt(v, pct: bool = False, digits: int = 1) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return f"{100 * v:.{digits}f} %" if pct else f"{v:.{digits}f}"
+
+
+def markdown_row(name: str, m: dict) -> str:
+    return (f"| {name} | {_fmt(m['sr'], True)} [{_fmt(m['sr_95'][0], True)}, {_fmt(m['sr_95'][1], True)}] | "
+            f"{_fmt(m['asse'])} | {_fmt(m['aer'])} | {_fmt(m['crash_rate'], True)} | "
+            f"{_fmt(m['out_of_area_rate'], True)} | {_fmt(m['timeout_rate'], True)} | "
+            f"{_fmt(m['clearance'], digits=2)} | "
+            f"{_fmt(m['path_length'])} | {_fmt(m['mean_speed'], digits=2)} / {_fmt(m['max_speed'], digits=2)} | "
+            f"{_fmt(m.get('inference_ms_per_decision'), digits=3)} |")
+
+
+MARKDOWN_HEAD = ("| policy | SR [95 %] | ASSE | AER | crash | out of area | timeout | clearance (m) | path (m) | "
+                 "speed mean / max (m/s) | inference (ms / decision) |\n|---|---|---|---|---|---|---|---|---|---|---|")
+
+
+def write_report(out: Path, name: str, policy: Policy, m: dict, episodes: list, worlds: list[World], meta: dict,
+                 figure: bool = True) -> dict:
+    """OUT/<name>.json (metrics, meta, per-episode rows), OUT/<name>.md and OUT/<name>.png."""
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"policy": policy.name, "kind": policy.kind, "source": policy.source, "meta": meta, "metrics": m,
+           "episodes": episodes_json(episodes)}
+    (out / f"{name}.json").write_text(json.dumps(doc, indent=1, allow_nan=True) + "\n")
+    md = (f"# {policy.name} on {meta['worlds']}\n\n{m['episodes']} episodes ({meta['episodes_per_world']} per world, "
+          f"{meta['num_worlds']} worlds), seed {meta['seed']}; intervals 95 % (Wilson).\n\n{MARKDOWN_HEAD}\n"
+          f"{markdown_row(policy.name, m)}\n")
+    (out / f"{name}.md").write_text(md)
+    if figure:
+        from dprl_flight.eval.plots import plot_evaluation
+
+        plot_evaluation(worlds, episodes, out / f"{name}.png", title=f"{policy.name} on {meta['worlds']}: SR "
+                        f"{100 * m['sr']:.1f} % of {m['episodes']}", dt=policy.cfg.dynamics.dt)
+    return doc
