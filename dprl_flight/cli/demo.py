@@ -2,9 +2,10 @@
 
 1. generate the paper's training world (seed 2024, as sim/worlds/paper_train.json) and fly one episode in the
    embedded simulator with the map-based scripted controller: trajectory PNG, clean-vs-noisy depth PNG;
-2. train the `smoke` preset (about a minute; it does not fly well yet: that takes `dprl-train --preset fast`);
-3. export its actor with `dprl-export onnx` (verified against PyTorch);
-4. start `dprl-sitl` (ArduPilot dialect) and fly the policy through it with `dprl-fly` on loopback, logging MCAP;
+2. train the `smoke` preset (about 20 s; it cannot fly yet: that takes `dprl-train --preset fast`, about an hour);
+3. export its actor with `dprl-export onnx` (verified against PyTorch): the train -> export path, checked;
+4. start `dprl-sitl` (ArduPilot dialect) and fly the shipped pretrained policy (models/pretrained.onnx, the `fast`
+   preset's averaged actor) through it with `dprl-fly` on loopback to a goal 25 m north, logging MCAP;
 5. replay the log: flight metrics, the re-run of the policy on the recorded observations, a trajectory PNG.
 Outputs under logs/demo/ (or --out); `--quick` stops after step 1.
 """
@@ -85,7 +86,7 @@ def run_pipeline(out: Path, seed: int = 0, fly_time: float = 20.0) -> dict:
     from dprl_flight.learn.presets import preset_overrides
     from dprl_flight.learn.trainer import Trainer
     from dprl_flight.policy.export import actor_from_checkpoint, export_onnx
-    from dprl_flight.policy.runtime import PolicyRuntime
+    from dprl_flight.policy.runtime import PolicyRuntime, policy_path
 
     run_dir = out / "smoke-run"
     print(f"demo: 2/5 training the smoke preset into {run_dir} ...", flush=True)
@@ -99,15 +100,17 @@ def run_pipeline(out: Path, seed: int = 0, fly_time: float = 20.0) -> dict:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     log_path = out / "flight.mcap"
-    print(f"demo: 4/5 flying it through dprl-sitl on udp 127.0.0.1:{port} (ArduPilot dialect) ...", flush=True)
+    policy = policy_path("pretrained")
+    print(f"demo: 4/5 flying the pretrained policy ({policy.name}) through dprl-sitl on udp 127.0.0.1:{port} "
+          f"(ArduPilot dialect) ...", flush=True)
     sitl = subprocess.Popen([sys.executable, "-m", "dprl_flight.cli.sitl", "--mavlink", f"udpin:127.0.0.1:{port}",
                              "--world", str(world_path), "--ekf-delay", "2", "--max-time", str(fly_time + 90)],
                             stdout=open(out / "sitl.log", "w"), stderr=subprocess.STDOUT)
     try:
         goal = (25.0, 0.0, 5.0)  # north, east, up: 25 m north of the start
         fly = subprocess.run([sys.executable, "-m", "dprl_flight.cli.fly", "--mavlink", f"udpout:127.0.0.1:{port}",
-                              "--policy", str(out / "actor.onnx"), "--goal", *map(str, goal), "--world",
-                              str(world_path), "--log", str(log_path), "--max-time", str(fly_time)],
+                              "--policy", str(policy), "--goal", *map(str, goal), "--world", str(world_path),
+                              "--noisy-depth", "--log", str(log_path), "--max-time", str(fly_time)],
                              capture_output=True, text=True, timeout=fly_time + 150)
     finally:
         sitl.terminate()
@@ -119,7 +122,7 @@ def run_pipeline(out: Path, seed: int = 0, fly_time: float = 20.0) -> dict:
     print("demo: 5/5 replaying the flight log ...", flush=True)
     log = read_flight_log(log_path)
     metrics = flight_metrics(log)
-    rerun = rerun_policy(log, PolicyRuntime(out / "actor.onnx"))
+    rerun = rerun_policy(log, PolicyRuntime(policy))
     from dprl_flight.eval.plots import plot_world
     from dprl_flight.sim.world import load_world
 
@@ -129,7 +132,8 @@ def run_pipeline(out: Path, seed: int = 0, fly_time: float = 20.0) -> dict:
     return {"training": {"env_steps": train["env_steps"], "updates": train["updates"], "wall_s": train["wall_s"],
                          "final_eval": train["final_eval"]},
             "export": {k: report[k] for k in ("max_abs_diff", "observations", "bytes")},
-            "flight": {"exit_code": fly.returncode, "last_line": (fly.stdout.strip().splitlines() or ["?"])[-1],
+            "flight": {"policy": str(policy), "exit_code": fly.returncode,
+                       "last_line": (fly.stdout.strip().splitlines() or ["?"])[-1],
                        "duration_s": metrics["duration_s"], "ticks": metrics["ticks"],
                        "path_length_m": metrics["path_length_m"], "end_reason": metrics["end_reason"]},
             "replay": {"identical": rerun["identical"], "ticks": rerun["ticks"], "max_abs_diff": rerun["max_abs_diff"]},
@@ -166,14 +170,18 @@ def main(argv=None) -> int:
         print(f"demo: training {p['training']['env_steps']} steps / {p['training']['updates']} updates in "
               f"{p['training']['wall_s']} s (held-out SR {ev.get('heldout_sr', float('nan')):.0%}); export max diff "
               f"{p['export']['max_abs_diff']:.1e} over {p['export']['observations']} observations")
-        print(f"demo: flight over MAVLink: exit {p['flight']['exit_code']}, {p['flight']['ticks']} policy ticks, "
-              f"{p['flight']['duration_s']:.1f} s, {p['flight']['path_length_m']:.1f} m, end: {p['flight']['end_reason']}")
+        f = p["flight"]
+        print(f"demo: the pretrained policy over MAVLink: exit {f['exit_code']}, {f['ticks']} policy ticks, "
+              f"{f['duration_s']:.1f} s, {f['path_length_m']:.1f} m, end: {f['end_reason']}")
         print(f"demo: replay: policy re-run on the recorded observations "
               f"{'identical' if p['replay']['identical'] else 'DIFFERENT'} over {p['replay']['ticks']} ticks")
         for name, path in p["outputs"].items():
             print(f"  {name:15s} {path}")
-        # a one-minute policy may well crash: the demo checks that every stage ran and the replay is exact
-        return 0 if p["flight"]["exit_code"] in (0, 3) and p["replay"]["identical"] else 1
+        # the shipped policy reaches the goal (dprl-fly exit 0 with "goal reached"), and its replay is exact
+        reached = p["flight"]["exit_code"] == 0 and "goal" in str(p["flight"]["end_reason"])
+        if not reached:
+            print("demo: the pretrained policy did not reach its goal (see fly.log)", file=sys.stderr)
+        return 0 if reached and p["replay"]["identical"] else 1
     return 0
 
 

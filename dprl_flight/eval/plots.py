@@ -46,9 +46,9 @@ def _prepare(path: str | os.PathLike) -> Path:
     return path
 
 
-def _save(fig, path: Path) -> Path:
+def _save(fig, path: Path, dpi: int = DPI) -> Path:
     try:
-        fig.savefig(path, dpi=DPI, format="png")
+        fig.savefig(path, dpi=dpi, format="png")
     finally:
         plt.close(fig)
     return path
@@ -333,4 +333,4 @@ def plot_evaluation(worlds, episodes: list[dict], path: str | os.PathLike, title
     alt.set_title(f"all {len(episodes)} episodes (blue: success, red: failure)", fontsize=10)
     fig.suptitle(title, fontsize=11)
     fig.tight_layout()
-    return _save(fig, path)
+    return _save(fig, path, dpi=80)  # hundreds of thin lines: a lower resolution keeps the file small
