@@ -25,8 +25,7 @@ from typing import Callable
 import numpy as np
 
 from dprl_flight.config import Config, ConfigError, apply_overrides
-from dprl_flight.eval.metrics import paired_difference, wilson_interval
-from dprl_flight.sim.env import END_REASONS, NavVectorEnv
+from dprl_flight.eval.metrics import batch_layout, paired_difference, run_episodes, wilson_interval
 from dprl_flight.sim.world import World, generate_worlds, load_world
 
 NAMED = ("pretrained", "planner", "map-planner")
@@ -203,56 +202,6 @@ def _config(cfg: Config, overrides) -> Config:
 
 
 # --------------------------------------------------------------------------------------------------- episodes
-
-
-def batch_layout(worlds: list[World], episodes_per_world: int, batch: int = 20) -> tuple[list[World], int]:
-    """(the world of each drone of the batch, copies per world): about `batch` drones in all."""
-    copies = max(1, min(episodes_per_world, batch // len(worlds)))
-    return [w for w in worlds for _ in range(copies)], copies
-
-
-def run_episodes(policy: Callable, cfg: Config, worlds: list[World], episodes_per_world: int, seed: int,
-                 batch: int = 20) -> list[dict]:
-    """All episodes in one batch; per episode: world, k, end, steps, return, closest obstacle distance, goal,
-    trajectory (T, 3) and speeds (T-1,), path length, mean / max speed; sorted by (world, k).
-
-    Each world gets `copies` drones (so that the batch has about `batch` drones: one world's 100 episodes run 20 at a
-    time), each flying its share of the world's episodes in a row; episode k of a world is always flown by the same
-    copy in the same place of its sequence, so the same worlds, counts and seed give every policy the same goals."""
-    drones, copies = batch_layout(worlds, episodes_per_world, batch)
-    share = -(-episodes_per_world // copies)  # episodes per copy (the last copies may fly fewer)
-    env = NavVectorEnv(dataclasses.replace(cfg, seed=seed), worlds=drones)
-    obs, info = env.reset()
-    n = len(drones)
-    wanted = np.array([min(share, episodes_per_world - (i % copies) * share) for i in range(n)])
-    done_count = np.zeros(n, dtype=np.int64)
-    closest = np.full(n, np.inf)
-    tracks: list[list] = [[env.model.position[i].copy()] for i in range(n)]
-    speeds: list[list] = [[] for _ in range(n)]
-    episodes = []
-    while (done_count < wanted).any():
-        obs, _, term, trunc, info = env.step(policy(obs, info["privileged"]))
-        now = info.get("final_privileged", info["privileged"])  # before the autoreset of those that finished
-        closest = np.minimum(closest, now["obstacle_distance"])
-        for i in range(n):
-            tracks[i].append(now["position"][i].copy())
-            speeds[i].append(float(np.linalg.norm(now["velocity"][i])))
-        for i in np.flatnonzero(term | trunc):
-            if done_count[i] < wanted[i]:  # later episodes of fast drones would bias the mix
-                traj = np.array(tracks[i])
-                sp = np.array(speeds[i])
-                episodes.append({
-                    "world": int(i // copies), "k": int((i % copies) * share + done_count[i]),
-                    "end": END_REASONS[int(info["end_reason"][i])], "steps": int(info["episode_length"][i]),
-                    "return": float(info["episode_return"][i]), "closest": float(closest[i]),
-                    "goal": now["goal"][i].tolist(),
-                    "path_length": float(np.linalg.norm(np.diff(traj, axis=0), axis=1).sum()),
-                    "mean_speed": float(sp.mean()), "max_speed": float(sp.max()), "trajectory": traj, "speeds": sp})
-            done_count[i] += 1
-            closest[i] = np.inf
-            tracks[i] = [env.model.position[i].copy()]
-            speeds[i] = []
-    return sorted(episodes, key=lambda e: (e["world"], e["k"]))
 
 
 def metrics(episodes: list[dict], policy: Policy | None = None) -> dict:

@@ -42,31 +42,65 @@ def summarize(episodes: list[tuple]) -> dict:
     return out
 
 
-def evaluate_policy(policy: Callable[[dict, dict], np.ndarray], cfg: Config, worlds: list[World],
-                    episodes_per_world: int, seed: int, keep_episodes: bool = False) -> dict:
-    """Run `policy(obs, privileged) -> actions` for `episodes_per_world` episodes in each world (in parallel).
-    keep_episodes: also return `per_episode`, one dict per episode keyed by (world, k) (the k-th episode in that
-    world: with the same worlds and seed, the same goal in every evaluation), for paired comparisons."""
-    env = NavVectorEnv(dataclasses.replace(cfg, seed=seed), worlds=worlds)
+def batch_layout(worlds: list[World], episodes_per_world: int, batch: int = 20) -> tuple[list[World], int]:
+    """(the world of each drone of the batch, copies per world): about `batch` drones in all."""
+    copies = max(1, min(episodes_per_world, batch // len(worlds)))
+    return [w for w in worlds for _ in range(copies)], copies
+
+
+def run_episodes(policy: Callable, cfg: Config, worlds: list[World], episodes_per_world: int, seed: int,
+                 batch: int = 20) -> list[dict]:
+    """All episodes in one batch; per episode: world, k, end, steps, return, closest obstacle distance, goal,
+    trajectory (T, 3) and speeds (T-1,), path length, mean / max speed; sorted by (world, k).
+
+    Each world gets `copies` drones (so that the batch has about `batch` drones: one world's 100 episodes run 20 at a
+    time), each flying its share of the world's episodes in a row; episode k of a world is always flown by the same
+    copy in the same place of its sequence, so the same worlds, counts and seed give every policy the same goals."""
+    drones, copies = batch_layout(worlds, episodes_per_world, batch)
+    share = -(-episodes_per_world // copies)  # episodes per copy (the last copies may fly fewer)
+    env = NavVectorEnv(dataclasses.replace(cfg, seed=seed), worlds=drones)
     obs, info = env.reset()
-    done_count = np.zeros(len(worlds), dtype=np.int64)
-    closest = np.full(len(worlds), np.inf)
-    episodes, keys = [], []
-    while (done_count < episodes_per_world).any():
+    n = len(drones)
+    wanted = np.array([min(share, episodes_per_world - (i % copies) * share) for i in range(n)])
+    done_count = np.zeros(n, dtype=np.int64)
+    closest = np.full(n, np.inf)
+    tracks: list[list] = [[env.model.position[i].copy()] for i in range(n)]
+    speeds: list[list] = [[] for _ in range(n)]
+    episodes = []
+    while (done_count < wanted).any():
         obs, _, term, trunc, info = env.step(policy(obs, info["privileged"]))
-        # the distances of this step, before the autoreset of the drones that just finished
-        closest = np.minimum(closest, info.get("final_privileged", info["privileged"])["obstacle_distance"])
+        now = info.get("final_privileged", info["privileged"])  # before the autoreset of those that finished
+        closest = np.minimum(closest, now["obstacle_distance"])
+        for i in range(n):
+            tracks[i].append(now["position"][i].copy())
+            speeds[i].append(float(np.linalg.norm(now["velocity"][i])))
         for i in np.flatnonzero(term | trunc):
-            if done_count[i] < episodes_per_world:  # later episodes of fast worlds would bias the mix
-                episodes.append((END_REASONS[int(info["end_reason"][i])], int(info["episode_length"][i]),
-                                 float(info["episode_return"][i]), float(closest[i])))
-                keys.append((int(i), int(done_count[i])))
+            if done_count[i] < wanted[i]:  # later episodes of fast drones would bias the mix
+                traj = np.array(tracks[i])
+                sp = np.array(speeds[i])
+                episodes.append({
+                    "world": int(i // copies), "k": int((i % copies) * share + done_count[i]),
+                    "end": END_REASONS[int(info["end_reason"][i])], "steps": int(info["episode_length"][i]),
+                    "return": float(info["episode_return"][i]), "closest": float(closest[i]),
+                    "goal": now["goal"][i].tolist(),
+                    "path_length": float(np.linalg.norm(np.diff(traj, axis=0), axis=1).sum()),
+                    "mean_speed": float(sp.mean()), "max_speed": float(sp.max()), "trajectory": traj, "speeds": sp})
             done_count[i] += 1
             closest[i] = np.inf
-    out = summarize(episodes)
+            tracks[i] = [env.model.position[i].copy()]
+            speeds[i] = []
+    return sorted(episodes, key=lambda e: (e["world"], e["k"]))
+
+
+def evaluate_policy(policy: Callable[[dict, dict], np.ndarray], cfg: Config, worlds: list[World],
+                    episodes_per_world: int, seed: int, keep_episodes: bool = False) -> dict:
+    """Run `policy(obs, privileged) -> actions` for `episodes_per_world` episodes in each world, one drone per world
+    (the trainer's evaluations). keep_episodes: also return `per_episode`, one dict per episode keyed by (world, k)
+    (the k-th episode in that world: with the same worlds and seed, the same goal in every evaluation)."""
+    episodes = run_episodes(policy, cfg, worlds, episodes_per_world, seed, batch=len(worlds))
+    out = summarize([(e["end"], e["steps"], e["return"], e["closest"]) for e in episodes])
     if keep_episodes:
-        out["per_episode"] = [{"world": w, "k": k, "end": e[0], "steps": e[1], "return": e[2], "closest": e[3]}
-                              for (w, k), e in zip(keys, episodes)]
+        out["per_episode"] = [{k: e[k] for k in ("world", "k", "end", "steps", "return", "closest")} for e in episodes]
     return out
 
 
