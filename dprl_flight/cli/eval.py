@@ -4,6 +4,7 @@
               [--averaged] [--set KEY=VALUE ...]
     dprl-eval compare NAME=POLICY [NAME=POLICY ...] [--train-world FILE.json] [--random-worlds SPEC]
               [--episodes N] [--seed S] --out DIR
+    dprl-eval logs DIR [--out OUT]          the same metrics over a folder of flight logs (real, SITL, evaluation)
 
 POLICY: an exported actor (.onnx, run by the same onnxruntime policy runtime as dprl-fly), a dprl-train checkpoint
 (.pt; --averaged for its averaged actor), or a name: `pretrained` (the shipped model, models/pretrained.onnx),
@@ -17,7 +18,9 @@ per world). With the same worlds and --seed, episode
 (world, k) has the same goal and noise draws for every policy: `compare` reports paired SR differences.
 Writes DIR/<name>.json (metrics with the SR's 95 % Wilson interval, per-episode rows), DIR/<name>.md and
 DIR/<name>.png (top-down trajectories of the first world, successes blue, failures red with the failure point;
-altitude and speed over time). `compare` also writes DIR/table3.md: the paper's Table 3 layout (AER / ASSE / SR in
+altitude and speed over time). --log-mcap also writes each episode as an MCAP flight log in dprl-fly's format
+(DIR/<name>-episodes/wWW-kKKK.mcap: dprl-replay, `dprl-eval logs` and Foxglove read them as flights). `compare` also
+writes DIR/table3.md: the paper's Table 3 layout (AER / ASSE / SR in
 the training world and in random worlds) beside the paper's own numbers.
 
 Exit status: 0 done, 2 a user mistake (bad policy, world set, override, flag), printed as one line.
@@ -37,6 +40,7 @@ EXAMPLES = """examples:
   dprl-eval runs/fast/checkpoint.pt --averaged --worlds sim/worlds/paper_train.json --episodes 100 --out eval/fast
   dprl-eval planner --worlds random:0-9 --episodes 10 --out eval/planner --set camera.width=50 --set camera.height=40
   dprl-eval compare DPRL=pretrained TD3=runs/td3/checkpoint.pt planner=planner --out eval/table3
+  dprl-eval pretrained --worlds paper:3024 --episodes 3 --out eval/logged --log-mcap && dprl-eval logs eval/logged
 """
 
 
@@ -57,6 +61,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override (world, episode, dynamics backend; repeatable)")
     p.add_argument("--no-figure", action="store_true", help="skip the PNG")
+    p.add_argument("--log-mcap", action="store_true", help="write every episode as an MCAP flight log")
 
 
 def _compare_parser() -> argparse.ArgumentParser:
@@ -91,10 +96,15 @@ def run_eval(args) -> int:
 
     policy, bind = load_policy(args.policy, args.overrides, averaged=args.averaged)
     worlds = load_world_set(args.worlds, policy.cfg)
-    m, episodes = evaluate(policy, bind, worlds, args.episodes, args.seed)
+    m, episodes = evaluate(policy, bind, worlds, args.episodes, args.seed, record=args.log_mcap)
     write_report(args.out, policy.name, policy, m, episodes, worlds, _meta(args, args.worlds, worlds),
                  figure=not args.no_figure)
     print(_line(policy.name, m))
+    if args.log_mcap:
+        from dprl_flight.eval.evaluate import write_episode_logs
+
+        paths = write_episode_logs(args.out, policy, episodes, worlds)
+        print(f"wrote {len(paths)} flight logs to {paths[0].parent}")
     print(f"wrote {args.out}/{policy.name}.{{json,md{'' if args.no_figure else ',png'}}}")
     return 0
 
@@ -162,10 +172,36 @@ def run_compare(args) -> int:
     return 0
 
 
+def run_logs(argv) -> int:
+    from dprl_flight.eval.evaluate import log_metrics
+
+    p = argparse.ArgumentParser(prog=f"{PROG} logs", description="SR, end rates, duration, path length, speeds and "
+                                "clearance over a folder of MCAP flight logs (dprl-fly's or dprl-eval --log-mcap's).")
+    p.add_argument("folder", type=Path, help="a folder of .mcap flight logs (searched recursively)")
+    p.add_argument("--out", type=Path, help="write the metrics and per-flight rows as JSON here")
+    args = p.parse_args(argv)
+    m, rows = log_metrics(args.folder)
+    lo, hi = m["sr_95"]
+    print(f"{args.folder}: {m['flights']} flights, SR {100 * m['sr']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}], crash "
+          f"{100 * m['crash_rate']:.1f} %, timeout {100 * m['timeout_rate']:.1f} %, other {100 * m['other_rate']:.1f} %; "
+          f"successes: {m['duration_s']:.1f} s, {m['path_length_m']:.1f} m, clearance {m['clearance_m']:.2f} m")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"metrics": m, "flights": rows}, indent=1) + "\n")
+        print(f"wrote {args.out}")
+    return 0
+
+
 def main(argv=None) -> int:
     from dprl_flight.eval.evaluate import EvalError
 
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "logs":
+        try:
+            return run_logs(argv[1:])
+        except EvalError as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return 2
     compare = bool(argv) and argv[0] == "compare"
     parser = _compare_parser() if compare else _eval_parser()
     args = parser.parse_args(argv[1:] if compare else argv)

@@ -238,11 +238,12 @@ def paired_sr_difference(a: list[dict], b: list[dict]) -> dict:
     return {"episodes": len(common), "difference": d, "difference_95": [lo, hi]}
 
 
-def evaluate(policy: Policy, bind, worlds: list[World], episodes_per_world: int, seed: int) -> tuple[dict, list]:
+def evaluate(policy: Policy, bind, worlds: list[World], episodes_per_world: int, seed: int,
+             record: bool = False) -> tuple[dict, list]:
     if bind is not None:
         bind(batch_layout(worlds, episodes_per_world)[0])  # a planner on the map needs each drone's world
     t0 = time.perf_counter()
-    episodes = run_episodes(policy, policy.cfg, worlds, episodes_per_world, seed)
+    episodes = run_episodes(policy, policy.cfg, worlds, episodes_per_world, seed, record=record)
     m = metrics(episodes, policy)
     if policy.stats is not None:
         m["planner"] = policy.stats()
@@ -255,7 +256,7 @@ def evaluate(policy: Policy, bind, worlds: list[World], episodes_per_world: int,
 
 def episodes_json(episodes: list[dict]) -> list[dict]:
     """Episodes without their arrays (for JSON)."""
-    return [{k: v for k, v in e.items() if k not in ("trajectory", "speeds")} for e in episodes]
+    return [{k: v for k, v in e.items() if k not in ("trajectory", "speeds", "ticks")} for e in episodes]
 
 
 def _fmt(v, pct: bool = False, digits: int = 1) -> str:
@@ -294,3 +295,91 @@ def write_report(out: Path, name: str, policy: Policy, m: dict, episodes: list, 
         plot_evaluation(worlds, episodes, out / f"{name}.png", title=f"{policy.name} on {meta['worlds']}: SR "
                         f"{100 * m['sr']:.1f} % of {m['episodes']}", dt=policy.cfg.dynamics.dt)
     return doc
+
+
+# ------------------------------------------------------------------------------------------------ flight logs
+
+END_TEXT = {"success": "goal reached", "crash": "crash", "out_of_area": "out of area", "timeout": "timeout"}
+
+
+def write_episode_logs(out: Path, policy: Policy, episodes: list[dict], worlds: list[World]) -> list[Path]:
+    """One MCAP flight log per episode (run_episodes(record=True)), in dprl-fly's format: the obstacles and goal,
+    per decision /pose, /vehicle/state, /camera/depth, /policy/tick and the setpoint, and an /events "end" entry
+    with the episode's outcome, so that dprl-replay, `dprl-eval logs` and Foxglove read them as flights."""
+    from dprl_flight.flightlog.writer import FlightLogWriter
+
+    folder = out / f"{policy.name}-episodes"
+    folder.mkdir(parents=True, exist_ok=True)
+    dt_ns = int(round(policy.cfg.dynamics.dt * 1e9))
+    t0 = 1_000_000_000  # one second: nothing in a log is stamped at 0
+    paths = []
+    for e in episodes:
+        path = folder / f"w{e['world']:02d}-k{e['k']:03d}.mcap"
+        meta = {"evaluation": {"policy": policy.name, "source": policy.source, "world": str(e["world"]),
+                               "episode": str(e["k"]), "end": e["end"]}}
+        with FlightLogWriter(path, metadata=meta) as log:
+            log.obstacles(t0, worlds[e["world"]], goal=e["goal"], goal_radius=policy.cfg.episode.accept_radius)
+            for j, tick in enumerate(e["ticks"]):
+                t = t0 + j * dt_ns
+                log.pose(t, tick["position"], tick["yaw"])
+                log.vehicle_state(t, {"position_enu": tick["position"].tolist(),
+                                      "velocity_enu": tick["velocity"].tolist(), "yaw": tick["yaw"],
+                                      "yaw_rate": tick["yaw_rate"]})
+                log.depth(t, tick["depth_m"])
+                log.policy_tick(t, tick["depth_u8"], tick["state"], tick["action"])
+                a = tick["action"]
+                log.setpoint(t, {"frame": policy.cfg.dynamics.action_frame, "vx": float(a[0]), "vy": float(a[1]),
+                                 "vz": float(a[2]), "yaw_rate": float(a[3]), "source": "policy"})
+            end = e["trajectory"][-1]
+            t_end = t0 + len(e["ticks"]) * dt_ns
+            log.pose(t_end, end, e["ticks"][-1]["yaw"] if e["ticks"] else 0.0)
+            log.event(t_end, "end", f"evaluation episode: {END_TEXT[e['end']]}", reason=END_TEXT[e["end"]])
+        paths.append(path)
+    return paths
+
+
+def outcome_of(reason: str | None) -> str:
+    """A flight log's end reason (dprl-fly's or an evaluation episode's) as an episode outcome."""
+    text = (reason or "").lower()
+    if text.startswith("goal reached"):
+        return "success"
+    if "crash" in text:
+        return "crash"
+    if "out of area" in text or "geofence" in text:
+        return "out_of_area"
+    if "timeout" in text or "max-time" in text:
+        return "timeout"
+    return "other"
+
+
+def log_metrics(folder: Path) -> tuple[dict, list[dict]]:
+    """The evaluation metrics over a folder of flight logs (real, SITL or evaluation flights): SR with its Wilson
+    interval, the end rates, duration, path length, speeds and the closest approach to an obstacle."""
+    from dprl_flight.flightlog.reader import read_flight_log
+    from dprl_flight.flightlog.replay import flight_metrics
+
+    files = sorted(Path(folder).rglob("*.mcap"))
+    if not files:
+        raise EvalError(f"{folder}: holds no .mcap flight log")
+    rows = []
+    for f in files:
+        try:
+            m = flight_metrics(read_flight_log(f))
+        except Exception as exc:  # noqa: BLE001 - a damaged or foreign file is named, not a traceback
+            raise EvalError(f"{f}: not a readable flight log ({type(exc).__name__}: {exc})") from None
+        rows.append({"file": str(f), "end": outcome_of(m["end_reason"]), "end_reason": m["end_reason"],
+                     "duration_s": m["duration_s"], "path_length_m": m["path_length_m"],
+                     "mean_speed_mps": m["mean_speed_mps"], "max_speed_mps": m["max_speed_mps"],
+                     "min_obstacle_distance_m": m["min_obstacle_distance_m"], "ticks": m["ticks"]})
+    n = len(rows)
+    ok = [r for r in rows if r["end"] == "success"]
+    mean = lambda xs: float(np.mean(xs)) if len(xs) else float("nan")  # noqa: E731
+    out = {"flights": n, "successes": len(ok), "sr": len(ok) / n, "sr_95": list(wilson_interval(len(ok), n))}
+    for reason in ("crash", "out_of_area", "timeout", "other"):
+        out[f"{reason}_rate"] = sum(r["end"] == reason for r in rows) / n
+    out["duration_s"] = mean([r["duration_s"] for r in ok])
+    out["path_length_m"] = mean([r["path_length_m"] for r in ok])
+    out["mean_speed_mps"] = mean([r["mean_speed_mps"] for r in ok])
+    out["max_speed_mps"] = max([r["max_speed_mps"] for r in ok], default=float("nan"))
+    out["clearance_m"] = mean([r["min_obstacle_distance_m"] for r in ok if r["min_obstacle_distance_m"] is not None])
+    return out, rows

@@ -49,9 +49,11 @@ def batch_layout(worlds: list[World], episodes_per_world: int, batch: int = 20) 
 
 
 def run_episodes(policy: Callable, cfg: Config, worlds: list[World], episodes_per_world: int, seed: int,
-                 batch: int = 20) -> list[dict]:
+                 batch: int = 20, record: bool = False) -> list[dict]:
     """All episodes in one batch; per episode: world, k, end, steps, return, closest obstacle distance, goal,
-    trajectory (T, 3) and speeds (T-1,), path length, mean / max speed; sorted by (world, k).
+    trajectory (T, 3) and speeds (T-1,), path length, mean / max speed; sorted by (world, k). `record`: also
+    `ticks`, per policy decision the pose it was made at, the clean depth (metres), the actor's uint8 depth and
+    state, and the action (for flight-log MCAP files: dprl_flight/eval/evaluate.py write_episode_logs).
 
     Each world gets `copies` drones (so that the batch has about `batch` drones: one world's 100 episodes run 20 at a
     time), each flying its share of the world's episodes in a row; episode k of a world is always flown by the same
@@ -66,9 +68,19 @@ def run_episodes(policy: Callable, cfg: Config, worlds: list[World], episodes_pe
     closest = np.full(n, np.inf)
     tracks: list[list] = [[env.model.position[i].copy()] for i in range(n)]
     speeds: list[list] = [[] for _ in range(n)]
+    ticks: list[list] = [[] for _ in range(n)]
     episodes = []
     while (done_count < wanted).any():
-        obs, _, term, trunc, info = env.step(policy(obs, info["privileged"]))
+        actions = policy(obs, info["privileged"])
+        if record:
+            priv = info["privileged"]
+            for i in range(n):
+                ticks[i].append({"position": priv["position"][i].copy(), "velocity": priv["velocity"][i].copy(),
+                                 "yaw": float(priv["yaw"][i]), "yaw_rate": float(priv["yaw_rate"][i]),
+                                 "depth_m": env.camera.depth[i].copy(), "depth_u8": obs["depth"][i:i + 1].copy(),
+                                 "state": obs["state"][i:i + 1].copy(),
+                                 "action": np.asarray(actions[i], dtype=np.float32).copy()})
+        obs, _, term, trunc, info = env.step(actions)
         now = info.get("final_privileged", info["privileged"])  # before the autoreset of those that finished
         closest = np.minimum(closest, now["obstacle_distance"])
         for i in range(n):
@@ -85,6 +97,9 @@ def run_episodes(policy: Callable, cfg: Config, worlds: list[World], episodes_pe
                     "goal": now["goal"][i].tolist(),
                     "path_length": float(np.linalg.norm(np.diff(traj, axis=0), axis=1).sum()),
                     "mean_speed": float(sp.mean()), "max_speed": float(sp.max()), "trajectory": traj, "speeds": sp})
+                if record:
+                    episodes[-1]["ticks"] = ticks[i]
+            ticks[i] = []
             done_count[i] += 1
             closest[i] = np.inf
             tracks[i] = [env.model.position[i].copy()]

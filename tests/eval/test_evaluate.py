@@ -126,3 +126,34 @@ def test_the_cli_writes_the_report_and_the_table_and_names_bad_input(tmp_path, c
     assert len(err) == 1 and "--worlds" in err[0]
     assert main(["compare", "nameless", "--out", str(out)]) == 2
     assert main(["planner", "--worlds", "paper:1", "--out", str(out), "--set", "camera.mount=body"]) == 2
+
+
+def test_episodes_logged_as_mcap_read_back_as_flights_and_replay_bit_for_bit(tmp_path, capsys):
+    """--log-mcap writes dprl-fly's format: dprl-replay re-runs the policy on a logged episode identically, and
+    `dprl-eval logs` scores the folder as the evaluation scored its episodes."""
+    from dprl_flight.eval.evaluate import log_metrics
+    from dprl_flight.flightlog.reader import read_flight_log
+    from dprl_flight.flightlog.replay import flight_metrics, rerun_policy
+    from dprl_flight.policy.runtime import PolicyRuntime, policy_path
+
+    out = tmp_path / "ev"
+    assert main(["pretrained", "--worlds", "paper:3024-3025", "--episodes", "2", "--out", str(out), "--log-mcap",
+                 "--no-figure"]) == 0
+    doc = json.loads((out / "pretrained.json").read_text())
+    logs = sorted((out / "pretrained-episodes").glob("*.mcap"))
+    assert len(logs) == 4
+    log = read_flight_log(logs[0])
+    first = doc["episodes"][0]
+    assert len(log.messages("/policy/tick")) == first["steps"]
+    assert flight_metrics(log)["end_reason"] == {"success": "goal reached"}.get(first["end"], first["end"])
+    assert log.world() is not None and len(log.world().cylinders) > 0
+    rerun = rerun_policy(log, PolicyRuntime(policy_path("pretrained")))
+    assert rerun["identical"] and rerun["ticks"] == first["steps"]
+    m, rows = log_metrics(out)
+    assert m["flights"] == 4 and m["sr"] == doc["metrics"]["sr"] and len(rows) == 4
+    capsys.readouterr()
+    assert main(["logs", str(out), "--out", str(tmp_path / "logs.json")]) == 0
+    assert json.loads((tmp_path / "logs.json").read_text())["metrics"]["flights"] == 4
+    (tmp_path / "nothing").mkdir()
+    assert main(["logs", str(tmp_path / "nothing")]) == 2
+    assert "holds no .mcap" in capsys.readouterr().err
