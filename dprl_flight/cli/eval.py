@@ -183,7 +183,8 @@ def run_logs(argv) -> int:
     m, rows = log_metrics(args.folder)
     lo, hi = m["sr_95"]
     print(f"{args.folder}: {m['flights']} flights, SR {100 * m['sr']:.1f} % [{100 * lo:.1f}, {100 * hi:.1f}], crash "
-          f"{100 * m['crash_rate']:.1f} %, timeout {100 * m['timeout_rate']:.1f} %, other {100 * m['other_rate']:.1f} %; "
+          f"{100 * m['crash_rate']:.1f} %, timeout {100 * m['timeout_rate']:.1f} %, other "
+          f"{100 * m['other_rate']:.1f} %; "
           f"successes: {m['duration_s']:.1f} s, {m['path_length_m']:.1f} m, clearance {m['clearance_m']:.2f} m")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
