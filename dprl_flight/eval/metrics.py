@@ -108,11 +108,12 @@ def run_episodes(policy: Callable, cfg: Config, worlds: list[World], episodes_pe
 
 
 def evaluate_policy(policy: Callable[[dict, dict], np.ndarray], cfg: Config, worlds: list[World],
-                    episodes_per_world: int, seed: int, keep_episodes: bool = False) -> dict:
-    """Run `policy(obs, privileged) -> actions` for `episodes_per_world` episodes in each world, one drone per world
-    (the trainer's evaluations). keep_episodes: also return `per_episode`, one dict per episode keyed by (world, k)
-    (the k-th episode in that world: with the same worlds and seed, the same goal in every evaluation)."""
-    episodes = run_episodes(policy, cfg, worlds, episodes_per_world, seed, batch=len(worlds))
+                    episodes_per_world: int, seed: int, keep_episodes: bool = False, batch: int = 100) -> dict:
+    """Run `policy(obs, privileged) -> actions` for `episodes_per_world` episodes in each world, up to `batch`
+    episodes at once (run_episodes: each world's episodes spread over copies of it; the trainer's 100-episode
+    evaluations run in one batch). keep_episodes: also return `per_episode`, one dict per episode keyed by
+    (world, k) (the k-th episode in that world: with the same worlds and seed, the same goal in every evaluation)."""
+    episodes = run_episodes(policy, cfg, worlds, episodes_per_world, seed, batch=batch)
     out = summarize([(e["end"], e["steps"], e["return"], e["closest"]) for e in episodes])
     if keep_episodes:
         out["per_episode"] = [{k: e[k] for k in ("world", "k", "end", "steps", "return", "closest")} for e in episodes]
