@@ -70,7 +70,8 @@ def run_set(name: str, camera: str, worlds_n: int, episodes: int, seed: int) -> 
         return out
 
     t0 = time.perf_counter()
-    m = evaluate_policy(policy, cfg, worlds, episodes, seed=seed, keep_episodes=True)
+    # one drone per world, each flying its episodes in a row: the protocol docs/results/planner_eval.json was made with
+    m = evaluate_policy(policy, cfg, worlds, episodes, seed=seed, keep_episodes=True, batch=len(worlds))
     wall = time.perf_counter() - t0
     per = m.pop("per_episode")
     successes = sum(e["end"] == "success" for e in per)

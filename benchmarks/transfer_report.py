@@ -89,7 +89,9 @@ def measure(name: str, path: Path, averaged: bool, n_worlds: int, episodes: int,
     per = {}
     for key in SETTINGS:
         t0 = time.perf_counter()
-        m = evaluate_policy(policy, setting_config(trained, key), worlds, episodes, seed=seed, keep_episodes=True)
+        # one drone per world, each flying its episodes in a row: the protocol the committed report was made with
+        m = evaluate_policy(policy, setting_config(trained, key), worlds, episodes, seed=seed, keep_episodes=True,
+                            batch=len(worlds))
         eps = sorted(m.pop("per_episode"), key=lambda e: (e["world"], e["k"]))
         per[key] = eps
         n = len(eps)
