@@ -13,15 +13,15 @@ POLICY: an exported actor (.onnx, run by the same onnxruntime policy runtime as 
 trained with (camera, noise, action contract: read from the model or checkpoint), without domain randomisation;
 --set may change the world, episode and dynamics backend, not that contract.
 
-Episodes: --episodes per world (compare: per world set, default 30 as in the paper), all in one batch (one drone
-per world). With the same worlds and --seed, episode
-(world, k) has the same goal and noise draws for every policy: `compare` reports paired SR differences.
+Episodes: --episodes per world (compare: per world set, default 30 as in the paper), all in one batch (each
+world's episodes spread over copies of it). With the same worlds and --seed, episode (world, k) has the same goal and
+noise draws for every policy: `compare` reports paired SR differences.
 Writes DIR/<name>.json (metrics with the SR's 95 % Wilson interval, per-episode rows), DIR/<name>.md and
 DIR/<name>.png (top-down trajectories of the first world, successes blue, failures red with the failure point;
 altitude and speed over time). --log-mcap also writes each episode as an MCAP flight log in dprl-fly's format
-(DIR/<name>-episodes/wWW-kKKK.mcap: dprl-replay, `dprl-eval logs` and Foxglove read them as flights). `compare` also
-writes DIR/table3.md: the paper's Table 3 layout (AER / ASSE / SR in
-the training world and in random worlds) beside the paper's own numbers.
+(DIR/<name>-episodes/wWW-kKKK.mcap: dprl-replay, `dprl-eval logs` and Foxglove read them as flights). `compare`
+also writes DIR/table3.md: the paper's Table 3 layout (AER / ASSE / SR in the training world and in random worlds)
+beside the paper's own numbers.
 
 Exit status: 0 done, 2 a user mistake (bad policy, world set, override, flag), printed as one line.
 """
