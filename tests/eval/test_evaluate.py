@@ -157,3 +157,24 @@ def test_episodes_logged_as_mcap_read_back_as_flights_and_replay_bit_for_bit(tmp
     (tmp_path / "nothing").mkdir()
     assert main(["logs", str(tmp_path / "nothing")]) == 2
     assert "holds no .mcap" in capsys.readouterr().err
+
+
+def test_a_checkpoint_and_its_averaged_actor_evaluate_and_a_run_without_one_is_named(tmp_path):
+    from dprl_flight.learn.trainer import Trainer
+    from tests.learn.conftest import tiny_config
+
+    for ema, name in ((0.0, "plain"), (0.01, "ema")):
+        cfg = tiny_config("train.total_steps=600", "train.learning_starts=200", f"train.actor_ema={ema}",
+                          "train.eval_interval=600", "train.eval_episodes=4")
+        Trainer(cfg, tmp_path / name, progress=False).run()
+    policy, bind = load_policy(str(tmp_path / "ema" / "checkpoint.pt"), averaged=True)
+    assert policy.kind == "checkpoint" and policy.name == "ema-averaged" and policy.cfg.camera.width == 20
+    m, episodes = evaluate(policy, bind, load_world_set("paper:3024-3025", policy.cfg), 2, seed=1)
+    assert m["episodes"] == 4 and len(episodes) == 4
+    plain, _ = load_policy(str(tmp_path / "plain" / "checkpoint.pt"))
+    assert plain.name == "plain"
+    with pytest.raises(EvalError, match="no averaged actor"):
+        load_policy(str(tmp_path / "plain" / "checkpoint.pt"), averaged=True)
+    (tmp_path / "broken.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(EvalError, match="broken.pt"):
+        load_policy(str(tmp_path / "broken.pt"))
