@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -127,8 +128,8 @@ def main(argv=None) -> int:
     try:
         if args.log:
             log = FlightLogWriter(args.log, metadata=policy_metadata(args.policy, runtime.contract, fly))
-            if world is not None:
-                log.obstacles(0, world)
+            if world is not None:  # at the flight's start: a log time of 0 made Foxglove's timeline span 57 years
+                log.obstacles(time.time_ns(), world)
         bridge = Bridge(opts, runtime, depth, log)
     except (ValueError, OSError) as exc:
         depth.close()

@@ -168,6 +168,10 @@ def test_end_to_end_cli_flight_log_and_replay(autopilot, sitl_factory, actor_onn
     log = read_flight_log(log_path)
     assert log.complete and log.truncation is None
     assert len(log.ticks()) >= 150
+    # the obstacles are stamped at the flight's start, not at 1970 (Foxglove's timeline starts at the first message)
+    first_event = min(e["t_ns"] for e in log.events("phase"))
+    (t_obstacles, _), = log.messages("/world/obstacles")
+    assert 0 <= first_event - t_obstacles < 60e9
     for topic in ("/camera/depth", "/tf", "/mavlink/in", "/mavlink/out", "/mavlink/setpoint", "/pose"):
         assert log.messages(topic), topic
     phases = [e["phase"] for e in log.events("phase")]
