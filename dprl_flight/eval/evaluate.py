@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 
 from dprl_flight.config import Config, ConfigError, apply_overrides
-from dprl_flight.eval.metrics import batch_layout, paired_difference, run_episodes, wilson_interval
+from dprl_flight.eval.metrics import batch_layout, paired_difference, run_episodes, summarize, wilson_interval
 from dprl_flight.sim.world import World, generate_worlds, load_world
 
 NAMED = ("pretrained", "planner", "map-planner")
@@ -212,11 +212,9 @@ def metrics(episodes: list[dict], policy: Policy | None = None) -> dict:
         raise EvalError("no episodes to score")
     ok = [e for e in episodes if e["end"] == "success"]
     mean = lambda xs: float(np.mean(xs)) if len(xs) else float("nan")  # noqa: E731
-    out = {"episodes": n, "successes": len(ok), "sr": len(ok) / n, "sr_95": list(wilson_interval(len(ok), n)),
-           "asse": mean([e["steps"] for e in ok]), "aer": mean([e["return"] for e in episodes])}
-    for reason in ("crash", "out_of_area", "timeout"):
-        out[f"{reason}_rate"] = sum(e["end"] == reason for e in episodes) / n
-    out["clearance"] = mean([e["closest"] for e in ok])
+    # the paper's metrics, the end rates and the clearance as the trainer computes them
+    out = summarize([(e["end"], e["steps"], e["return"], e["closest"]) for e in episodes])
+    out.update(successes=len(ok), sr_95=list(wilson_interval(len(ok), n)))
     out["path_length"] = mean([e["path_length"] for e in ok])
     out["mean_speed"] = mean([e["mean_speed"] for e in ok])
     out["max_speed"] = max([e["max_speed"] for e in ok], default=float("nan"))
