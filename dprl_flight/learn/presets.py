@@ -38,6 +38,13 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
     "fast-noisy": ("control for `fast`: the same compact critic on the actor's noisy inputs (no privileged "
                    "information), d_o from the noisy depth",
                    ["train.privileged=noisy-compact", "reward.obstacle_distance_source=depth", *_FAST]),
+    "fast-dprl": ("the paper's DPRL in its own form at the `fast` budget: the critic's own CNN on the clean depth + "
+                  "the clean state (privileged), otherwise exactly `fast` (50x40 depth, 8 envs, 3-step returns, "
+                  "averaged actor); the paper's comparison with `fast-td3`",
+                  ["train.privileged=clean", *_FAST]),
+    "fast-td3": ("the paper's TD3 baseline in its own form at the `fast` budget: the critic's own CNN on the actor's "
+                 "noisy depth + noisy state, d_o from the noisy depth; otherwise exactly `fast-dprl`",
+                 ["train.privileged=none", "reward.obstacle_distance_source=depth", *_FAST]),
     "fast-dr": ("`fast` with depth-noise domain randomisation (per episode: noise level 0.5-2x, blur 1/3/5 px), for "
                 "actors meant for a real camera: they keep their SR on clean or unblurred depth",
                 ["train.privileged=compact", *_FAST, "noise.level_range=[0.5, 2.0]", "noise.blur_kernels=[1, 3, 5]"]),

@@ -44,3 +44,15 @@ def test_the_paper_2x2_and_the_action_ablation():
     a3 = cfgs["action3d"]
     assert (a3.dynamics.action_space, a3.observation.state_layout) == ("forward", "planar6")
     assert cfgs["dprl"].camera == Config().camera  # the paper's 80x100 image
+
+
+def test_the_paper_pair_at_the_fast_budget_differs_only_in_what_the_cnn_critic_sees():
+    fast = load_config(None, [], base_overrides=preset_overrides("fast"))
+    dprl = load_config(None, [], base_overrides=preset_overrides("fast-dprl"))
+    td3 = load_config(None, [], base_overrides=preset_overrides("fast-td3"))
+    assert (dprl.train.privileged, td3.train.privileged) == ("clean", "none")
+    assert (dprl.reward.obstacle_distance_source, td3.reward.obstacle_distance_source) == ("map", "depth")
+    td3.train.privileged, td3.reward.obstacle_distance_source = "clean", "map"
+    assert td3 == dprl
+    dprl.train.privileged = "compact"
+    assert dprl == fast
