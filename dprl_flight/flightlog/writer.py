@@ -43,7 +43,7 @@ import math
 import os
 import threading
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Protocol
 
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
@@ -62,12 +62,13 @@ from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
-from mcap_protobuf.schema import register_schema
+from mcap_protobuf.schema import build_file_descriptor_set
 
 from dprl_flight import frames
 
 __all__ = [
     "FlightLogWriter",
+    "LiveSink",
     "FORMAT",
     "WORLD_FRAME",
     "VEHICLE_FRAME",
@@ -274,30 +275,47 @@ def _compression(value: Any) -> CompressionType:
 # ------------------------------------------------------------------------------------------------ writer
 
 
-class FlightLogWriter:
-    """Write one flight (or one evaluation episode) to an MCAP file; use as a context manager."""
+class LiveSink(Protocol):
+    """Where a FlightLogWriter also sends every message as it writes it (dprl_flight.flightlog.live.LiveServer):
+    the same topics, schemas and encoded bytes as the file, so a live view and a log cannot differ."""
 
-    def __init__(self, path: str | os.PathLike, metadata: dict[str, dict[str, str]] | None = None,
-                 chunk_size: int = 256 * 1024, compression: Any = "zstd") -> None:
+    def channel(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                message_encoding: str) -> None: ...
+
+    def log(self, topic: str, data: bytes, log_time: int) -> None: ...
+
+
+class FlightLogWriter:
+    """Write one flight (or one evaluation episode) to an MCAP file and/or a live sink; a context manager.
+
+    `path=None` writes no file (a live view only); `live` (a LiveSink) receives every message the file gets."""
+
+    def __init__(self, path: str | os.PathLike | None, metadata: dict[str, dict[str, str]] | None = None,
+                 chunk_size: int = 256 * 1024, compression: Any = "zstd", live: LiveSink | None = None) -> None:
         if int(chunk_size) <= 0:
             raise ValueError(f"chunk_size must be > 0, got {chunk_size!r}")
-        self.path = Path(path)
+        if path is None and live is None:
+            raise ValueError("FlightLogWriter needs a path, a live sink, or both")
+        self.path = None if path is None else Path(path)
+        self.live = live
         self.compression = _compression(compression)
         self._lock = threading.Lock()
         self._closed = False
-        self._file = open(self.path, "wb")
+        self._channels: dict[str, int] = {}  # topic -> MCAP channel id (or -1 without a file)
+        self._schema_ids: dict[str, int] = {}  # protobuf full name / JSON topic -> schema id
+        self._file = None if self.path is None else open(self.path, "wb")
+        self._mcap = None
         try:
-            self._mcap = McapWriter(self._file, chunk_size=int(chunk_size), compression=self.compression)
-            self._mcap.start(profile="", library="dprl-flight flightlog")
-            self._channels: dict[str, int] = {}
-            self._schema_ids: dict[str, int] = {}  # protobuf full name / JSON topic -> schema id
+            if self._file is not None:
+                self._mcap = McapWriter(self._file, chunk_size=int(chunk_size), compression=self.compression)
+                self._mcap.start(profile="", library="dprl-flight flightlog")
             self._trajectory: list[tuple[int, float, float, float, float]] = []
             self._trajectory_published_ns: int | None = None
             self._trajectory_published_len = 0
             self._obstacles_written = False
             self._boot_offset_ns: int | None = None  # log-clock ns - autopilot ns, fixed at the first stamped pose
             self._last_boot_ns: int | None = None
-            self._last_pos = self._file.tell()
+            self._last_pos = self._file.tell() if self._file is not None else 0
             records = {"flightlog": {"format": FORMAT, "world_frame": f"{WORLD_FRAME} (ENU, z up, yaw CCW from +x)",
                                      "vehicle_frame": VEHICLE_FRAME, "camera_frame": CAMERA_FRAME,
                                      "time": "int nanoseconds (log_time = publish_time)",
@@ -308,11 +326,14 @@ class FlightLogWriter:
                     raise TypeError(f"metadata[{name!r}] must be a dict of strings, got {type(data).__name__}")
                 records[str(name)] = {str(k): v if isinstance(v, str) else json.dumps(_jsonable(v))
                                       for k, v in data.items()}
-            for name, data in records.items():
-                self._mcap.add_metadata(name, data)
+            self.metadata = records
+            if self._mcap is not None:
+                for name, data in records.items():
+                    self._mcap.add_metadata(name, data)
             self._sync()
         except BaseException:
-            self._file.close()
+            if self._file is not None:
+                self._file.close()
             raise
 
     # ------------------------------------------------------------------------------------- plumbing
@@ -330,47 +351,64 @@ class FlightLogWriter:
     def _sync(self) -> None:
         # The mcap writer writes to the stream only when a chunk (or metadata) is complete; push those bytes to
         # the OS at once, so that a killed process leaves every complete chunk on disk.
+        if self._file is None:
+            return
         pos = self._file.tell()
         if pos != self._last_pos:
             self._file.flush()
             self._last_pos = pos
 
-    def _channel_proto(self, topic: str, message: Any) -> int:
+    def _channel(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,
+                 message_encoding: str) -> int:
+        """The topic's channel in the file (registered on first use, its schema once per name) and on the live
+        sink; -1 without a file."""
         channel = self._channels.get(topic)
         if channel is None:
-            name = type(message).DESCRIPTOR.full_name
-            schema = self._schema_ids.get(name)
-            if schema is None:
-                schema = self._schema_ids[name] = register_schema(self._mcap, type(message))
-            channel = self._channels[topic] = self._mcap.register_channel(
-                topic=topic, message_encoding=MessageEncoding.Protobuf, schema_id=schema)
+            channel = -1
+            if self._mcap is not None:
+                schema = self._schema_ids.get(schema_name)
+                if schema is None:
+                    schema = self._schema_ids[schema_name] = self._mcap.register_schema(
+                        name=schema_name, encoding=schema_encoding, data=schema_data)
+                channel = self._mcap.register_channel(topic=topic, message_encoding=message_encoding,
+                                                      schema_id=schema)
+            if self.live is not None:
+                self.live.channel(topic, schema_name, schema_encoding, schema_data, message_encoding)
+            self._channels[topic] = channel
         return channel
 
+    def _channel_proto(self, topic: str, message: Any) -> int:
+        if topic in self._channels:
+            return self._channels[topic]
+        cls = type(message)
+        return self._channel(topic, cls.DESCRIPTOR.full_name, SchemaEncoding.Protobuf,
+                             build_file_descriptor_set(message_class=cls).SerializeToString(),
+                             MessageEncoding.Protobuf)
+
     def _channel_json(self, topic: str) -> int:
-        channel = self._channels.get(topic)
-        if channel is None:
-            schema_def = _JSON_SCHEMAS.get(topic, {"type": "object"})
-            schema = self._mcap.register_schema(name=schema_def.get("title", topic.strip("/")),
-                                                encoding=SchemaEncoding.JSONSchema,
-                                                data=json.dumps(schema_def).encode("utf-8"))
-            channel = self._channels[topic] = self._mcap.register_channel(
-                topic=topic, message_encoding=MessageEncoding.JSON, schema_id=schema)
-        return channel
+        if topic in self._channels:
+            return self._channels[topic]
+        schema_def = _JSON_SCHEMAS.get(topic, {"type": "object", "properties": {}})
+        return self._channel(topic, schema_def.get("title", topic.strip("/")), SchemaEncoding.JSONSchema,
+                             json.dumps(schema_def).encode("utf-8"), MessageEncoding.JSON)
+
+    def _emit(self, channel: int, topic: str, t: int, data: bytes) -> None:
+        if self._mcap is not None:
+            self._mcap.add_message(channel_id=channel, log_time=t, publish_time=t, data=data)
+            self._sync()
+        if self.live is not None:
+            self.live.log(topic, data, t)
 
     def _check_open(self) -> None:
         if self._closed:
             raise ValueError(f"{self.path}: the flight log is closed")
 
     def _write_proto(self, topic: str, t: int, message: Any) -> None:
-        channel = self._channel_proto(topic, message)
-        self._mcap.add_message(channel_id=channel, log_time=t, publish_time=t, data=message.SerializeToString())
-        self._sync()
+        self._emit(self._channel_proto(topic, message), topic, t, message.SerializeToString())
 
     def _write_json(self, topic: str, t: int, payload: Mapping) -> None:
         data = json.dumps(_jsonable(payload), allow_nan=False, separators=(",", ":")).encode("utf-8")
-        channel = self._channel_json(topic)
-        self._mcap.add_message(channel_id=channel, log_time=t, publish_time=t, data=data)
-        self._sync()
+        self._emit(self._channel_json(topic), topic, t, data)
 
     @staticmethod
     def _timestamp(msg: Any, t: int) -> None:
@@ -585,7 +623,7 @@ class FlightLogWriter:
     def flush(self) -> None:
         """Close the open chunk now and push everything to the OS (costs compression ratio if done often)."""
         with self._lock:
-            if self._closed:
+            if self._closed or self._mcap is None:
                 return
             self._mcap.flush()
             self._file.flush()
@@ -600,14 +638,16 @@ class FlightLogWriter:
             try:
                 if self._trajectory and self._trajectory_published_len < len(self._trajectory):
                     self._publish_trajectory(self._trajectory[-1][0])
-                self._mcap.finish()
-                self._file.flush()
+                if self._mcap is not None:
+                    self._mcap.finish()
+                    self._file.flush()
             finally:
-                self._file.close()
+                if self._file is not None:
+                    self._file.close()
 
     def __del__(self) -> None:  # pragma: no cover - best effort only; a killed process never gets here
         try:
-            if not getattr(self, "_closed", True):
+            if not getattr(self, "_closed", True) and self._file is not None:
                 self._file.close()
         except Exception:
             pass
