@@ -1,6 +1,13 @@
-"""dprl-replay: the metrics of a logged flight (MCAP), optionally a policy re-run on its observations and a map.
+"""dprl-replay: the metrics of a logged flight (MCAP), optionally a policy re-run on its observations and a map;
+or (--serve) the flight played back live to the Foxglove app.
 
     dprl-replay FLIGHT.mcap [--world FILE.json] [--policy actor.onnx] [--json OUT.json] [--png top.png]
+    dprl-replay FLIGHT.mcap --serve [[HOST:]PORT] [--rate R] [--loop] [--no-wait]
+
+--serve plays every channel of the log, its schemas and message bytes as recorded, on a Foxglove WebSocket server
+(default port 8765 on loopback; a bare port binds to 127.0.0.1, HOST:PORT binds there: an unauthenticated server on
+that network) at R x real time by log time. It starts when a viewer subscribes (--no-wait: at once); the viewer's
+timeline can pause, seek and change the speed (Foxglove playback control). Ctrl-C stops it. See docs/foxglove.md.
 
 A log cut short (the process was killed) is read up to its last complete chunk and reported as TRUNCATED. A log with
 damaged bytes is read chunk by chunk past them and reported as CORRUPT at the first damaged byte range, with the
@@ -108,7 +115,21 @@ def main(argv=None) -> int:
     parser.add_argument("--policy", type=Path, help="actor.onnx to re-run on the recorded observations")
     parser.add_argument("--json", dest="json_out", type=Path, help="write the metrics (and re-run) as JSON here")
     parser.add_argument("--png", type=Path, help="draw the trajectory over the world (top view) into this PNG")
+    parser.add_argument("--serve", nargs="?", const="8765", metavar="[HOST:]PORT",
+                        help="play the log back live on a Foxglove WebSocket server (default 8765, loopback)")
+    parser.add_argument("--rate", type=float, default=1.0, help="--serve: playback speed, x real time (default 1)")
+    parser.add_argument("--loop", action="store_true", help="--serve: start again at the end")
+    parser.add_argument("--no-wait", action="store_true", help="--serve: play at once, not when a viewer subscribes")
     args = parser.parse_args(argv)
+    if args.serve is None:
+        if args.rate != 1.0 or args.loop or args.no_wait:
+            parser.error("--rate, --loop and --no-wait go with --serve")
+    else:
+        if args.world or args.policy or args.json_out or args.png:
+            parser.error("--serve plays the log back; --world, --policy, --json and --png are for its metrics")
+        if not (args.rate > 0 and math.isfinite(args.rate)):
+            parser.error(f"--rate must be a positive number, got {args.rate}")
+        return serve(args.flight, args.serve, rate=args.rate, loop=args.loop, wait=not args.no_wait)
 
     from dprl_flight.flightlog.reader import read_flight_log
     from dprl_flight.flightlog.replay import flight_metrics, rerun_policy
@@ -145,6 +166,34 @@ def main(argv=None) -> int:
     except (_Error, WorldError, ValueError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    return 0
+
+
+def serve(flight: Path, address: str, rate: float = 1.0, loop: bool = False, wait: bool = True) -> int:
+    """--serve: play `flight` live until its end (or, with loop, Ctrl-C); 2 on a bad file or a taken port."""
+    from dprl_flight.flightlog.reader import FlightLogError
+    from dprl_flight.flightlog.serve import Replay, load_recording
+
+    try:
+        rec = load_recording(flight)
+        replay = Replay(rec, address, rate=rate, loop=loop, wait=wait)
+    except (FlightLogError, ValueError, OSError) as exc:  # LiveServerError is a ValueError
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    if rec.problem:
+        print(f"{PROG}: warning: {flight}: {rec.problem}", file=sys.stderr)
+    print(f"serving {flight} ({len(rec.channels)} channels, {len(rec.messages)} messages, {rec.duration_s:.1f} s) "
+          f"at {rate:g}x on {replay.url}{' (looping)' if loop else ''}", flush=True)
+    print("Foxglove: Open connection -> Foxglove WebSocket -> " + replay.url
+          + ("; playback starts when a viewer subscribes" if wait else ""), flush=True)
+    try:
+        stats = replay.run()
+    except KeyboardInterrupt:
+        print("stopped", flush=True)
+        return 0
+    finally:
+        replay.stop()
+    print(f"played {stats['messages']} messages in {stats['wall_s']:.1f} s", flush=True)
     return 0
 
 

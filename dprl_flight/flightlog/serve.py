@@ -1,0 +1,323 @@
+"""Play a recorded flight log back live: every channel of an MCAP file served on a Foxglove WebSocket server with
+its original schema and message bytes, paced by log time at `rate` x real time (`dprl-replay FILE --serve`).
+
+`load_recording` reads the file with the `mcap` library (schemas, channels, raw message bytes, in log-time order:
+nothing is decoded or re-encoded, so a viewer receives exactly what the file holds). A file cut short or damaged
+part-way is played up to what could be read (`Recording.problem` says where it stopped); a file with nothing to
+play (not MCAP, no message) is a `FlightLogError` (dprl_flight.flightlog.reader: the CLIs exit 2 on it).
+
+`Replay` serves it. The server advertises every channel of the file at once and, by default, starts playing when
+the first viewer subscribes (so a viewer sees the flight from its start; `wait=False` starts at once). The viewer's
+timeline controls the playback: the server offers Foxglove's playback control (`playback_time_range` = the log's
+first to last log time), so the app's play / pause, speed and seek act on it (a seek sends the latched topics'
+last message before the new time again: the obstacles, the camera mount and calibration). `loop` starts again at
+the end. A message's log time is its original one: the timeline shows the flight as it was recorded.
+
+The server is foxglove-sdk's (its own context), bound like `live.LiveServer`: `[HOST:]PORT`, a bare port binds to
+loopback, port 0 picks a free one, a taken port is a `LiveServerError`. It is not `LiveServer` itself because the
+playback control needs the server started with a time range and a listener of its own.
+"""
+
+from __future__ import annotations
+
+import bisect
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dprl_flight.flightlog.live import DEFAULT_PORT, LATCHED_TOPICS, LiveServerError, parse_live_address
+from dprl_flight.flightlog.reader import FlightLogError
+
+__all__ = ["Recording", "Replay", "load_recording", "DEFAULT_PORT"]
+
+_MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
+_STATE_PERIOD_S = 0.1  # how often the playback state (the current time) goes to the viewers while playing
+_START_GRACE_S = 0.3  # after the first subscription, so that a viewer's other subscriptions arrive too
+
+
+@dataclass
+class ChannelInfo:
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    schema_data: bytes
+    message_encoding: str
+
+
+@dataclass
+class Recording:
+    """A flight log's channels (topic -> ChannelInfo, in the file's order) and messages, (log_time, topic, bytes)
+    sorted by log time (stable: equal times keep the file's order). problem: why the reading stopped early, None
+    for a file read to its end."""
+
+    path: Path
+    channels: dict[str, ChannelInfo] = field(default_factory=dict)
+    messages: list[tuple[int, str, bytes]] = field(default_factory=list)
+    problem: str | None = None
+
+    @property
+    def start(self) -> int:
+        return self.messages[0][0] if self.messages else 0
+
+    @property
+    def end(self) -> int:
+        return self.messages[-1][0] if self.messages else 0
+
+    @property
+    def duration_s(self) -> float:
+        return (self.end - self.start) * 1e-9
+
+
+def _collect(rec: Recording, schema, channel, message, order: list) -> None:
+    if channel.topic not in rec.channels:
+        rec.channels[channel.topic] = ChannelInfo(
+            channel.topic, schema.name if schema is not None else "", schema.encoding if schema is not None else "",
+            bytes(schema.data) if schema is not None else b"", channel.message_encoding)
+    order.append((message.log_time, channel.topic, bytes(message.data)))
+
+
+def load_recording(path) -> Recording:
+    """Read every schema, channel and message of the MCAP file `path`; see the module docstring."""
+    from mcap.reader import make_reader
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such flight log")
+    if path.is_dir():
+        raise FlightLogError(f"{path}: is a directory, not an MCAP flight log")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(_MAGIC))
+    except OSError as exc:
+        raise FlightLogError(f"{path}: cannot read ({exc})") from None
+    if head != _MAGIC:
+        raise FlightLogError(f"{path}: not an MCAP file (bad magic {head[:8]!r})")
+    rec = Recording(path=path)
+    items: list[tuple[int, str, bytes]] = []
+    try:  # a sound file: through its summary and indexes, in log-time order
+        with open(path, "rb") as f:
+            for schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
+                _collect(rec, schema, channel, message, items)
+    except Exception as exc:  # noqa: BLE001 - mcap raises many kinds on a damaged or cut-short file
+        # record by record from the start, up to the first record that cannot be read
+        rec, items = Recording(path=path), []
+        schemas: dict[int, Schema] = {}
+        channels: dict[int, Channel] = {}
+        try:
+            with open(path, "rb") as f:
+                for record in StreamReader(f, validate_crcs=True).records:
+                    if isinstance(record, Schema):
+                        schemas[record.id] = record
+                    elif isinstance(record, Channel):
+                        channels[record.id] = record
+                    elif isinstance(record, Message) and record.channel_id in channels:
+                        ch = channels[record.channel_id]
+                        _collect(rec, schemas.get(ch.schema_id), ch, record, items)
+            rec.problem = f"the indexed read failed ({type(exc).__name__}: {exc}); read record by record"
+        except Exception as exc2:  # noqa: BLE001
+            rec.problem = (f"damaged or cut short after {len(items)} messages ({type(exc2).__name__}: {exc2}); "
+                           f"playing what could be read")
+    items.sort(key=lambda item: item[0])
+    rec.messages = items
+    if not items:
+        raise FlightLogError(f"{path}: no message to play" + (f" ({rec.problem})" if rec.problem else ""))
+    return rec
+
+
+class Replay:
+    """A recording served live; see the module docstring. `run()` plays it (blocking, in the calling thread) and
+    returns when it ends (without `loop`) or `stop()` is called; `stop()` also stops the server."""
+
+    def __init__(self, recording: Recording, address: str | int = DEFAULT_PORT, rate: float = 1.0,
+                 loop: bool = False, wait: bool = True, name: str = "dprl-replay", backlog: int = 1024,
+                 latched: tuple[str, ...] = LATCHED_TOPICS) -> None:
+        import foxglove
+        from foxglove.websocket import Capability, PlaybackCommand, PlaybackState, PlaybackStatus
+
+        if not rate > 0:
+            raise ValueError(f"the replay rate must be positive, got {rate}")
+        self._fg_state, self._fg_status, self._fg_command = PlaybackState, PlaybackStatus, PlaybackCommand
+        self.recording = recording
+        self.rate = float(rate)
+        self.loop = bool(loop)
+        self.host, port = parse_live_address(address)
+        self._times = [t for t, _, _ in recording.messages]
+        self._latched_topics = frozenset(latched)
+        self._cond = threading.Condition()
+        self._stopped = False
+        self._playing = not wait
+        self._started = not wait
+        self._seek: int | None = None
+        self._cursor = 0
+        self._current = recording.start
+        self._sent_latched: dict[str, tuple[bytes, int]] = {}
+        self.messages_sent = 0
+        self.loops = 0
+        self.play_started: float | None = None  # time.monotonic() when the first message was due
+        replay = self
+
+        class _Listener(foxglove.ServerListener):
+            def on_subscribe(self, client, channel) -> None:
+                replay._on_subscribe(channel.topic)
+
+            def on_playback_control_request(self, request):
+                return replay._on_control(request)
+
+        self._context = foxglove.Context()
+        try:
+            self._server = foxglove.start_server(
+                name=name, host=self.host, port=port, context=self._context, server_listener=_Listener(),
+                capabilities=[Capability.Time], message_backlog_size=int(backlog),
+                playback_time_range=(recording.start, max(recording.end, recording.start + 1)))
+        except RuntimeError as exc:
+            raise LiveServerError(f"replay server on {self.host}:{port}: {exc}") from None
+        self.port = int(self._server.port)
+        self._channels = {
+            topic: foxglove.Channel(topic, schema=foxglove.Schema(name=c.schema_name, encoding=c.schema_encoding,
+                                                                  data=c.schema_data) if c.schema_name else None,
+                                    message_encoding=c.message_encoding, context=self._context)
+            for topic, c in recording.channels.items()}
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{host}:{self.port}"
+
+    def __enter__(self) -> "Replay":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ----------------------------------------------------------------------------------- viewer requests
+
+    def _on_subscribe(self, topic: str) -> None:
+        with self._cond:
+            if not self._started:
+                self._started = True
+                self._playing = True
+                self._start_at = time.monotonic() + _START_GRACE_S
+                self._cond.notify_all()
+                return
+            last = self._sent_latched.get(topic)
+        if last is not None and not self._stopped:  # a late viewer still gets the scene
+            self._channels[topic].log(last[0], log_time=last[1])
+
+    def _on_control(self, request):
+        with self._cond:
+            self._started = True
+            self._playing = request.playback_command == self._fg_command.Play
+            if request.playback_speed and request.playback_speed > 0:
+                self.rate = float(request.playback_speed)
+            if request.seek_time is not None:
+                self._seek = int(request.seek_time)
+            self._cond.notify_all()
+            return self._state(request.request_id, did_seek=request.seek_time is not None,
+                               current=self._seek if self._seek is not None else self._current)
+
+    def _state(self, request_id: str | None = None, did_seek: bool = False, current: int | None = None):
+        status = (self._fg_status.Ended if self._cursor >= len(self._times) and not self.loop else
+                  self._fg_status.Playing if self._playing else self._fg_status.Paused)
+        return self._fg_state(status=status, current_time=int(self._current if current is None else current),
+                              playback_speed=self.rate, did_seek=did_seek, request_id=request_id)
+
+    def _broadcast(self, did_seek: bool = False) -> None:
+        if self._stopped:
+            return
+        self._server.broadcast_time(int(self._current))
+        self._server.broadcast_playback_state(self._state(did_seek=did_seek))
+
+    # --------------------------------------------------------------------------------------------- playing
+
+    def _send(self, index: int) -> None:
+        t, topic, data = self.recording.messages[index]
+        self._channels[topic].log(data, log_time=t)
+        if topic in self._latched_topics:
+            self._sent_latched[topic] = (data, t)
+        self.messages_sent += 1
+
+    def _jump(self, t: int) -> None:
+        """Move the cursor to the first message at or after `t`; send the latched topics' state as of then."""
+        self._cursor = bisect.bisect_left(self._times, t)
+        self._current = t
+        last: dict[str, int] = {}
+        for i in range(self._cursor):
+            if self.recording.messages[i][1] in self._latched_topics:
+                last[self.recording.messages[i][1]] = i
+        for i in sorted(last.values()):
+            self._send(i)
+
+    def run(self) -> dict:
+        """Play until the end (or, with `loop`, until stop()); returns {"messages", "loops", "wall_s"}: wall_s
+        from the start of the playing (after the wait for a viewer) to its end."""
+        n = len(self._times)
+        t_begin = time.monotonic()
+        anchor_wall, anchor_log = None, self.recording.start
+        last_state = 0.0
+        while True:
+            with self._cond:
+                while not self._stopped and not self._playing and self._seek is None:
+                    self._cond.wait(0.2)
+                if self._stopped:
+                    break
+                start_at = getattr(self, "_start_at", None)
+                if start_at is not None:
+                    self._start_at = None
+                    while not self._stopped and time.monotonic() < start_at:
+                        self._cond.wait(start_at - time.monotonic())
+                seek, self._seek = self._seek, None
+                playing, rate = self._playing, self.rate
+            if seek is not None:
+                self._jump(seek)
+                anchor_wall, anchor_log = None, seek
+                self._broadcast(did_seek=True)
+                continue
+            if not playing:
+                anchor_wall = None
+                continue
+            if self._cursor >= n:
+                if not self.loop:
+                    self._current = self.recording.end
+                    self._broadcast()
+                    break
+                self.loops += 1
+                self._cursor, self._current = 0, self.recording.start
+                anchor_wall, anchor_log = None, self.recording.start
+                self._broadcast(did_seek=True)
+                continue
+            now = time.monotonic()
+            if self.play_started is None:
+                self.play_started = now
+            if anchor_wall is None:  # (re)start the clock: the log time `anchor_log` is now
+                anchor_wall, anchor_log = now, max(self._current, self.recording.start)
+            t = self._times[self._cursor]
+            due = anchor_wall + (t - anchor_log) * 1e-9 / rate
+            if due > now:
+                with self._cond:  # sleep, woken early by a viewer's request or stop()
+                    self._cond.wait(min(due - now, _STATE_PERIOD_S))
+                    if self.rate != rate:
+                        anchor_wall = None
+                if anchor_wall is not None:
+                    played = anchor_log + int((time.monotonic() - anchor_wall) * 1e9 * rate)
+                    self._current = max(self._current, min(t, played))
+            else:
+                while self._cursor < n and self._times[self._cursor] == t:  # all messages of this instant
+                    self._send(self._cursor)
+                    self._cursor += 1
+                self._current = t
+            if time.monotonic() - last_state >= _STATE_PERIOD_S:
+                self._broadcast()
+                last_state = time.monotonic()
+        begun = self.play_started if self.play_started is not None else t_begin
+        return {"messages": self.messages_sent, "loops": self.loops, "wall_s": time.monotonic() - begun}
+
+    def stop(self) -> None:
+        with self._cond:
+            if self._stopped:
+                return
+            self._stopped = True
+            self._cond.notify_all()
+        self._server.stop()
