@@ -300,6 +300,74 @@ def write_report(out: Path, name: str, policy: Policy, m: dict, episodes: list, 
 END_TEXT = {"success": "goal reached", "crash": "crash", "out_of_area": "out of area", "timeout": "timeout"}
 
 
+def setpoint_fields(action, cfg: Config) -> dict:
+    """The /mavlink/setpoint a flight bridge would log for this policy action: [vx, vy, vz, yaw_rate] in the
+    policy's action frame (ENU) turned into the MAVLink frame dprl-fly's link sends it in
+    (dprl_flight.fly.link.MavLink.velocity_setpoint: `heading` -> MAV_FRAME_BODY_NED, `world` ->
+    MAV_FRAME_LOCAL_NED; yaw rate clockwise positive), with the velocity + yaw-rate type mask."""
+    from dprl_flight import frames
+    from dprl_flight.fly.dialects import MAV, TYPE_MASK_VELOCITY_YAW_RATE
+    from dprl_flight.observation import action_to_command
+
+    command = action_to_command(np.asarray(action, dtype=np.float64).reshape(1, -1), cfg)[0]
+    if cfg.dynamics.action_frame == "heading":
+        v, mav_frame = frames.heading_to_body_ned(command[:3]), int(MAV.MAV_FRAME_BODY_NED)
+    else:
+        v, mav_frame = frames.enu_to_ned(command[:3]), int(MAV.MAV_FRAME_LOCAL_NED)
+    return {"coordinate_frame": mav_frame, "type_mask": int(TYPE_MASK_VELOCITY_YAW_RATE), "vx": float(v[0]),
+            "vy": float(v[1]), "vz": float(v[2]), "yaw_rate": float(frames.yaw_rate_enu_to_ned(command[3])),
+            "source": "policy"}
+
+
+def commanded_velocity_enu(action, yaw: float, cfg: Config) -> list[float]:
+    """The world-frame (ENU) velocity a policy action commands at `yaw`."""
+    from dprl_flight import frames
+    from dprl_flight.observation import action_to_command
+
+    command = action_to_command(np.asarray(action, dtype=np.float64).reshape(1, -1), cfg)[0]
+    v = frames.heading_to_world(command[:3], yaw) if cfg.dynamics.action_frame == "heading" else command[:3]
+    return [float(x) for x in v]
+
+
+def _setpoint_keys() -> tuple[str, ...] | None:
+    """The keys the flight log's setpoint schema allows (None: any)."""
+    from dprl_flight.flightlog import writer
+
+    return getattr(writer, "SETPOINT_KEYS", None)
+
+
+def log_episode_start(log, t: int, policy: Policy, world: World, goal) -> None:
+    """An evaluation episode's flight log opens with the obstacles and goal (and the camera, where the writer
+    records it: /tf_static and /camera/calibration, so that Foxglove places the depth image)."""
+    log.obstacles(t, world, goal=goal, goal_radius=policy.cfg.episode.accept_radius)
+    if hasattr(log, "camera"):
+        log.camera(t, policy.cfg.camera)
+
+
+def log_episode_tick(log, t: int, policy: Policy, tick: dict) -> None:
+    """One decision of an evaluation episode in dprl-fly's channels: /pose (/tf, /trajectory), /vehicle/state,
+    /camera/depth, /policy/tick and the setpoint (`tick`: run_episodes(record=True)'s per-decision record)."""
+    cfg = policy.cfg
+    a = tick["action"]
+    log.pose(t, tick["position"], tick["yaw"])
+    log.vehicle_state(t, {"position_enu": np.asarray(tick["position"]).tolist(),
+                          "velocity_enu": np.asarray(tick["velocity"]).tolist(), "yaw": tick["yaw"],
+                          "yaw_rate": tick["yaw_rate"],
+                          "commanded_velocity_enu": commanded_velocity_enu(a, tick["yaw"], cfg)})
+    log.depth(t, tick["depth_m"])
+    log.policy_tick(t, tick["depth_u8"], tick["state"], a)
+    fields = setpoint_fields(a, cfg)
+    keys = _setpoint_keys()
+    if keys is None or "action_frame" in keys:  # the policy's own frame, where the schema has room for it
+        fields["action_frame"] = cfg.dynamics.action_frame
+    log.setpoint(t, fields)
+
+
+def log_episode_end(log, t: int, end: str, position, yaw: float) -> None:
+    log.pose(t, position, yaw)
+    log.event(t, "end", f"evaluation episode: {END_TEXT[end]}", reason=END_TEXT[end])
+
+
 def write_episode_logs(out: Path, policy: Policy, episodes: list[dict], worlds: list[World]) -> list[Path]:
     """One MCAP flight log per episode (run_episodes(record=True)), in dprl-fly's format: the obstacles and goal,
     per decision /pose, /vehicle/state, /camera/depth, /policy/tick and the setpoint, and an /events "end" entry
@@ -313,27 +381,24 @@ def write_episode_logs(out: Path, policy: Policy, episodes: list[dict], worlds: 
     paths = []
     for e in episodes:
         path = folder / f"w{e['world']:02d}-k{e['k']:03d}.mcap"
-        meta = {"evaluation": {"policy": policy.name, "source": policy.source, "world": str(e["world"]),
-                               "episode": str(e["k"]), "end": e["end"]}}
+        meta = {"evaluation": episode_metadata(policy, e["world"], e["k"], e["end"])}
         with FlightLogWriter(path, metadata=meta) as log:
-            log.obstacles(t0, worlds[e["world"]], goal=e["goal"], goal_radius=policy.cfg.episode.accept_radius)
+            log_episode_start(log, t0, policy, worlds[e["world"]], e["goal"])
             for j, tick in enumerate(e["ticks"]):
-                t = t0 + j * dt_ns
-                log.pose(t, tick["position"], tick["yaw"])
-                log.vehicle_state(t, {"position_enu": tick["position"].tolist(),
-                                      "velocity_enu": tick["velocity"].tolist(), "yaw": tick["yaw"],
-                                      "yaw_rate": tick["yaw_rate"]})
-                log.depth(t, tick["depth_m"])
-                log.policy_tick(t, tick["depth_u8"], tick["state"], tick["action"])
-                a = tick["action"]
-                log.setpoint(t, {"frame": policy.cfg.dynamics.action_frame, "vx": float(a[0]), "vy": float(a[1]),
-                                 "vz": float(a[2]), "yaw_rate": float(a[3]), "source": "policy"})
-            end = e["trajectory"][-1]
-            t_end = t0 + len(e["ticks"]) * dt_ns
-            log.pose(t_end, end, e["ticks"][-1]["yaw"] if e["ticks"] else 0.0)
-            log.event(t_end, "end", f"evaluation episode: {END_TEXT[e['end']]}", reason=END_TEXT[e["end"]])
+                log_episode_tick(log, t0 + j * dt_ns, policy, tick)
+            log_episode_end(log, t0 + len(e["ticks"]) * dt_ns, e["end"], e["trajectory"][-1],
+                            e["ticks"][-1]["yaw"] if e["ticks"] else 0.0)
         paths.append(path)
     return paths
+
+
+def episode_metadata(policy: Policy, world: int, k: int, end: str | None) -> dict[str, str]:
+    """The "evaluation" metadata record of an episode's flight log."""
+    meta = {"policy": policy.name, "source": policy.source, "world": str(world), "episode": str(k),
+            "action_frame": policy.cfg.dynamics.action_frame}
+    if end is not None:
+        meta["end"] = end
+    return meta
 
 
 def outcome_of(reason: str | None) -> str:
