@@ -5,6 +5,7 @@
     dprl-eval compare NAME=POLICY [NAME=POLICY ...] [--train-world FILE.json] [--random-worlds SPEC]
               [--episodes N] [--seed S] --out DIR
     dprl-eval logs DIR [--out OUT]          the same metrics over a folder of flight logs (real, SITL, evaluation)
+    dprl-eval POLICY --worlds ... --out DIR --live [HOST:]PORT [--live-episode [W:]K] [--live-rate R]
 
 POLICY: an exported actor (.onnx, run by the same onnxruntime policy runtime as dprl-fly), a dprl-train checkpoint
 (.pt; --averaged for its averaged actor), or a name: `pretrained` (the shipped model, models/pretrained.onnx),
@@ -23,7 +24,15 @@ altitude and speed over time). --log-mcap also writes each episode as an MCAP fl
 also writes DIR/table3.md: the paper's Table 3 layout (AER / ASSE / SR in the training world and in random worlds)
 beside the paper's own numbers.
 
-Exit status: 0 done, 2 a user mistake (bad policy, world set, override, flag), printed as one line.
+--live serves the evaluation while it runs on a Foxglove WebSocket server (a bare port binds to 127.0.0.1; HOST:PORT
+binds there: an unauthenticated server on that network): every episode of the batch on /eval/drones (an arrow per
+episode, "world<w>-ep<k>", coloured flying / reached / crashed / out of area / timeout) and one chosen episode
+(--live-episode, default the first; K alone is episode K of world 0) with the flight log's channels. The simulation
+is held to --live-rate x real time (default 1) while that episode flies, then runs at full speed; --live-rate 0
+never waits. The results are those of a run without --live. See dprl_flight/eval/live.py and docs/foxglove.md.
+
+Exit status: 0 done, 2 a user mistake (bad policy, world set, override, flag, a taken --live port), printed as one
+line.
 """
 
 from __future__ import annotations
@@ -50,7 +59,27 @@ def _eval_parser() -> argparse.ArgumentParser:
     p.add_argument("policy", help="an .onnx file, a .pt checkpoint, or pretrained | planner | map-planner")
     p.add_argument("--worlds", required=True, help="FILE.json, a folder of them, paper:SEEDS or random:SEEDS")
     _common(p)
+    p.add_argument("--live", metavar="[HOST:]PORT", help="serve the evaluation live to Foxglove (bare port: loopback)")
+    p.add_argument("--live-episode", default="0:0", metavar="[W:]K",
+                   help="--live: the episode served in full, episode K of world W (default 0:0, the first)")
+    p.add_argument("--live-rate", type=float, default=1.0, metavar="R",
+                   help="--live: x real time while that episode flies (default 1; 0: no waiting)")
     return p
+
+
+def _live_episode(text: str) -> tuple[int, int]:
+    from dprl_flight.eval.evaluate import EvalError
+
+    w, sep, k = text.partition(":")
+    if not sep:
+        w, k = "0", w
+    try:
+        out = int(w), int(k)
+    except ValueError:
+        raise EvalError(f"--live-episode: {text!r} is not [W:]K (episode K of world W, e.g. 0:3)") from None
+    if min(out) < 0:
+        raise EvalError(f"--live-episode: {text!r}: world and episode count from 0")
+    return out
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -92,11 +121,41 @@ def _line(name: str, m: dict) -> str:
 
 
 def run_eval(args) -> int:
-    from dprl_flight.eval.evaluate import evaluate, load_policy, load_world_set, write_report
+    from dprl_flight.eval.evaluate import EvalError, evaluate, load_policy, load_world_set, write_report
 
-    policy, bind = load_policy(args.policy, args.overrides, averaged=args.averaged)
-    worlds = load_world_set(args.worlds, policy.cfg)
-    m, episodes = evaluate(policy, bind, worlds, args.episodes, args.seed, record=args.log_mcap)
+    if args.live is None:
+        if args.live_episode != "0:0" or args.live_rate != 1.0:
+            raise EvalError("--live-episode and --live-rate go with --live")
+        server = None
+    else:
+        from dprl_flight.flightlog.live import LiveServer, LiveServerError
+
+        episode = _live_episode(args.live_episode)
+        if not args.live_rate >= 0:
+            raise EvalError(f"--live-rate must be >= 0, got {args.live_rate}")
+        try:
+            server = LiveServer(args.live, name="dprl-eval")  # before the work: a taken port fails at once
+        except LiveServerError as exc:
+            raise EvalError(str(exc)) from None
+        print(f"live: {server.url} (Foxglove: Open connection -> Foxglove WebSocket)", flush=True)
+    try:
+        policy, bind = load_policy(args.policy, args.overrides, averaged=args.averaged)
+        worlds = load_world_set(args.worlds, policy.cfg)
+        live = None
+        if server is not None:
+            from dprl_flight.eval.live import LiveEvaluation
+
+            try:
+                live = LiveEvaluation(server, policy, worlds, args.episodes, episode=episode, rate=args.live_rate)
+            except ValueError as exc:
+                raise EvalError(str(exc)) from None
+        m, episodes = evaluate(policy, bind, worlds, args.episodes, args.seed, record=args.log_mcap, live=live)
+        if live is not None:
+            print(f"live: served {live.scenes} scene updates of {live.n} drones and episode world "
+                  f"{live.episode[0]} k {live.episode[1]}", flush=True)
+    finally:
+        if server is not None:
+            server.stop()
     write_report(args.out, policy.name, policy, m, episodes, worlds, _meta(args, args.worlds, worlds),
                  figure=not args.no_figure)
     print(_line(policy.name, m))

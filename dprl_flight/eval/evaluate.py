@@ -237,11 +237,17 @@ def paired_sr_difference(a: list[dict], b: list[dict]) -> dict:
 
 
 def evaluate(policy: Policy, bind, worlds: list[World], episodes_per_world: int, seed: int,
-             record: bool = False) -> tuple[dict, list]:
+             record: bool = False, live=None) -> tuple[dict, list]:
+    """Run the episodes and score them. `live`: a dprl_flight.eval.live.LiveEvaluation that watches the batch as it
+    runs (it only reads the simulator's state: the episodes and metrics are those of a run without it)."""
     if bind is not None:
         bind(batch_layout(worlds, episodes_per_world)[0])  # a planner on the map needs each drone's world
     t0 = time.perf_counter()
-    episodes = run_episodes(policy, policy.cfg, worlds, episodes_per_world, seed, record=record)
+    if live is None:
+        episodes = run_episodes(policy, policy.cfg, worlds, episodes_per_world, seed, record=record)
+    else:
+        with live.watching():
+            episodes = run_episodes(policy, policy.cfg, worlds, episodes_per_world, seed, record=record)
     m = metrics(episodes, policy)
     if policy.stats is not None:
         m["planner"] = policy.stats()
