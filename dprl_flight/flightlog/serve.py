@@ -161,7 +161,7 @@ class Replay:
 
         class _Listener(foxglove.ServerListener):
             def on_subscribe(self, client, channel) -> None:
-                replay._on_subscribe(channel.topic)
+                replay._on_subscribe(channel.topic, getattr(client, "id", None))
 
             def on_playback_control_request(self, request):
                 return replay._on_control(request)
@@ -194,7 +194,7 @@ class Replay:
 
     # ----------------------------------------------------------------------------------- viewer requests
 
-    def _on_subscribe(self, topic: str) -> None:
+    def _on_subscribe(self, topic: str, client_id: int | None = None) -> None:
         with self._cond:
             if not self._started:
                 self._started = True
@@ -203,8 +203,16 @@ class Replay:
                 self._cond.notify_all()
                 return
             last = self._sent_latched.get(topic)
-        if last is not None and not self._stopped:  # a late viewer still gets the scene
-            self._channels[topic].log(last[0], log_time=last[1])
+        if last is None or self._stopped:
+            return
+        ch = self._channels[topic]  # a late viewer still gets the scene: to that viewer only where the SDK can
+        if client_id is not None:
+            try:
+                ch.log(last[0], log_time=last[1], sink_id=int(client_id))
+                return
+            except TypeError:  # an SDK without sink_id
+                pass
+        ch.log(last[0], log_time=last[1])
 
     def _on_control(self, request):
         with self._cond:
@@ -314,10 +322,14 @@ class Replay:
         begun = self.play_started if self.play_started is not None else t_begin
         return {"messages": self.messages_sent, "loops": self.loops, "wall_s": time.monotonic() - begun}
 
-    def stop(self) -> None:
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop playing and serving. Returns within `timeout` s even when a client is stuck (foxglove-sdk's stop
+        waits for every connection to end; the listening socket closes first, the process exit closes the rest)."""
         with self._cond:
             if self._stopped:
                 return
             self._stopped = True
             self._cond.notify_all()
-        self._server.stop()
+        done = threading.Thread(target=self._server.stop, name="replay-server-stop", daemon=True)
+        done.start()
+        done.join(timeout)

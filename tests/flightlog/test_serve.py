@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from websockets.exceptions import ConnectionClosed
 
 from dprl_flight.cli.replay import main as replay_main
 from dprl_flight.flightlog.live import LiveServer, LiveServerError
@@ -64,6 +65,8 @@ class FoxgloveClient:
                 frame = self.ws.recv(timeout=max(0.01, min(0.2, end - time.monotonic())))
             except TimeoutError:
                 continue
+            except ConnectionClosed:  # the server stopped
+                return
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg.get("op") == "serverInfo":
@@ -215,3 +218,21 @@ def test_a_log_cut_short_plays_what_was_written_and_an_empty_one_is_an_error(fli
         load_recording(empty)
     with pytest.raises(LiveServerError):
         Replay(load_recording(flight), "nohost:0")
+
+
+def test_a_viewer_that_connects_late_still_gets_the_obstacles(flight):
+    rec = load_recording(flight)
+    with Replay(rec, 0, rate=1.0, wait=False) as replay:
+        thread, _ = _serve_in_thread(replay)
+        time.sleep(0.3)  # the obstacles (at the first instant) have been sent to nobody
+        assert replay.messages_sent > 0
+        client = FoxgloveClient(replay.url)
+        try:
+            client.pump(lambda c: any(topic == "/world/obstacles" for topic, _, _ in c.messages), timeout=3.0)
+        finally:
+            client.close()
+        obstacles = [(t, data) for topic, t, data in client.messages if topic == "/world/obstacles"]
+        assert obstacles == [(t, data) for t, topic, data in rec.messages if topic == "/world/obstacles"]
+        replay.stop()
+        thread.join(3.0)
+        assert not thread.is_alive()
