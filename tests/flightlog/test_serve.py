@@ -236,3 +236,22 @@ def test_a_viewer_that_connects_late_still_gets_the_obstacles(flight):
         replay.stop()
         thread.join(3.0)
         assert not thread.is_alive()
+
+
+def test_ctrl_c_stops_a_looping_replay_cleanly(flight):
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "dprl_flight.cli.replay", str(flight), "--serve", "0", "--loop",
+                             "--rate", "5", "--no-wait"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = proc.stdout.readline()
+        assert "ws://127.0.0.1:" in first and "(looping)" in first, first
+        time.sleep(1.0)  # past the end of the 3.9 s log at 5x: looping
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0 and "stopped" in out and "Traceback" not in err, (out, err)
