@@ -267,7 +267,9 @@ class Replay:
         last_state = 0.0
         while True:
             with self._cond:
+                paused = False
                 while not self._stopped and not self._playing and self._seek is None:
+                    paused = True
                     self._cond.wait(0.2)
                 if self._stopped:
                     break
@@ -278,6 +280,8 @@ class Replay:
                         self._cond.wait(start_at - time.monotonic())
                 seek, self._seek = self._seek, None
                 playing, rate = self._playing, self.rate
+            if paused:  # resume from where it paused, not catching up on the time spent paused
+                anchor_wall = None
             if seek is not None:
                 self._jump(seek)
                 anchor_wall, anchor_log = None, seek

@@ -172,6 +172,15 @@ def test_the_viewers_timeline_pauses_seeks_and_speeds_up_the_playback(flight):
         assert 0 < paused_at < len(rec.messages) / 2
         time.sleep(0.4)
         assert replay.messages_sent == paused_at  # paused: nothing more
+        replay._on_control(types.SimpleNamespace(playback_command=PlaybackCommand.Play, playback_speed=1.0,
+                                                 seek_time=None, request_id="play"))
+        time.sleep(0.25)
+        resumed = replay.messages_sent - paused_at
+        assert 0 < resumed <= 4 * 5, resumed  # 0.25 s of 5-message ticks at 10 Hz: no catching up on the pause
+        replay._on_control(types.SimpleNamespace(playback_command=PlaybackCommand.Pause, playback_speed=1.0,
+                                                 seek_time=None, request_id="pause"))
+        time.sleep(0.2)
+        paused_at = replay.messages_sent
         seek = T0_NS + 30 * DT_NS
         state = replay._on_control(types.SimpleNamespace(playback_command=PlaybackCommand.Play, playback_speed=20.0,
                                                          seek_time=seek, request_id="seek"))
