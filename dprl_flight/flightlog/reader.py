@@ -90,11 +90,13 @@ class FlightLog:
         return np.array([m.get("timestamp") or t for t, m in self.messages("/pose")], dtype=np.int64)
 
     def yaws(self) -> np.ndarray:
-        """(T,) ENU yaw of each /pose, from its quaternion (rotations about z only)."""
+        """(T,) ENU yaw of each /pose, from its quaternion: the heading of base_link's x axis, so also of a pose that
+        carries roll and pitch (a body-mounted camera's flight: Rz(yaw) Ry(-pitch) Rx(roll))."""
         out = []
         for _, m in self.messages("/pose"):
             q = m["pose"]["orientation"]
-            out.append(2.0 * np.arctan2(q["z"], q["w"]))
+            x, y, z, w = q["x"], q["y"], q["z"], q["w"]
+            out.append(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
         return np.array(out, dtype=np.float64)
 
     def events(self, kind: str | None = None) -> list[dict]:

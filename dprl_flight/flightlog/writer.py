@@ -1,20 +1,41 @@
 """Flight logs as MCAP files that Foxglove opens directly, and that `reader.read_flight_log` reads back exactly.
 
-Channels (all log_time = publish_time = the caller's t_ns, int nanoseconds: the host's clock when it was logged):
+Channels (all log_time = publish_time = the caller's t_ns, int nanoseconds: the host's clock when it was logged;
+every channel has a schema, docs/flight_logs.md lists them field by field):
 
     /camera/depth        foxglove.RawImage        32FC1 metres, frame "camera", step = 4 * width
-    /tf                  foxglove.FrameTransform  "world" -> "base_link" (translation ENU, rotation = yaw about z)
+    /camera/calibration  foxglove.CameraCalibration  frame "camera": the pinhole model of the depth image (K, P from
+                                                  the camera's FOV, dprl_flight.sim.camera.intrinsics), once at the
+                                                  flight's start (again if an image of another size comes)
+    /tf                  foxglove.FrameTransform  "world" -> "base_link" (translation ENU; rotation: the yaw about z,
+                                                  and roll and pitch for a body-mounted camera)
+    /tf_static           foxglove.FrameTransform  "base_link" -> "camera" (the camera mount), once at the start
     /pose                foxglove.PoseInFrame     frame "world"
     /trajectory          foxglove.PosesInFrame    frame "world"; the path so far, at most once per second of log time
     /world/obstacles     foxglove.SceneUpdate     one entity "obstacles" (a CylinderPrimitive per cylinder), one
                                                   entity "goal" (a sphere) when the goal is known
-    /vehicle/state       JSON                     free-form: position/velocity (ENU and NED), yaw, mode, armed, ...
-    /policy/tick         JSON                     the policy's exact inputs and output (base64 of the raw bytes)
-    /mavlink/setpoint    JSON                     the velocity / yaw-rate setpoint sent, and its source
-    /mavlink/in, /out    JSON                     MAVLink messages received / sent (fields + raw bytes as base64)
-    /events              JSON                     mode changes, arming, safety interventions, the end reason
+    /vehicle/state       JSON dprl_flight.VehicleState  position/velocity (ENU and NED), speed, goal_distance,
+                                                  commanded_velocity_enu, yaw, roll, pitch, mode, armed, ...
+    /policy/tick         JSON dprl_flight.PolicyTick  the policy's exact inputs and output (base64 of the raw bytes)
+    /mavlink/setpoint    JSON dprl_flight.Setpoint  the velocity / yaw-rate setpoint sent (its MAVLink
+                                                  coordinate_frame), and its source
+    /mavlink/in, /out    JSON dprl_flight.MavlinkMessage  MAVLink messages received / sent (fields + raw bytes)
+    /events              JSON dprl_flight.Event   phases, modes, arming, safety interventions, the end reason, ...
+    /log                 foxglove.Log             /events again for Foxglove's Log panel (name = kind, message = text)
 
-World frame "world": the simulator's ENU-like frame (x east, y north, z up, yaw counter-clockwise from +x).
+The JSON schemas (JSON_SCHEMAS) follow the rules of Foxglove's JSON-schema parser, which drops a channel it cannot
+parse: every object has "properties", every property one "type" string, no nulls (a value that is not known is
+left out of the message), no $ref (tests/flightlog/foxglove_rules.py, tests/flightlog/test_foxglove_compat.py).
+
+Frames: "world" is the simulator's ENU-like frame (x east, y north, z up, yaw counter-clockwise from +x);
+"base_link" the vehicle (x forward, y left, z up); "camera" the depth camera's optical frame (z forward along the
+optical axis, x right, y down, as foxglove.CameraCalibration and RawImage expect), at the vehicle's position.
+
+No-return pixels: the renderer (dprl_flight.sim.camera) gives a pixel that hits nothing within the camera's
+max_range (50 m by default; ~27 % of a typical forest frame: the sky) exactly max_range, the value a hit beyond
+max_range also gets. /camera/depth stores them as they are, the depth the policy saw (its uint8 encoding maps
+max_range to 0): a pixel equal to max_range means "nothing within range". The convention is in the metadata
+("flightlog": depth_no_return; "camera": max_range_m, no_return_value_m).
 
 Two clocks. log_time (= publish_time) is the host's clock when the message was logged: Foxglove plays by it, and
 every channel has it. It is not when a pose was measured: a bridge that stalls (the first tick's ~0.3 s) logs the
@@ -27,7 +48,8 @@ Differences of /pose timestamps are therefore exactly differences of the autopil
 computes durations and speeds from them. A pose logged without time_boot_ms (old logs, other callers) has
 timestamp = log time. The raw time_boot_ms is also in /vehicle/state (key "time_boot_ms", int ms, written by the
 flight bridge) for plots against the autopilot clock.
-MCAP metadata records: the caller's (e.g. "policy", "config", "software") plus "flightlog" (format, frames).
+MCAP metadata records: the caller's (e.g. "policy", "config", "software"), "flightlog" (format, frames, the
+no-return convention) and, once camera() was called, "camera" (mount, FOV, image size, max range).
 
 Crash safety: the file is written chunk by chunk (`chunk_size` bytes before compression) and the OS file buffer is
 flushed whenever a chunk has been written, so a killed process leaves a file readable up to its last complete chunk
@@ -46,10 +68,12 @@ from pathlib import Path
 from typing import Any, Mapping, Protocol
 
 import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CylinderPrimitive_pb2 import CylinderPrimitive
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
@@ -76,6 +100,8 @@ __all__ = [
     "TOPICS",
     "STATE_NAMES",
     "ACTION_NAMES",
+    "JSON_SCHEMAS",
+    "CAMERA_OPTICAL_ROTATION",
 ]
 
 FORMAT = "dprl-flight-log/1"
@@ -95,6 +121,9 @@ TOPICS = {
     "mavlink_in": "/mavlink/in",
     "mavlink_out": "/mavlink/out",
     "events": "/events",
+    "log": "/log",
+    "tf_static": "/tf_static",
+    "calibration": "/camera/calibration",
 }
 # who produced a setpoint: the policy, the bridge's ALIGN phase (yaw to face the goal), or the safety layer
 SETPOINT_SOURCES = ("policy", "align", "safety")
@@ -110,84 +139,149 @@ _TRAJECTORY_PERIOD_NS = 1_000_000_000
 # time_boot_ms going back by more than this is an autopilot reboot: the autopilot clock is anchored again
 _REBOOT_JUMP_NS = 1_000_000_000
 
+def _num(description: str | None = None) -> dict:
+    return {"type": "number"} if description is None else {"type": "number", "description": description}
+
+
+def _vec3(description: str) -> dict:
+    return {"type": "array", "items": {"type": "number"}, "description": description}
+
+
+def _raw_array(what: str) -> dict:
+    return {"type": "object", "description": f"{what}: the raw little-endian bytes, bit-exact",
+            "properties": {"dtype": {"type": "string", "description": "numpy dtype string, e.g. |u1, <f4"},
+                           "shape": {"type": "array", "items": {"type": "integer"}},
+                           "b64": {"type": "string", "contentEncoding": "base64"}}}
+
+
+# MAVLink's frames and type mask of a velocity + yaw-rate setpoint (dprl_flight.fly.dialects; hard-coded here so that
+# the writer does not load pymavlink; tests/flightlog/test_foxglove_compat.py checks they agree)
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_BODY_NED = 8
+TYPE_MASK_VELOCITY_YAW_RATE = 1479
+SETPOINT_KEYS = ("coordinate_frame", "type_mask", "vx", "vy", "vz", "yaw_rate", "source")
+
+# What every JSON channel carries. Foxglove parses these with its own JSON-schema reader (@foxglove/mcap-support
+# parseJsonSchema), which drops a channel whose schema it cannot read: every object declares "properties", every
+# property one "type" string (no lists, no "null", no $ref), base64 only as a plain string's contentEncoding.
+# tests/flightlog/foxglove_rules.py ports those rules; tests/flightlog/test_foxglove_compat.py applies them and
+# checks that every message's keys are declared here.
 _JSON_SCHEMAS: dict[str, dict] = {
     "/vehicle/state": {
         "title": "dprl_flight.VehicleState",
-        "description": "Vehicle state as the flight bridge sees it; ENU world frame (z up) and MAVLink NED.",
+        "description": "Vehicle state as the flight bridge sees it, once per tick; ENU world frame (x east, y north, "
+                       "z up) and MAVLink NED. A key whose value is unknown (NaN, no position yet) is left out.",
         "type": "object",
         "properties": {
-            "position_enu": {"type": "array", "items": {"type": "number"}},
-            "velocity_enu": {"type": "array", "items": {"type": "number"}},
-            "position_ned": {"type": "array", "items": {"type": "number"}},
-            "velocity_ned": {"type": "array", "items": {"type": "number"}},
-            "yaw": {"type": "number", "description": "ENU yaw, rad, counter-clockwise from +x"},
-            "yaw_ned": {"type": "number", "description": "NED yaw, rad, clockwise from north"},
-            "yaw_rate": {"type": "number"},
-            "mode": {"type": "string"},
+            "position_enu": _vec3("m, world frame"),
+            "velocity_enu": _vec3("m/s, world frame"),
+            "position_ned": _vec3("m, MAVLink local NED"),
+            "velocity_ned": _vec3("m/s, MAVLink local NED"),
+            "speed": _num("m/s, the norm of velocity_enu"),
+            "goal_distance": _num("m, from position_enu to the flight's goal (when the goal is known)"),
+            "commanded_velocity_enu": _vec3("m/s, world frame: the velocity this tick's setpoint commands "
+                                            "(the policy's heading-frame action turned by the yaw)"),
+            "yaw": _num("ENU yaw, rad, counter-clockwise from +x"),
+            "yaw_ned": _num("NED yaw, rad, clockwise from north"),
+            "yaw_rate": _num("rad/s, counter-clockwise positive"),
+            "roll": _num("rad, positive right side down (ATTITUDE)"),
+            "pitch": _num("rad, positive nose up (ATTITUDE)"),
+            "mode": {"type": "string", "description": "the autopilot's flight mode"},
             "armed": {"type": "boolean"},
-            "time_boot_ms": {"type": ["integer", "null"],
-                             "description": "the autopilot's time since boot of this state (LOCAL_POSITION_NED)"},
+            "phase": {"type": "string", "description": "the bridge's phase (ALIGN, FLY, ...)"},
+            "time_boot_ms": {"type": "integer", "description": "the autopilot's time since boot of this state "
+                                                               "(LOCAL_POSITION_NED.time_boot_ms); absent if unknown"},
+            # what dprl-sitl --live adds (dprl_flight/sitl/live.py): the simulated vehicle's own flags
+            "height": _num("m above home (dprl-sitl)"),
+            "landed": {"type": "boolean", "description": "dprl-sitl: on the ground"},
+            "crashed": {"type": "boolean", "description": "dprl-sitl: crashed"},
+            "ekf_ready": {"type": "boolean", "description": "dprl-sitl: the simulated EKF has a position"},
+            "failsafe": {"type": "boolean", "description": "dprl-sitl: a failsafe is active"},
+            "control": {"type": "string", "description": "dprl-sitl: idle, hold, velocity, position, takeoff, ..."},
+            "sim_time": _num("s, dprl-sitl's simulated time"),
         },
-        "additionalProperties": True,
     },
     "/policy/tick": {
         "title": "dprl_flight.PolicyTick",
         "description": "One policy step: its exact inputs and output. depth/state/action: base64 of the raw "
-                       "little-endian bytes (dtype, shape given); *_values: rounded copies for plotting.",
+                       "little-endian bytes (dtype, shape given); *_values, *_named: rounded copies for plotting.",
         "type": "object",
         "properties": {
-            "depth": {"$ref": "#/$defs/array"},
-            "state": {"$ref": "#/$defs/array"},
-            "action": {"$ref": "#/$defs/array"},
+            "depth": _raw_array("the policy's uint8 depth input (1, 1, H, W)"),
+            "state": _raw_array("the policy's float32 state input (1, 8)"),
+            "action": _raw_array("the policy's float32 action (4,)"),
             "state_values": {"type": "array", "items": {"type": "number"}},
             "action_values": {"type": "array", "items": {"type": "number"}},
-            "state_named": {"type": "object"},
-            "action_named": {"type": "object"},
-            "extra": {"type": "object"},
-        },
-        "$defs": {
-            "array": {
-                "type": "object",
-                "properties": {
-                    "dtype": {"type": "string"},
-                    "shape": {"type": "array", "items": {"type": "integer"}},
-                    "b64": {"type": "string", "contentEncoding": "base64"},
-                },
-            }
+            "state_named": {"type": "object", "properties": {name: {"type": "number"} for name in STATE_NAMES}},
+            "action_named": {"type": "object", "properties": {name: {"type": "number"} for name in ACTION_NAMES}},
+            "extra": {"type": "object", "description": "what the caller adds (the flight bridge: verdict)",
+                      "properties": {"verdict": {"type": "string", "description": "the safety layer's verdict on "
+                                                                                 "this action (policy, clamp, ...)"}}},
         },
     },
     "/mavlink/setpoint": {
         "title": "dprl_flight.Setpoint",
+        "description": "The velocity / yaw-rate setpoint sent (SET_POSITION_TARGET_LOCAL_NED), in its MAVLink frame.",
         "type": "object",
         "properties": {
-            "frame": {"type": ["integer", "string"]},
-            "vx": {"type": "number"},
-            "vy": {"type": "number"},
-            "vz": {"type": "number"},
-            "yaw_rate": {"type": "number"},
-            "type_mask": {"type": "integer"},
-            "source": {"type": "string", "enum": list(SETPOINT_SOURCES)},
+            "coordinate_frame": {"type": "integer", "description": "MAV_FRAME: 1 LOCAL_NED (vx north, vy east, vz "
+                                                                   "down), 8 BODY_NED (vx forward, vy right, vz down)"},
+            "type_mask": {"type": "integer", "description": "POSITION_TARGET_TYPEMASK (1479: velocity + yaw rate)"},
+            "vx": _num("m/s in coordinate_frame"),
+            "vy": _num("m/s in coordinate_frame"),
+            "vz": _num("m/s in coordinate_frame (positive down)"),
+            "yaw_rate": _num("rad/s, clockwise positive (NED)"),
+            "source": {"type": "string", "enum": list(SETPOINT_SOURCES),
+                       "description": "who commanded it: policy, align (yaw to face the goal) or safety"},
         },
-        "additionalProperties": True,
     },
     "/mavlink/in": {
         "title": "dprl_flight.MavlinkMessage",
+        "description": "One MAVLink message received (/mavlink/in) or sent (/mavlink/out).",
         "type": "object",
         "properties": {
-            "direction": {"type": "string"},
-            "type": {"type": "string"},
-            "fields": {"type": "object"},
-            "raw": {"type": ["string", "null"], "contentEncoding": "base64"},
+            "direction": {"type": "string", "description": "in or out"},
+            "type": {"type": "string", "description": "the message name, e.g. LOCAL_POSITION_NED"},
+            "fields": {"type": "object", "properties": {},
+                       "description": "the decoded fields; their keys vary by message type (pymavlink's names)"},
+            "raw": {"type": "string", "contentEncoding": "base64",
+                    "description": "the message's bytes on the wire; absent when not known"},
         },
     },
     "/events": {
         "title": "dprl_flight.Event",
+        "description": "What happened during the flight (also on /log as foxglove.Log).",
         "type": "object",
-        "properties": {"kind": {"type": "string"}, "text": {"type": "string"}},
-        "additionalProperties": True,
+        "properties": {
+            "kind": {"type": "string",
+                     "description": "phase, autopilot, position, mode, arming, takeoff, safety, input, statustext, "
+                                    "signal, link, landing, error, end (dprl-fly); mode, arming, crash, state, "
+                                    "statustext (dprl-sitl)"},
+            "text": {"type": "string"},
+            "phase": {"type": "string", "description": "the bridge's phase when it happened"},
+            "verdict": {"type": "string", "description": "safety: the safety layer's verdict"},
+            "severity": {"type": "integer", "description": "statustext: MAV_SEVERITY (0 emergency .. 7 debug)"},
+            "reason": {"type": "string", "description": "end: why the flight ended"},
+            "exit_code": {"type": "integer", "description": "end: dprl-fly's exit code"},
+            "traceback": {"type": "string", "description": "error: the Python traceback"},
+            "bytes_dropped": {"type": "integer", "description": "link: bytes the MAVLink parser dropped"},
+            "frames_dropped": {"type": "integer", "description": "link: frames with a bad CRC / header / id"},
+            "datagrams_dropped": {"type": "integer", "description": "link: datagrams with dropped bytes"},
+            "foreign_ignored": {"type": "integer", "description": "link: messages of other systems / components"},
+            "peers_ignored": {"type": "integer", "description": "link: datagrams from other addresses"},
+            # what dprl-sitl --live adds (dprl_flight/sitl/live.py)
+            "sim_time": _num("s, dprl-sitl's simulated time"),
+            "mode": {"type": "string", "description": "dprl-sitl: the vehicle's mode"},
+            "field": {"type": "string", "description": "dprl-sitl: the state flag that changed"},
+            "old": {"type": "string", "description": "dprl-sitl: its previous value, as text"},
+            "new": {"type": "string", "description": "dprl-sitl: its new value, as text"},
+            "detail": {"type": "string", "description": "crash: what was hit"},
+        },
     },
 }
 _JSON_SCHEMAS["/mavlink/out"] = _JSON_SCHEMAS["/mavlink/in"]
+JSON_SCHEMAS = _JSON_SCHEMAS
+"""topic -> the JSON schema its messages follow (read-only)."""
 
 
 # ----------------------------------------------------------------------------------------------- helpers
@@ -248,6 +342,37 @@ def _yaw_quaternion(yaw: float) -> Quaternion:
     return Quaternion(x=0.0, y=0.0, z=math.sin(half), w=math.cos(half))
 
 
+def _quat_mul(a: tuple, b: tuple) -> tuple:
+    """Hamilton product a * b of (x, y, z, w) quaternions: the rotation b, then a (column vectors, R_a R_b)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
+
+
+def _axis_quat(axis: int, angle: float) -> tuple:
+    half = 0.5 * float(angle)
+    q = [0.0, 0.0, 0.0, math.cos(half)]
+    q[axis] = math.sin(half)
+    return tuple(q)
+
+
+def _attitude_quat(yaw: float, roll: float = 0.0, pitch: float = 0.0) -> tuple:
+    """base_link's orientation in the world: Rz(yaw) Ry(-pitch) Rx(roll) (docs/camera.md; base_link x forward,
+    y left, z up; roll positive right side down, pitch positive nose up)."""
+    return _quat_mul(_axis_quat(2, yaw), _quat_mul(_axis_quat(1, -pitch), _axis_quat(0, roll)))
+
+
+def _quaternion(q: tuple) -> Quaternion:
+    return Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])
+
+
+# The optical frame "camera" (z forward along the optical axis, x right, y down: what foxglove.CameraCalibration and
+# RawImage expect) in the renderer's camera axes (x forward, y left, z up): columns x_opt = -y, y_opt = -z, z_opt = x.
+CAMERA_OPTICAL_ROTATION = (-0.5, 0.5, -0.5, 0.5)
+"""(x, y, z, w): the rotation from the renderer's camera axes (x forward, y left, z up) to the optical frame."""
+
+
 def _compression(value: Any) -> CompressionType:
     """'zstd' (default), 'lz4' or 'none' (or a CompressionType); zstd falls back to lz4, lz4 to none."""
     if isinstance(value, CompressionType):
@@ -270,6 +395,34 @@ def _compression(value: Any) -> CompressionType:
         except ImportError:
             want = CompressionType.NONE
     return want
+
+
+_NO_RETURN_NOTE = ("a /camera/depth pixel equal to the camera's max_range (metadata 'camera': no_return_value_m, "
+                   "50 m by default) saw nothing within range (no return, or a hit beyond max_range): the value is "
+                   "kept as the policy saw it (its uint8 encoding maps max_range to 0)")
+
+_ERROR_KINDS = ("error", "crash", "failsafe")
+
+
+def log_level(kind: str, data: Mapping[str, Any] | None = None) -> int:
+    """The foxglove.Log level of an /events entry: safety -> WARNING; error, crash, failsafe -> ERROR; an "end" whose
+    reason is a crash or a failsafe -> ERROR; an autopilot STATUSTEXT by its MAV_SEVERITY (<= 3 ERROR, 4 WARNING);
+    everything else INFO."""
+    data = data or {}
+    kind = str(kind)
+    if kind in _ERROR_KINDS:
+        return Log.Level.ERROR
+    if kind == "safety":
+        return Log.Level.WARNING
+    if kind == "end" and any(w in str(data.get("reason", "")).lower() for w in ("crash", "failsafe")):
+        return Log.Level.ERROR
+    severity = data.get("severity")
+    if kind == "statustext" and isinstance(severity, (int, np.integer)) and not isinstance(severity, bool):
+        if severity <= 3:
+            return Log.Level.ERROR
+        if severity == 4:
+            return Log.Level.WARNING
+    return Log.Level.INFO
 
 
 # ------------------------------------------------------------------------------------------------ writer
@@ -309,7 +462,11 @@ class FlightLogWriter:
             if self._file is not None:
                 self._mcap = McapWriter(self._file, chunk_size=int(chunk_size), compression=self.compression)
                 self._mcap.start(profile="", library="dprl-flight flightlog")
-            self._trajectory: list[tuple[int, float, float, float, float]] = []
+            self._trajectory: list[tuple[int, float, float, float, tuple]] = []  # (t, x, y, z, quaternion)
+            self._first_t: int | None = None  # the log time of the first message: nothing is stamped before it
+            self._goal: np.ndarray | None = None  # the goal given to obstacles(): vehicle_state's goal_distance
+            self._camera: Any = None  # the CameraConfig given to camera()
+            self._calibration_size: tuple[int, int] | None = None  # (width, height) of the last calibration
             self._trajectory_published_ns: int | None = None
             self._trajectory_published_len = 0
             self._obstacles_written = False
@@ -317,7 +474,9 @@ class FlightLogWriter:
             self._last_boot_ns: int | None = None
             self._last_pos = self._file.tell() if self._file is not None else 0
             records = {"flightlog": {"format": FORMAT, "world_frame": f"{WORLD_FRAME} (ENU, z up, yaw CCW from +x)",
-                                     "vehicle_frame": VEHICLE_FRAME, "camera_frame": CAMERA_FRAME,
+                                     "vehicle_frame": f"{VEHICLE_FRAME} (x forward, y left, z up)",
+                                     "camera_frame": f"{CAMERA_FRAME} (optical: z forward, x right, y down)",
+                                     "depth_no_return": _NO_RETURN_NOTE,
                                      "time": "int nanoseconds (log_time = publish_time)",
                                      "pose_timestamp": "/pose and /tf timestamp: the autopilot's time_boot_ms on the "
                                                        "log clock when given, else the log time"}}
@@ -388,11 +547,13 @@ class FlightLogWriter:
     def _channel_json(self, topic: str) -> int:
         if topic in self._channels:
             return self._channels[topic]
-        schema_def = _JSON_SCHEMAS.get(topic, {"type": "object", "properties": {}})
+        schema_def = _JSON_SCHEMAS[topic]  # every channel has a schema
         return self._channel(topic, schema_def.get("title", topic.strip("/")), SchemaEncoding.JSONSchema,
                              json.dumps(schema_def).encode("utf-8"), MessageEncoding.JSON)
 
     def _emit(self, channel: int, topic: str, t: int, data: bytes) -> None:
+        if self._first_t is None:
+            self._first_t = t
         if self._mcap is not None:
             self._mcap.add_message(channel_id=channel, log_time=t, publish_time=t, data=data)
             self._sync()
@@ -417,7 +578,9 @@ class FlightLogWriter:
     # ------------------------------------------------------------------------------------- channels
 
     def depth(self, t_ns: int, depth_m: np.ndarray) -> None:
-        """/camera/depth: an (H, W) depth image in metres as foxglove.RawImage 32FC1 (little-endian)."""
+        """/camera/depth: an (H, W) depth image in metres as foxglove.RawImage 32FC1 (little-endian), stored as given:
+        a pixel equal to the camera's max_range saw nothing within range (see the module docstring). After camera(),
+        an image of another size than the last /camera/calibration gets a calibration of its own size first."""
         t = _ns(t_ns)
         img = np.ascontiguousarray(np.asarray(depth_m, dtype="<f4"))
         if img.ndim == 4 and img.shape[:2] == (1, 1):
@@ -429,14 +592,67 @@ class FlightLogWriter:
         self._timestamp(msg, t)
         with self._lock:
             self._check_open()
+            if self._camera is not None and self._calibration_size != (w, h):
+                self._write_calibration(t, w, h)
             self._write_proto(TOPICS["depth"], t, msg)
 
-    def pose(self, t_ns: int, position_enu: Any, yaw: float, time_boot_ms: int | None = None) -> None:
+    def camera(self, t_ns: int, camera: Any, width: int | None = None, height: int | None = None) -> None:
+        """The camera, once at the flight's start: /tf_static base_link -> camera (the mount: `mount_pitch_deg`, the
+        optical axes), /camera/calibration (foxglove.CameraCalibration of a `width` x `height` image, default the
+        config's; pinhole K/P from dprl_flight.sim.camera.intrinsics) and an MCAP metadata record "camera".
+
+        `camera`: a dprl_flight.config.CameraConfig (hfov_deg, vfov_deg, width, height, max_range, mount,
+        mount_pitch_deg). With mount "body" the caller passes the attitude to pose() (roll, pitch): the camera then
+        tilts with base_link; with "level" base_link carries the yaw only, as the gimbal holds the camera level.
+        """
+        t = _ns(t_ns)
+        mount_pitch = math.radians(float(getattr(camera, "mount_pitch_deg", 0.0) or 0.0))
+        rot = _quat_mul(_axis_quat(1, -mount_pitch), CAMERA_OPTICAL_ROTATION)
+        tf = FrameTransform(parent_frame_id=VEHICLE_FRAME, child_frame_id=CAMERA_FRAME,
+                            translation=Vector3(x=0.0, y=0.0, z=0.0), rotation=_quaternion(rot))
+        w = int(camera.width if width is None else width)
+        h = int(camera.height if height is None else height)
+        info = {"mount": str(getattr(camera, "mount", "level")), "mount_pitch_deg": repr(math.degrees(mount_pitch)),
+                "hfov_deg": repr(float(camera.hfov_deg)), "vfov_deg": repr(float(camera.vfov_deg)),
+                "width": str(w), "height": str(h), "max_range_m": repr(float(camera.max_range)),
+                "no_return_value_m": repr(float(np.float32(camera.max_range))),
+                "no_return": _NO_RETURN_NOTE}
+        with self._lock:
+            self._check_open()
+            if self._camera is not None:
+                raise RuntimeError(f"{self.path}: camera() was already called for this log")
+            self._camera = camera
+            self._timestamp(tf, t)
+            self._write_proto(TOPICS["tf_static"], t, tf)
+            self._write_calibration(t, w, h)
+            if self._mcap is not None:
+                self._mcap.add_metadata("camera", info)
+                self._sync()
+            self.metadata["camera"] = info
+
+    def _write_calibration(self, t: int, w: int, h: int) -> None:
+        from dprl_flight.sim.camera import intrinsics  # the renderer's own focal lengths (imported late: numba)
+
+        fx, fy = intrinsics(self._camera, w, h)
+        # the renderer's pixel j spans [j, j + 1) with its ray through j + 0.5 - W/2; a pinhole model (Foxglove's,
+        # ROS's) puts pixel j's centre at coordinate j: so the principal point is (W/2 - 0.5, H/2 - 0.5)
+        cx, cy = w / 2 - 0.5, h / 2 - 0.5
+        msg = CameraCalibration(frame_id=CAMERA_FRAME, width=w, height=h, distortion_model="plumb_bob",
+                                D=[0.0] * 5, K=[fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+                                R=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                                P=[fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0])
+        self._timestamp(msg, t)
+        self._write_proto(TOPICS["calibration"], t, msg)
+        self._calibration_size = (w, h)
+
+    def pose(self, t_ns: int, position_enu: Any, yaw: float, time_boot_ms: int | None = None,
+             attitude: tuple[float, float] | None = None) -> None:
         """/tf (world -> base_link) and /pose at `position_enu` (x, y, z; z up) with `yaw` (rad, CCW from +x).
 
         `t_ns`: the log time (host clock). `time_boot_ms`: the autopilot's stamp of this position (int ms since its
         boot, LOCAL_POSITION_NED.time_boot_ms), or None; when given, the messages' `timestamp` is that time on the
-        log clock (see the module docstring), else `t_ns`.
+        log clock (see the module docstring), else `t_ns`. `attitude`: (roll, pitch) rad to tilt base_link by
+        (Rz(yaw) Ry(-pitch) Rx(roll), docs/camera.md), for a body-mounted camera; None: the yaw only.
         """
         t = _ns(t_ns)
         boot = _boot_ns(time_boot_ms)
@@ -445,10 +661,15 @@ class FlightLogWriter:
             raise ValueError(f"position_enu must have 3 values, got {np.shape(position_enu)}")
         x, y, z = (float(v) for v in p)
         yaw = float(yaw)
-        q = _yaw_quaternion(yaw)
+        roll, pitch = (0.0, 0.0) if attitude is None else (float(attitude[0]), float(attitude[1]))
+        if not (math.isfinite(roll) and math.isfinite(pitch)):
+            roll = pitch = 0.0
+        qt = _attitude_quat(yaw, roll, pitch)
+        q = _quaternion(qt)
         with self._lock:
             self._check_open()
             stamp = t if boot is None else self._autopilot_stamp(t, boot)
+            stamp = max(stamp, t if self._first_t is None else self._first_t)  # never before the log's start
             tf = FrameTransform(parent_frame_id=WORLD_FRAME, child_frame_id=VEHICLE_FRAME,
                                 translation=Vector3(x=x, y=y, z=z), rotation=q)
             self._timestamp(tf, stamp)
@@ -456,7 +677,7 @@ class FlightLogWriter:
             self._timestamp(pose, stamp)
             self._write_proto(TOPICS["tf"], t, tf)
             self._write_proto(TOPICS["pose"], t, pose)
-            self._trajectory.append((t, x, y, z, yaw))
+            self._trajectory.append((t, x, y, z, qt))
             last = self._trajectory_published_ns
             if last is None or t - last >= _TRAJECTORY_PERIOD_NS:
                 self._publish_trajectory(t)
@@ -480,8 +701,7 @@ class FlightLogWriter:
         else:
             points = traj
         msg = PosesInFrame(frame_id=WORLD_FRAME, poses=[
-            Pose(position=Vector3(x=px, y=py, z=pz), orientation=_yaw_quaternion(pyaw))
-            for _, px, py, pz, pyaw in points])
+            Pose(position=Vector3(x=px, y=py, z=pz), orientation=_quaternion(pq)) for _, px, py, pz, pq in points])
         self._timestamp(msg, t)
         self._write_proto(TOPICS["trajectory"], t, msg)
         self._trajectory_published_ns = t
@@ -497,6 +717,7 @@ class FlightLogWriter:
         """
         t = _ns(t_ns)
         cyl = np.asarray(world.cylinders, dtype=np.float64).reshape(-1, 4)
+        explicit_goal = None if goal is None else np.asarray(goal, dtype=np.float64).reshape(3)
         goal = getattr(world, "goal", None) if goal is None else goal
         goal = None if goal is None else np.asarray(goal, dtype=np.float64).reshape(3)
         grey = Color(r=0.37, g=0.43, b=0.49, a=0.9)
@@ -533,12 +754,16 @@ class FlightLogWriter:
                 raise RuntimeError(f"{self.path}: obstacles() was already called for this log")
             self._write_proto(TOPICS["obstacles"], t, SceneUpdate(entities=entities))
             self._obstacles_written = True
+            if explicit_goal is not None and self._goal is None:
+                self._goal = explicit_goal
 
     def vehicle_state(self, t_ns: int, state: Mapping[str, Any]) -> None:
-        """/vehicle/state: a free-form dict (numbers, strings, bools, lists).
+        """/vehicle/state: the keys of its schema (JSON_SCHEMAS["/vehicle/state"]); numbers, strings, bools, lists.
 
         Where the ENU entries are given and the NED ones are not, position_ned / velocity_ned / yaw_ned are added
-        (dprl_flight.frames, the one place that converts).
+        (dprl_flight.frames, the one place that converts); `speed` from velocity_enu when not given; `goal_distance`
+        from position_enu when not given and obstacles() was given the flight's goal. A key whose value is None or
+        not finite (a NaN position before the first LOCAL_POSITION_NED) is left out: the schema has no nulls.
         """
         t = _ns(t_ns)
         out = dict(state)
@@ -550,9 +775,22 @@ class FlightLogWriter:
                 out[enu] = frames.ned_to_enu(np.asarray(out[ned], dtype=np.float64)).tolist()
         if "yaw" in out and "yaw_ned" not in out and out["yaw"] is not None:
             out["yaw_ned"] = float(frames.yaw_enu_to_ned(float(out["yaw"])))
+        if "speed" not in out and out.get("velocity_enu") is not None:
+            out["speed"] = float(np.linalg.norm(np.asarray(out["velocity_enu"], dtype=np.float64)))
+        if "goal_distance" not in out and out.get("position_enu") is not None and self._goal is not None:
+            out["goal_distance"] = float(np.linalg.norm(np.asarray(out["position_enu"], dtype=np.float64)
+                                                        - self._goal))
+        if out.get("time_boot_ms") is not None and (isinstance(out["time_boot_ms"], bool) or not isinstance(
+                out["time_boot_ms"], (int, np.integer))):
+            raise TypeError(f"time_boot_ms is int milliseconds, got {out['time_boot_ms']!r}")
+        payload = {}
+        for key, value in _jsonable(out).items():
+            if value is None or (isinstance(value, list) and any(v is None for v in value)):
+                continue
+            payload[key] = value
         with self._lock:
             self._check_open()
-            self._write_json(TOPICS["vehicle_state"], t, out)
+            self._write_json(TOPICS["vehicle_state"], t, payload)
 
     def policy_tick(self, t_ns: int, depth_u8: np.ndarray, state: np.ndarray, action: np.ndarray,
                     extra: Mapping[str, Any] | None = None) -> None:
@@ -586,37 +824,74 @@ class FlightLogWriter:
             self._write_json(TOPICS["policy_tick"], t, payload)
 
     def setpoint(self, t_ns: int, fields: Mapping[str, Any]) -> None:
-        """/mavlink/setpoint: frame, vx, vy, vz, yaw_rate, type_mask, source ("policy" | "align" | "safety"), ..."""
+        """/mavlink/setpoint: coordinate_frame (int MAV_FRAME), type_mask, vx, vy, vz, yaw_rate (the MAVLink frame's,
+        as sent: dprl_flight.fly.link.MavLink.velocity_setpoint returns them), source ("policy" | "align" | "safety").
+
+        A legacy `frame` key is accepted in place of coordinate_frame: an int is the MAV_FRAME; "heading" / "world"
+        means vx..yaw_rate are the policy's action in that frame (ENU), converted here as the link converts them
+        (heading -> MAV_FRAME_BODY_NED, world -> MAV_FRAME_LOCAL_NED). type_mask defaults to velocity + yaw rate.
+        Other keys are refused (ValueError): every message follows the channel's schema."""
         t = _ns(t_ns)
-        source = fields.get("source")
+        out = dict(fields)
+        source = out.get("source")
         if source is not None and source not in SETPOINT_SOURCES:
             raise ValueError(f"setpoint source must be one of {SETPOINT_SOURCES}, got {source!r}")
+        if "frame" in out:
+            frame = out.pop("frame")
+            if "coordinate_frame" in out:
+                raise ValueError("setpoint: give coordinate_frame or frame, not both")
+            if isinstance(frame, str):
+                if frame not in ("heading", "world"):
+                    raise ValueError(f"setpoint frame must be 'heading', 'world' or a MAV_FRAME int, got {frame!r}")
+                v = np.array([float(out.get(k, 0.0)) for k in ("vx", "vy", "vz")])
+                v = frames.heading_to_body_ned(v) if frame == "heading" else frames.enu_to_ned(v)
+                out.update(vx=float(v[0]), vy=float(v[1]), vz=float(v[2]))
+                if "yaw_rate" in out:
+                    out["yaw_rate"] = float(frames.yaw_rate_enu_to_ned(float(out["yaw_rate"])))
+                out["coordinate_frame"] = MAV_FRAME_BODY_NED if frame == "heading" else MAV_FRAME_LOCAL_NED
+            else:
+                out["coordinate_frame"] = frame
+        out.setdefault("type_mask", TYPE_MASK_VELOCITY_YAW_RATE)
+        unknown = sorted(set(out) - set(SETPOINT_KEYS))
+        if unknown:
+            raise ValueError(f"setpoint: keys {unknown} are not in the schema (allowed: {list(SETPOINT_KEYS)})")
+        for key in ("coordinate_frame", "type_mask"):
+            if isinstance(out[key], bool) or not isinstance(out[key], (int, np.integer)):
+                raise TypeError(f"setpoint {key} must be an int, got {out[key]!r}")
         with self._lock:
             self._check_open()
-            self._write_json(TOPICS["setpoint"], t, dict(fields))
+            self._write_json(TOPICS["setpoint"], t, out)
 
     def mavlink(self, t_ns: int, direction: str, msg_type: str, fields: Mapping[str, Any],
                 raw: bytes | None = None) -> None:
-        """/mavlink/in or /mavlink/out: one MAVLink message (type name, decoded fields, raw bytes as base64)."""
+        """/mavlink/in or /mavlink/out: one MAVLink message (type name, decoded fields, raw bytes as base64; no "raw"
+        key when `raw` is None)."""
         t = _ns(t_ns)
         if direction not in ("in", "out"):
             raise ValueError(f"direction must be 'in' or 'out', got {direction!r}")
-        payload = {"direction": direction, "type": str(msg_type), "fields": dict(fields or {}),
-                   "raw": None if raw is None else base64.b64encode(bytes(raw)).decode("ascii")}
+        payload = {"direction": direction, "type": str(msg_type), "fields": dict(fields or {})}
+        if raw is not None:
+            payload["raw"] = base64.b64encode(bytes(raw)).decode("ascii")
         with self._lock:
             self._check_open()
             self._write_json(TOPICS[f"mavlink_{direction}"], t, payload)
 
     def event(self, t_ns: int, kind: str, text: str, **data: Any) -> None:
-        """/events: {"kind", "text", **data}; kinds used by the product: "mode", "arming", "safety", "end"
-        (with reason=...), "info", "error"."""
+        """/events: {"kind", "text", **data} (data: the keys JSON_SCHEMAS["/events"] declares; None values are left
+        out); kinds used by the product: "phase", "mode", "arming", "safety", "end" (reason=...), "error", ... (the
+        schema's description). Mirrored on /log as a foxglove.Log (name = kind, message = text, level: see
+        `log_level`) for Foxglove's Log panel."""
         t = _ns(t_ns)
         reserved = {"kind", "text"} & set(data)
         if reserved:
             raise ValueError(f"event data may not use the keys {sorted(reserved)}")
+        payload = {"kind": str(kind), "text": str(text), **{k: v for k, v in data.items() if v is not None}}
+        entry = Log(level=log_level(kind, data), message=str(text), name=str(kind))
+        self._timestamp(entry, t)
         with self._lock:
             self._check_open()
-            self._write_json(TOPICS["events"], t, {"kind": str(kind), "text": str(text), **data})
+            self._write_json(TOPICS["events"], t, payload)
+            self._write_proto(TOPICS["log"], t, entry)
 
     # --------------------------------------------------------------------------------------- finish
 

@@ -258,6 +258,8 @@ class Bridge:
 
     def _run(self) -> tuple[ExitCode, str]:
         link, o, fly = self.link, self.o, self.fly
+        if self.log is not None:  # the camera mount (/tf_static) and calibration, once, at the flight's start
+            self.log.camera(time.time_ns(), self.runtime.cfg.camera)
         self._warm_up()
         self.enter(Phase.CONNECT, f"waiting for an autopilot heartbeat on {o.mavlink}")
         if not link.wait(lambda: link.dialect is not None and link.state.t_heartbeat > 0 or self.stop_signal,
@@ -499,19 +501,25 @@ class Bridge:
                     self.log.depth(t_ns, depth_frame.depth_m.astype(np.float32))
                     self.log.policy_tick(t_ns, depth_u8, state, np.asarray(action, dtype=np.float32),
                                          {"verdict": decision.verdict.value})
-                if pose is not None:
-                    self.log.pose(t_ns, st.position, st.yaw, time_boot_ms=st.time_boot_ms)
+                if pose is not None:  # a body-mounted camera tilts with base_link: its /tf carries roll and pitch
+                    attitude = st.attitude() if self.runtime.cfg.camera.mount == "body" else None
+                    self.log.pose(t_ns, st.position, st.yaw, time_boot_ms=st.time_boot_ms, attitude=attitude)
+                goal_dist = float(np.linalg.norm(st.position - o.goal_enu))
                 self.log.vehicle_state(t_ns, {"position_enu": st.position.tolist(),
                                               "velocity_enu": st.velocity.tolist(),
-                                              "yaw": st.yaw, "yaw_rate": st.yaw_rate, "mode": st.mode,
-                                              "armed": st.armed, "time_boot_ms": st.time_boot_ms})
+                                              "speed": float(np.linalg.norm(st.velocity)),
+                                              "goal_distance": goal_dist,
+                                              "commanded_velocity_enu": self._commanded_world(decision.action, st),
+                                              "yaw": st.yaw, "yaw_rate": st.yaw_rate, "roll": st.roll,
+                                              "pitch": st.pitch, "mode": st.mode, "armed": st.armed,
+                                              "phase": self.phase.value, "time_boot_ms": st.time_boot_ms})
+            dist = float(np.linalg.norm(st.position - o.goal_enu)) if pose is not None else np.nan
             if pose is not None:
                 if last_pos is not None:
                     self.path_length += float(np.linalg.norm(st.position - last_pos))
                 last_pos = st.position.copy()
             if decision.verdict is Verdict.LAND:
                 return ExitCode.GEOFENCE, decision.reason
-            dist = float(np.linalg.norm(st.position - o.goal_enu)) if pose is not None else np.nan
             if dist < o.accept_radius:
                 return ExitCode.OK, f"goal reached ({dist:.1f} m)"
             if self.phase is Phase.FLY and now - self.policy_started >= fly.max_time:
@@ -524,6 +532,14 @@ class Bridge:
                          + (f" | {faults}" if faults else ""))
                 self._log_depth_faults()
                 last_status = now
+
+    def _commanded_world(self, action, st) -> list[float]:
+        """The world-frame (ENU) velocity a setpoint of `action` commands: the policy's heading-frame action turned by
+        the vehicle's yaw (the autopilot applies MAV_FRAME_BODY_NED at its own yaw), a world-frame one as it is."""
+        v = np.asarray(action, dtype=np.float64)[:3]
+        if self.runtime.action_frame == "heading":
+            v = frames.heading_to_world(v, st.yaw)
+        return [float(c) for c in v]
 
     def _land(self, why: str) -> bool:
         link = self.link

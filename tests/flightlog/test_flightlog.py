@@ -66,8 +66,8 @@ def write_flight(path: Path, world: World | None = None, chunk_size: int = 256 *
             "software": {"dprl_flight": "0.1.0"}}
     with FlightLogWriter(path, metadata=meta, chunk_size=chunk_size) as log:
         log.obstacles(T0_NS, world)
-        log.event(T0_NS, "arming", "armed", armed=True)
-        log.event(T0_NS, "mode", "OFFBOARD", mode="OFFBOARD")
+        log.event(T0_NS, "arming", "armed", phase="TAKEOFF")
+        log.event(T0_NS, "mode", "mode OFFBOARD", phase="TAKEOFF")
         for i in range(N_TICKS):
             t = T0_NS + i * DT_NS
             pos = [SPEED * i * 0.1, 0.0, 5.0]
@@ -79,12 +79,12 @@ def write_flight(path: Path, world: World | None = None, chunk_size: int = 256 *
                                   "yaw_rate": 0.0, "mode": "OFFBOARD", "armed": True})
             log.policy_tick(t, depth_u8, state, action, extra={"i": i})
             source = "safety" if i in (20, 21) else "policy"
-            log.setpoint(t, {"frame": 8, "vx": float(action[0]), "vy": float(action[1]), "vz": float(action[2]),
-                             "yaw_rate": float(action[3]), "type_mask": 1479, "source": source})
+            log.setpoint(t, {"coordinate_frame": 8, "vx": float(action[0]), "vy": float(action[1]),
+                             "vz": float(action[2]), "yaw_rate": float(action[3]), "type_mask": 1479, "source": source})
             log.mavlink(t, "out", "SET_POSITION_TARGET_LOCAL_NED", {"type_mask": 1479}, b"\xfd\x01\x02")
             log.mavlink(t, "in", "HEARTBEAT", {"base_mode": 157, "custom_mode": 6}, None)
             if i == 20:
-                log.event(t, "safety", "obstacle too close: braking", distance=3.5)
+                log.event(t, "safety", "brake: obstacle too close", verdict="brake", phase="FLY")
             for k, v in zip(written, (depth_m, depth_u8, state, action)):
                 written[k].append(v)
         log.event(T0_NS + (N_TICKS - 1) * DT_NS, "end", "goal reached", reason="success")
@@ -129,6 +129,29 @@ def test_channels_and_schemas(flight):
     assert state["velocity_ned"] == pytest.approx([0.0, SPEED, 0.0])
     out = log.messages("/mavlink/out")[0][1]
     assert out["type"] == "SET_POSITION_TARGET_LOCAL_NED" and out["raw"] == "/QEC"
+    assert "raw" not in log.messages("/mavlink/in")[0][1]  # no raw bytes: no key (the schema has no nulls)
+    sp = log.messages("/mavlink/setpoint")[0][1]
+    assert sp["coordinate_frame"] == 8 and "frame" not in sp
+    # /events mirrored on /log for Foxglove's Log panel
+    assert [m["name"] for _, m in log.messages("/log")] == [e["kind"] for e in log.events()]
+    assert {m["name"]: m["level"] for _, m in log.messages("/log")}["safety"] == "WARNING"
+    assert state["speed"] == pytest.approx(SPEED)
+
+
+def test_vehicle_state_leaves_unknown_values_out(tmp_path):
+    path = tmp_path / "state.mcap"
+    with FlightLogWriter(path) as log:
+        log.obstacles(T0_NS, make_world(), goal=[40.0, 0.0, 5.0])
+        log.vehicle_state(T0_NS, {"position_enu": [float("nan")] * 3, "velocity_enu": [float("nan")] * 3,
+                                  "yaw": float("nan"), "mode": "GUIDED", "armed": False, "time_boot_ms": None})
+        log.vehicle_state(T0_NS + 1, {"position_enu": [10.0, 0.0, 5.0], "velocity_enu": [3.0, 4.0, 0.0],
+                                      "yaw": 0.0, "time_boot_ms": 5})
+        with pytest.raises(TypeError):
+            log.vehicle_state(T0_NS + 2, {"time_boot_ms": 1.5})
+    (_, first), (_, second) = read_flight_log(path).messages("/vehicle/state")
+    assert first == {"mode": "GUIDED", "armed": False}
+    assert second["speed"] == pytest.approx(5.0) and second["goal_distance"] == pytest.approx(30.0)
+    assert second["time_boot_ms"] == 5
 
 
 def test_depth_and_ticks_exact(flight):
