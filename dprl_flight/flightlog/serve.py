@@ -32,7 +32,8 @@ from dprl_flight.flightlog.reader import FlightLogError
 __all__ = ["Recording", "Replay", "load_recording", "DEFAULT_PORT"]
 
 _MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
-_STATE_PERIOD_S = 0.1  # how often the playback state (the current time) goes to the viewers while playing
+_TIME_PERIOD_S = 0.1  # the longest wait between two updates of the viewers' clock
+_SEEK_SETTLE_S = 0.05  # after a seek request, before the new time's messages (see run)
 _START_GRACE_S = 0.3  # after the first subscription, so that a viewer's other subscriptions arrive too
 
 
@@ -221,13 +222,14 @@ class Replay:
             if request.playback_speed and request.playback_speed > 0:
                 self.rate = float(request.playback_speed)
             if request.seek_time is not None:
-                self._seek = int(request.seek_time)
+                self._seek = min(max(int(request.seek_time), self.recording.start), self.recording.end)
             self._cond.notify_all()
             return self._state(request.request_id, did_seek=request.seek_time is not None,
                                current=self._seek if self._seek is not None else self._current)
 
     def _state(self, request_id: str | None = None, did_seek: bool = False, current: int | None = None):
-        status = (self._fg_status.Ended if self._cursor >= len(self._times) and not self.loop else
+        ended = self._cursor >= len(self._times) and not self.loop and self._seek is None
+        status = (self._fg_status.Ended if ended else
                   self._fg_status.Playing if self._playing else self._fg_status.Paused)
         return self._fg_state(status=status, current_time=int(self._current if current is None else current),
                               playback_speed=self.rate, did_seek=did_seek, request_id=request_id)
@@ -260,11 +262,16 @@ class Replay:
 
     def run(self) -> dict:
         """Play until the end (or, with `loop`, until stop()); returns {"messages", "loops", "wall_s"}: wall_s
-        from the start of the playing (after the wait for a viewer) to its end."""
+        from the start of the playing (after the wait for a viewer) to its end.
+
+        The viewers' clock: the server's time (Foxglove's Time capability) goes out before each instant's messages
+        and every _TIME_PERIOD_S while waiting for the next; the playback state (playing / paused / ended, the
+        speed) when the playing starts, on a loop, at the end and in answer to each viewer request (a seek's answer
+        has did_seek set: the viewer clears its panels)."""
         n = len(self._times)
         t_begin = time.monotonic()
         anchor_wall, anchor_log = None, self.recording.start
-        last_state = 0.0
+        announced = False
         while True:
             with self._cond:
                 paused = False
@@ -283,46 +290,54 @@ class Replay:
             if paused:  # resume from where it paused, not catching up on the time spent paused
                 anchor_wall = None
             if seek is not None:
+                # the answer to the viewer's request (did_seek: its panels clear) goes out as the request returns:
+                # the latched state as of the new time only after it, or the viewer would clear that too
+                with self._cond:
+                    self._cond.wait(_SEEK_SETTLE_S)
                 self._jump(seek)
                 anchor_wall, anchor_log = None, seek
-                self._broadcast(did_seek=True)
+                if not self._stopped:
+                    self._server.broadcast_time(int(seek))
                 continue
             if not playing:
-                anchor_wall = None
                 continue
             if self._cursor >= n:
                 if not self.loop:
                     self._current = self.recording.end
-                    self._broadcast()
+                    self._broadcast()  # Ended
                     break
                 self.loops += 1
                 self._cursor, self._current = 0, self.recording.start
                 anchor_wall, anchor_log = None, self.recording.start
-                self._broadcast(did_seek=True)
+                self._broadcast(did_seek=True)  # the viewer clears its panels, as after a seek
                 continue
             now = time.monotonic()
             if self.play_started is None:
                 self.play_started = now
+            if not announced:
+                self._broadcast()
+                announced = True
             if anchor_wall is None:  # (re)start the clock: the log time `anchor_log` is now
                 anchor_wall, anchor_log = now, max(self._current, self.recording.start)
             t = self._times[self._cursor]
             due = anchor_wall + (t - anchor_log) * 1e-9 / rate
             if due > now:
                 with self._cond:  # sleep, woken early by a viewer's request or stop()
-                    self._cond.wait(min(due - now, _STATE_PERIOD_S))
+                    self._cond.wait(min(due - now, _TIME_PERIOD_S))
                     if self.rate != rate:
                         anchor_wall = None
-                if anchor_wall is not None:
+                if anchor_wall is not None and not self._stopped:
                     played = anchor_log + int((time.monotonic() - anchor_wall) * 1e9 * rate)
                     self._current = max(self._current, min(t, played))
+                    if due - time.monotonic() > 0.5 * _TIME_PERIOD_S:  # a long gap: the clock still moves
+                        self._server.broadcast_time(int(self._current))
             else:
+                self._current = t
+                if not self._stopped:
+                    self._server.broadcast_time(int(t))
                 while self._cursor < n and self._times[self._cursor] == t:  # all messages of this instant
                     self._send(self._cursor)
                     self._cursor += 1
-                self._current = t
-            if time.monotonic() - last_state >= _STATE_PERIOD_S:
-                self._broadcast()
-                last_state = time.monotonic()
         begun = self.play_started if self.play_started is not None else t_begin
         return {"messages": self.messages_sent, "loops": self.loops, "wall_s": time.monotonic() - begun}
 

@@ -42,6 +42,8 @@ class FoxgloveClient:
         self.channels: dict[int, dict] = {}  # channel id -> its advertisement
         self.subscriptions: dict[int, int] = {}  # subscription id -> channel id
         self.messages: list[tuple[str, int, bytes]] = []  # (topic, log time, payload) in arrival order
+        self.times: list[int] = []  # the server's time frames (opcode 0x02)
+        self.states: list[dict] = []  # playback states (opcode 0x05), each with the number of messages before it
 
     def close(self) -> None:
         self._stack.close()
@@ -79,6 +81,19 @@ class FoxgloveClient:
             elif frame[0] == 0x01:
                 sid, t = struct.unpack_from("<IQ", frame, 1)
                 self.messages.append((self.channels[self.subscriptions[sid]]["topic"], t, bytes(frame[13:])))
+            elif frame[0] == 0x02:
+                self.times.append(struct.unpack_from("<Q", frame, 1)[0])
+            elif frame[0] == 0x05:
+                status, current, speed, did_seek, n = struct.unpack_from("<BQfBI", frame, 1)
+                self.states.append({"status": ("playing", "paused", "buffering", "ended")[status], "time": current,
+                                    "speed": speed, "did_seek": bool(did_seek), "after": len(self.messages),
+                                    "request_id": bytes(frame[19:19 + n]).decode()})
+
+    def playback_request(self, play: bool, speed: float, seek_ns: int | None, request_id: str) -> None:
+        """A playback control request (binary opcode 0x03: command, speed, had_seek, seek time, request id)."""
+        rid = request_id.encode()
+        self.ws.send(bytes([0x03, 0 if play else 1]) + struct.pack("<fBQI", speed, seek_ns is not None, seek_ns or 0,
+                                                                     len(rid)) + rid)
 
 
 def write_short_flight(path: Path) -> None:
@@ -191,6 +206,41 @@ def test_the_viewers_timeline_pauses_seeks_and_speeds_up_the_playback(flight):
     assert ticks_after == N_TICKS - 30
     # the messages before the pause, the latched obstacles again at the seek, then those from the seek time on
     assert stats["messages"] == paused_at + 1 + sum(1 for t, _, _ in rec.messages if t >= seek)
+
+
+def test_the_timeline_controls_the_playback_over_the_wire(flight):
+    """The Foxglove app's playback requests, as it sends them: the server answers each with its state; after a seek
+    the latched obstacles come again (after the answer, which clears the viewer's panels), then the messages from
+    the new time on; the end is announced."""
+    rec = load_recording(flight)
+    with Replay(rec, 0, rate=1.0) as replay:
+        thread, stats = _serve_in_thread(replay)
+        client = FoxgloveClient(replay.url)
+        try:
+            client.pump(lambda c: len(c.messages) >= 30, timeout=5.0)
+            client.playback_request(False, 1.0, None, "pause-1")
+            client.pump(lambda c: any(st["request_id"] == "pause-1" for st in c.states), timeout=3.0)
+            client.pump(lambda c: False, timeout=0.3)
+            paused_at = len(client.messages)
+            client.pump(lambda c: False, timeout=0.4)
+            assert len(client.messages) == paused_at  # paused
+            seek = T0_NS + 30 * DT_NS
+            client.playback_request(True, 20.0, seek, "seek-1")
+            client.pump(lambda c: any(st["status"] == "ended" for st in c.states), timeout=5.0)
+            client.pump(lambda c: False, timeout=0.3)  # the end's state is control plane: it may pass the last data
+        finally:
+            client.close()
+        thread.join(3.0)
+    states = {st["request_id"]: st for st in client.states if st["request_id"]}
+    assert states["pause-1"]["status"] == "paused" and not states["pause-1"]["did_seek"]
+    answer = states["seek-1"]
+    assert answer["status"] == "playing" and answer["did_seek"] and answer["time"] == seek and answer["speed"] == 20
+    assert client.states[0]["status"] == "playing" and client.states[-1]["status"] == "ended"
+    after = client.messages[answer["after"]:]
+    assert after[0][0] == "/world/obstacles"  # the scene as of the new time, after the answer
+    assert after[1:] == [(topic, t, data) for t, topic, data in rec.messages if t >= seek]
+    assert client.times == sorted(client.times) and client.times[-1] == rec.end  # the viewer's clock (forward seek)
+    assert stats["messages"] == len(client.messages)
 
 
 def test_the_cli_serves_prints_the_url_and_names_bad_input_in_one_line(flight, tmp_path, capsys):
