@@ -9,7 +9,8 @@ Two things are served while the batch of drones flies:
   than the chosen episode's fly through obstacles of their own, which are not drawn.
 - One chosen episode (`episode` = (world, k), by default the first) in full, with the flight log's channels
   (`FlightLogWriter(None, live=server)`: /pose, /tf, /trajectory, /camera/depth, /vehicle/state, /policy/tick,
-  /mavlink/setpoint, /events and its world's /world/obstacles with the goal), the same per-decision records as
+  /mavlink/setpoint, /events and its world's /world/obstacles with the goal, from the episode's start: at once for
+  an episode its drone flies first, later for one it flies after others), the same per-decision records as
   `dprl-eval --log-mcap` writes (dprl_flight.eval.evaluate.log_episode_tick).
 
 Pacing: the batch is one simulation, so it is paced as a whole. While the chosen episode flies, the simulation is
