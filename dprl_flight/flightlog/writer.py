@@ -289,6 +289,15 @@ JSON_SCHEMAS = _JSON_SCHEMAS
 
 def _jsonable(value: Any) -> Any:
     """Plain JSON types: numpy scalars/arrays to Python, bytes to base64, non-finite floats to None."""
+    kind = type(value)  # the plain types first: the ABC check below costs ~5 us a value, and a tick has hundreds
+    if kind is float:
+        return value if math.isfinite(value) else None
+    if kind is str or kind is int or kind is bool or value is None:
+        return value
+    if kind is dict:
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if kind is list or kind is tuple:
+        return [_jsonable(v) for v in value]
     if isinstance(value, Mapping):
         return {str(k): _jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
