@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from dprl_flight.learn.critic_modes import CRITIC_MODE_NAMES
+
 
 class ConfigError(ValueError):
     """A config file, override or value is wrong; the message names the key (and the file)."""
@@ -334,7 +336,7 @@ class ObservationConfig:
 class TrainConfig:
     """DPRL training: asymmetric TD3 (paper table 2) and the multi-environment exploration."""
 
-    privileged: Literal["none", "clean", "clean+noisy", "compact", "noisy-compact"] = "clean"
+    privileged: Literal[CRITIC_MODE_NAMES] = "clean"
     """What the critic sees: `none` (the actor's noisy inputs; the TD3 baseline), `clean` (its own CNN on the clean
     depth + the clean state: the paper's DPRL), `clean+noisy` (both branches, the official code), `compact` (an MLP
     on the clean state + map features: clean range profile and nearest-obstacle vector; fast on a CPU),

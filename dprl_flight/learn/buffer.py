@@ -21,12 +21,36 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 Fields = dict[str, tuple[tuple[int, ...], Any]]
+
+
+@dataclass
+class Batch:
+    """A minibatch of transitions (numpy, one row each), as ReplayBuffer.sample draws it and TD3.update takes it."""
+
+    obs: dict[str, np.ndarray]
+    """The stored fields at the sampled slots (features.py: depth uint8 (N, 1, H, W), state (N, S), ...)."""
+    next_obs: dict[str, np.ndarray]
+    """The same fields at the observation to bootstrap from (after the last of the n steps)."""
+    action: np.ndarray
+    """(N, A) physical actions taken."""
+    reward: np.ndarray
+    """(N,) float32: the (n-step, discounted) reward."""
+    terminated: np.ndarray
+    """(N,) float32: 1.0 where the episode terminated within the steps (no bootstrap; truncation bootstraps)."""
+    discount: np.ndarray | None = None
+    """(N,) float32 gamma^steps to bootstrap with; None: train.gamma for every row (1-step batches)."""
+    index: np.ndarray | None = None
+    """(N,) the sampled slots."""
+
+    def __len__(self) -> int:
+        return len(self.reward)
 
 
 class ReplayBuffer:
@@ -131,7 +155,7 @@ class ReplayBuffer:
         base = (index // self.ring) * self.ring
         return base + (index - base + 1) % self.ring
 
-    def sample(self, batch_size: int, n_step: int = 1, gamma: float = 0.99) -> dict:
+    def sample(self, batch_size: int, n_step: int = 1, gamma: float = 0.99) -> Batch:
         """A uniform batch of transitions. With `n_step` > 1 each is the n-step return from the sampled slot:
         ``reward`` = sum of gamma^k r_k over up to n steps of the same episode (fewer when it ends first),
         ``next_obs`` the observation after the last of them, ``discount`` = gamma^steps to bootstrap from it, and
@@ -161,15 +185,9 @@ class ReplayBuffer:
         idx = idx.astype(np.int64)
         reward, terminated, steps, last = self._returns(idx, n_step, gamma)
         nxt = self.next_index(last)
-        return {
-            "obs": {k: v[idx] for k, v in self.obs.items()},
-            "next_obs": {k: v[nxt] for k, v in self.obs.items()},
-            "action": self.action[idx],
-            "reward": reward,
-            "terminated": terminated.astype(np.float32),  # 1.0: no bootstrap; truncation bootstraps
-            "discount": (gamma ** steps).astype(np.float32),
-            "index": idx,
-        }
+        return Batch(obs={k: v[idx] for k, v in self.obs.items()}, next_obs={k: v[nxt] for k, v in self.obs.items()},
+                     action=self.action[idx], reward=reward, terminated=terminated.astype(np.float32),
+                     discount=(gamma ** steps).astype(np.float32), index=idx)
 
     def sample_observations(self, count: int, rng: np.random.Generator, fields=None) -> dict[str, np.ndarray]:
         """Up to `count` distinct stored observations (of sampleable transitions), uniformly, with the caller's

@@ -23,6 +23,7 @@ import signal
 import socket
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -37,6 +38,17 @@ def training_worlds(cfg: Config) -> list[World]:
     return generate_worlds(t.world_generator, [t.world_seed + i for i in range(t.num_envs)], cfg.world)
 
 
+class EpisodeRecord(NamedTuple):
+    """One finished training episode, as collectors report it."""
+
+    end_reason: str
+    """success | collision | out_of_area | timeout (dprl_flight.sim.env.END_REASONS)."""
+    length: int
+    """Steps it took."""
+    ret: float
+    """Its undiscounted return."""
+
+
 @dataclass
 class Chunk:
     """T steps of M envs: arrays (T, M, ...) plus the first observations of episodes that began."""
@@ -48,7 +60,7 @@ class Chunk:
     terminated: list = field(default_factory=list)
     truncated: list = field(default_factory=list)
     next_fields: list = field(default_factory=list)
-    episodes: list = field(default_factory=list)  # (end reason, length, return)
+    episodes: list[EpisodeRecord] = field(default_factory=list)
 
     @property
     def transitions(self) -> int:
@@ -111,8 +123,9 @@ class RolloutWorker:
                 idx = np.flatnonzero(done)
                 chunk.begins.append((t + 1, idx, {k: v[idx] for k, v in now.items()}))
                 for i in idx:
-                    chunk.episodes.append((END_REASONS[int(info["end_reason"][i])], int(info["episode_length"][i]),
-                                           float(info["episode_return"][i])))
+                    chunk.episodes.append(EpisodeRecord(END_REASONS[int(info["end_reason"][i])],
+                                                        int(info["episode_length"][i]),
+                                                        float(info["episode_return"][i])))
             else:
                 nxt = transition_fields(obs, info["privileged"], self.cfg)
             chunk.action.append(action.astype(np.float32))
@@ -131,7 +144,7 @@ def _bcast(mask: np.ndarray, like: np.ndarray) -> np.ndarray:
 @dataclass
 class CollectResult:
     transitions: int
-    episodes: list
+    episodes: list[EpisodeRecord]
 
 
 def _split(n: int, parts: int) -> list[tuple[int, int]]:
@@ -156,7 +169,7 @@ class Curriculum:
 
     def observe(self, episodes: list) -> bool:
         """Record finished episodes; True when the level went up (the caller swaps the worlds)."""
-        self.recent = (self.recent + [e[0] == "success" for e in episodes])[-self.window:]
+        self.recent = (self.recent + [e.end_reason == "success" for e in episodes])[-self.window:]
         t = self.cfg.train
         if (self.level + 1 < len(t.curriculum_levels) and len(self.recent) >= self.window
                 and np.mean(self.recent) >= t.curriculum_success):

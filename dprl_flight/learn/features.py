@@ -18,11 +18,11 @@ from __future__ import annotations
 import numpy as np
 
 from dprl_flight.config import Config
-from dprl_flight.learn.networks import CRITIC_INPUTS
+from dprl_flight.learn.critic_modes import CRITIC_MODES
 from dprl_flight.observation import state_dim
 
 ACTOR_FIELDS = ("depth", "state")
-CRITIC_FIELDS = CRITIC_INPUTS  # what each critic mode reads, as the networks define it
+VECTOR_FEATURES = ("priv", "noisy_profile")  # the critic-only vector inputs (beside the states)
 
 
 def priv_dim(cfg: Config) -> int:
@@ -30,8 +30,10 @@ def priv_dim(cfg: Config) -> int:
 
 
 def critic_vector_dim(cfg: Config) -> int:
-    """Width of the compact critics' non-state vector input (`priv` or `noisy_profile`)."""
-    return cfg.camera.width if cfg.train.privileged == "noisy-compact" else priv_dim(cfg)
+    """Width of an `mlp` critic's non-state vector input (`priv` or `noisy_profile`); 0 for a mode without one."""
+    shapes = buffer_fields(cfg)
+    extra = [k for k in CRITIC_MODES[cfg.train.privileged].inputs if k in VECTOR_FEATURES]
+    return sum(shapes[k][0][0] for k in extra)
 
 
 def buffer_fields(cfg: Config) -> dict[str, tuple[tuple[int, ...], type]]:
@@ -45,7 +47,7 @@ def buffer_fields(cfg: Config) -> dict[str, tuple[tuple[int, ...], type]]:
         "priv": ((priv_dim(cfg),), np.float32),
         "noisy_profile": ((c.width,), np.float32),
     }
-    names = dict.fromkeys(ACTOR_FIELDS + CRITIC_FIELDS[cfg.train.privileged])
+    names = dict.fromkeys(ACTOR_FIELDS + CRITIC_MODES[cfg.train.privileged].inputs)
     return {name: shapes[name] for name in names}
 
 

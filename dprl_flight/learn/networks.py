@@ -8,8 +8,8 @@ Conventions shared by the learner, the exporter and the tests:
 * the actor's ``normalized`` output (tanh, in [-1, 1]) is the scale TD3 works on: exploration noise, target
   smoothing and the critics' action input are all on it; ``forward`` maps it affinely onto
   [``action_low``, ``action_high``] to give the physical action (m/s and rad/s) and is what is exported.
-* the critics read only the entries of their input dict that ``CRITIC_INPUTS[mode]`` names, so the buffer can
-  leave the others out (``dprl_flight.learn.features.CRITIC_FIELDS`` is the same table).
+* the critics read only the entries of their input dict that their mode names (the registry
+  ``dprl_flight.learn.critic_modes.CRITIC_MODES``), so the buffer can leave the others out.
 """
 
 from __future__ import annotations
@@ -19,22 +19,19 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor, nn
 
+from dprl_flight.learn.critic_modes import CRITIC_MODES
+
 __all__ = ["DepthEncoder", "Actor", "TwinCritic", "CRITIC_INPUTS", "soft_update"]
 
 FEATURE_DIM = 25
 """Width of the CNN feature vector (the paper's last conv layer has 25 channels, then global average pooling)."""
 
-CRITIC_INPUTS: dict[str, tuple[str, ...]] = {
-    "none": ("depth", "state"),
-    "clean": ("clean_depth", "clean_state"),
-    "clean+noisy": ("depth", "state", "clean_depth", "clean_state"),
-    "compact": ("clean_state", "priv"),
-    "noisy-compact": ("state", "noisy_profile"),
-}
-"""Input keys each critic mode reads (TrainConfig.privileged): `none` is plain TD3 (the critic sees what the actor
-sees), `clean` the paper's DPRL critic, `clean+noisy` the official code's critic, `compact` an MLP on the clean state
-and map features (no CNN; the fast option on a CPU, docs/results.md), `noisy-compact` the same MLP on the actor's
-noisy state and a range profile read from the noisy depth (the non-privileged control for `compact`)."""
+CRITIC_INPUTS: dict[str, tuple[str, ...]] = {name: mode.inputs for name, mode in CRITIC_MODES.items()}
+"""Input keys each critic mode reads (TrainConfig.privileged), from the registry dprl_flight.learn.critic_modes:
+`none` is plain TD3 (the critic sees what the actor sees), `clean` the paper's DPRL critic, `clean+noisy` the
+official code's critic, `compact` an MLP on the clean state and map features (no CNN; the fast option on a CPU,
+docs/results.md), `noisy-compact` the same MLP on the actor's noisy state and a range profile read from the noisy
+depth (the non-privileged control for `compact`)."""
 
 
 class DepthEncoder(nn.Module):
@@ -126,21 +123,21 @@ class TwinCritic(nn.Module):
     def __init__(self, mode: str, action_dim: int = 4, state_dim: int = 8, priv_dim: int = 0,
                  shared_encoder: bool = False, hidden: int = 128, compact_hidden: int = 256):
         super().__init__()
-        if mode not in CRITIC_INPUTS:
-            raise ValueError(f"unknown critic mode {mode!r}; choose one of {sorted(CRITIC_INPUTS)}")
+        if mode not in CRITIC_MODES:
+            raise ValueError(f"unknown critic mode {mode!r}; choose one of {sorted(CRITIC_MODES)}")
         self.mode = mode
-        self.input_keys = CRITIC_INPUTS[mode]
+        self.input_keys = CRITIC_MODES[mode].inputs
         self.shared_encoder = bool(shared_encoder)
         self.action_dim = action_dim
         # Image inputs go through encoders, vector inputs are concatenated as they are, in the order of input_keys.
         self.depth_keys = tuple(k for k in self.input_keys if k.endswith("depth"))
         self.vector_keys = tuple(k for k in self.input_keys if not k.endswith("depth"))
-        if mode in ("compact", "noisy-compact"):
-            if priv_dim <= 0:
-                raise ValueError(f"critic mode {mode!r} needs priv_dim > 0, got {priv_dim}")
-            in_dim, width = state_dim + priv_dim + action_dim, compact_hidden
-        else:
-            in_dim, width = len(self.depth_keys) * FEATURE_DIM + len(self.vector_keys) * state_dim + action_dim, hidden
+        # vector inputs: the states (state_dim wide) and a critic-only feature vector (priv_dim wide)
+        vector_dim = sum(state_dim if k.endswith("state") else priv_dim for k in self.vector_keys)
+        if any(not k.endswith("state") for k in self.vector_keys) and priv_dim <= 0:
+            raise ValueError(f"critic mode {mode!r} needs priv_dim > 0, got {priv_dim}")
+        in_dim = len(self.depth_keys) * FEATURE_DIM + vector_dim + action_dim
+        width = compact_hidden if CRITIC_MODES[mode].network == "mlp" else hidden
         # encoders[i] serves head i; shared: one set for both heads. A ModuleList of ModuleDicts (keyed by the
         # depth input) rather than one module registered twice, so state_dict has no duplicated keys.
         n_sets = 0 if not self.depth_keys else (1 if self.shared_encoder else 2)

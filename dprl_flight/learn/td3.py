@@ -1,9 +1,9 @@
 """TD3 with a privileged critic (the DPRL learner), in one readable file.
 
 The actor maps the noisy observation (depth, state) to an action; the twin critics score (critic inputs, action)
-where the critic inputs depend on `train.privileged` (see features.CRITIC_FIELDS): in `clean` mode the critic sees
-only the noise-free depth and state, so value estimates are not corrupted by the sensor noise the actor must live
-with. Everything else is Fujimoto et al.'s TD3: clipped double Q, delayed policy updates, target policy smoothing.
+where the critic inputs depend on `train.privileged` (the registry critic_modes.CRITIC_MODES): in `clean` mode the
+critic sees only the noise-free depth and state, so value estimates are not corrupted by the sensor noise the actor
+must live with. Everything else is Fujimoto et al.'s TD3: clipped double Q, delayed policy updates, target policy smoothing.
 
 Actions inside the learner are normalised to [-1, 1] (the actor's tanh output); the env gets them mapped onto the
 action ranges (ActionScale). BatchNorm: the online networks train in train mode; target networks always run in eval
@@ -23,7 +23,9 @@ import torch
 import torch.nn.functional as F
 
 from dprl_flight.config import Config
-from dprl_flight.learn.features import CRITIC_FIELDS, critic_vector_dim
+from dprl_flight.learn.buffer import Batch
+from dprl_flight.learn.critic_modes import CRITIC_MODES
+from dprl_flight.learn.features import critic_vector_dim
 from dprl_flight.learn.networks import Actor, TwinCritic, soft_update
 from dprl_flight.learn.precision import resolve_precision
 from dprl_flight.observation import action_bounds, action_dim, state_dim
@@ -128,7 +130,7 @@ class TD3:
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=t.learning_rate)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=t.learning_rate)
         self.updates = 0
-        self.critic_fields = CRITIC_FIELDS[self.mode]
+        self.critic_fields = CRITIC_MODES[self.mode].inputs
         # bf16 autocast pays only on hardware with native bf16 (CPUs with AMX/AVX512-BF16, most CUDA GPUs); elsewhere
         # it is several times slower. train.bf16 = "auto" decides per machine (precision.py); the losses and the
         # optimiser state stay fp32 either way.
@@ -160,17 +162,17 @@ class TD3:
             for group in opt.param_groups:
                 group["lr"] = lr
 
-    def update(self, batch: dict) -> dict:
+    def update(self, batch: Batch) -> dict:
         """One TD3 update from a buffer sample (numpy); returns scalar diagnostics."""
         t = self.cfg.train
         dev = self.device
-        obs = to_tensors(batch["obs"], dev)
-        next_obs = to_tensors(batch["next_obs"], dev)
-        action = torch.from_numpy(self.scale.to_normalized(batch["action"])).to(dev)
-        reward = torch.from_numpy(batch["reward"]).to(dev).unsqueeze(1)
-        not_done = 1.0 - torch.from_numpy(batch["terminated"]).to(dev).unsqueeze(1)
+        obs = to_tensors(batch.obs, dev)
+        next_obs = to_tensors(batch.next_obs, dev)
+        action = torch.from_numpy(self.scale.to_normalized(batch.action)).to(dev)
+        reward = torch.from_numpy(batch.reward).to(dev).unsqueeze(1)
+        not_done = 1.0 - torch.from_numpy(batch.terminated).to(dev).unsqueeze(1)
         # gamma^n for n-step samples (the buffer says how many steps each one took); plain gamma for 1-step batches
-        discount = (torch.from_numpy(batch["discount"]).to(dev).unsqueeze(1) if "discount" in batch
+        discount = (torch.from_numpy(batch.discount).to(dev).unsqueeze(1) if batch.discount is not None
                     else torch.full_like(reward, t.gamma))
         actor_in = lambda o: (o["depth"], o["state"])
         critic_in = lambda o: {k: o[k] for k in self.critic_fields}
@@ -237,7 +239,7 @@ class TD3:
         return {k: v.detach().to("cpu", copy=True) for k, v in self.actor.state_dict().items()}
 
 
-def time_updates(agent: TD3, batch: dict, n: int = 20, warmup: int = 3) -> float:
+def time_updates(agent: TD3, batch: Batch, n: int = 20, warmup: int = 3) -> float:
     """Updates per second on a fixed batch (for `dprl-train bench`)."""
     for _ in range(warmup):
         agent.update(batch)

@@ -26,6 +26,8 @@ import math
 import os
 import signal
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -155,10 +157,33 @@ class _Logger:
             self.tb.close()
 
 
+@dataclass
+class Hook:
+    """Something the trainer does every `interval` env steps, after the updates of the step that crosses it: the
+    progress row, the evaluation and the checkpoint are hooks (in that order), and a caller may add its own
+    (`Trainer(..., hooks=[...])`). When it is next due is part of the checkpoint (by `name`)."""
+
+    name: str
+    interval: int
+    run: Callable[["Trainer"], None]
+    next_at: int = 0
+    """Env steps at which it runs next (0: after its first interval)."""
+
+    def __post_init__(self) -> None:
+        if self.interval < 1:
+            raise ValueError(f"hook {self.name!r}: interval must be >= 1 env step, got {self.interval}")
+        self.next_at = self.next_at or self.interval
+
+
+# checkpoints written before hooks existed name these counters
+_LEGACY_COUNTERS = {"progress": "next_log", "eval": "next_eval", "checkpoint": "next_ckpt"}
+
+
 class Trainer:
     """`Trainer(cfg, out).run()` trains to `train.total_steps`; `resume=True` continues from out/checkpoint.pt."""
 
-    def __init__(self, cfg: Config, out: str | Path, resume: bool = False, progress: bool = True):
+    def __init__(self, cfg: Config, out: str | Path, resume: bool = False, progress: bool = True,
+                 hooks: list[Hook] | tuple[Hook, ...] = ()):
         self.out = Path(out)
         self.ckpt_path = self.out / "checkpoint.pt"
         state = None
@@ -189,9 +214,10 @@ class Trainer:
         self.episodes = 0
         self.resumes = 0
         self.refill_until = 0
-        self.next_eval = t.eval_interval
-        self.next_ckpt = t.checkpoint_interval
-        self.next_log = t.log_interval
+        self.hooks = [Hook("progress", t.log_interval, Trainer._progress_row),
+                      Hook("eval", t.eval_interval, Trainer._evaluation),
+                      Hook("checkpoint", t.checkpoint_interval, lambda tr: tr.save_checkpoint()), *hooks]
+        self.last_eval: dict | None = None
         self.wall_before = 0.0
         self.curriculum_level = 0
         self.best = None  # {"step", "sr", "aer", "on"} of the evaluation behind best.pt
@@ -211,7 +237,9 @@ class Trainer:
         self.resumes = c.get("resumes", 0) + 1
         self.curriculum_level = c.get("curriculum_level") or 0
         self.best = c.get("best")
-        self.next_eval, self.next_ckpt, self.next_log = c["next_eval"], c["next_ckpt"], c["next_log"]
+        due = c.get("next") or {name: c[key] for name, key in _LEGACY_COUNTERS.items() if key in c}
+        for hook in self.hooks:  # a hook the checkpoint does not know runs at its next multiple from here
+            hook.next_at = due.get(hook.name, (self.env_steps // hook.interval + 1) * hook.interval)
         torch.set_rng_state(state["torch_rng"])
         buffer_path = self.out / "buffer.npz"
         if self.cfg.train.save_buffer and buffer_path.exists():
@@ -225,8 +253,7 @@ class Trainer:
             "format": "dprl-flight-checkpoint", "version": CHECKPOINT_VERSION, "software": __version__,
             "config": to_dict(self.cfg), "config_hash": config_hash(self.cfg), "agent": self.agent.state_dict(),
             "counters": {"env_steps": self.env_steps, "episodes": self.episodes, "wall_s": self.wall_s,
-                         "resumes": self.resumes, "next_eval": self.next_eval, "next_ckpt": self.next_ckpt,
-                         "next_log": self.next_log,
+                         "resumes": self.resumes, "next": {h.name: h.next_at for h in self.hooks},
                          "curriculum_level": getattr(self.collector, "level", None), "best": self.best},
             "torch_rng": torch.get_rng_state(), "saved_at": time.time(),
         }
@@ -287,23 +314,24 @@ class Trainer:
               f"{t.num_envs} envs, collector '{t.collector}', "
               f"buffer {self.buffer.describe()}" + (f", resumed at {self.env_steps} steps" if self.resumes else ""))
         self._eval_worlds = eval_worlds(cfg)
-        logger = _Logger(self.out)
+        self._logger = logger = _Logger(self.out)
         # Env states are not checkpointed: fresh seeds per resume keep a resumed run from replaying its first episodes.
         collector = make_collector(dataclasses.replace(cfg, seed=cfg.seed + 100 * self.resumes), self.buffer,
                                    seed=cfg.seed + 100 * self.resumes, curriculum_level=self.curriculum_level)
         self.collector = collector
         old = {s: signal.signal(s, self._on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-        bar = None
+        self._bar = bar = None
         if self.progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=t.total_steps, initial=self.env_steps, unit="step", dynamic_ncols=True, smoothing=0.05)
+            self._bar = bar = tqdm(total=t.total_steps, initial=self.env_steps, unit="step", dynamic_ncols=True,
+                                   smoothing=0.05)
         self._t0 = time.perf_counter()
         owed = 0.0
-        speed_mark = (time.perf_counter(), self.env_steps, self.agent.updates)
+        self._speed_mark = (time.perf_counter(), self.env_steps, self.agent.updates)
         status = "finished"
         lost = None  # the CollectorLost that ended the run
-        last_eval = None
+        self.last_eval = None
         try:
             while self.env_steps < t.total_steps:
                 if self.stop_signal is not None:
@@ -328,38 +356,18 @@ class Trainer:
                         owed -= 1.0
                 if bar is not None:
                     bar.update(got.transitions)
-                if self.env_steps >= self.next_log:
-                    now = time.perf_counter()
-                    dt = max(now - speed_mark[0], 1e-9)
-                    row = {"step": self.env_steps, "wall_s": round(self.wall_s, 1), "updates": self.agent.updates,
-                           "env_steps_per_s": round((self.env_steps - speed_mark[1]) / dt, 1),
-                           "updates_per_s": round((self.agent.updates - speed_mark[2]) / dt, 2),
-                           "episodes": self.episodes, **self._recent_stats(),
-                           **{k: self.agent.last.get(k, float("nan")) for k in ("critic_loss", "actor_loss", "q")},
-                           "curriculum_level": getattr(collector, "level", None),
-                           "learning_rate": self.agent.actor_opt.param_groups[0]["lr"]}
-                    speed_mark = (now, self.env_steps, self.agent.updates)
-                    logger.row("progress", row, self.env_steps)
-                    if bar is not None:
-                        bar.set_postfix(sps=row["env_steps_per_s"], ups=row["updates_per_s"],
-                                        sr=f"{row['train_sr']:.2f}", ret=f"{row['train_return']:.1f}")
-                    self.next_log += t.log_interval
-                if self.env_steps >= self.next_eval:
-                    row = last_eval = self.evaluate()
-                    logger.row("eval", row, self.env_steps)
-                    self._keep_if_best(row)
-                    if bar is not None:
-                        bar.write(_eval_line(row))
-                    self.next_eval += t.eval_interval
-                if self.env_steps >= self.next_ckpt:
-                    self.save_checkpoint()
-                    self.next_ckpt += t.checkpoint_interval
+                for hook in self.hooks:
+                    if self.env_steps >= hook.next_at:
+                        hook.run(self)
+                        while hook.next_at <= self.env_steps:  # once per crossing, never a burst to catch up
+                            hook.next_at += hook.interval
         finally:
             for s, h in old.items():
                 signal.signal(s, h)
             collector.close()
             if bar is not None:
                 bar.close()
+        last_eval = self.last_eval
         final = None
         if status == "finished" and last_eval is not None and last_eval["step"] == self.env_steps:
             final = last_eval  # the interval evaluation just ran on this very state: no second, duplicate row
@@ -389,12 +397,38 @@ class Trainer:
             raise err
         return summary
 
+    def _progress_row(self) -> None:
+        """The `progress` hook: a progress.csv row (speeds since the last row, recent episodes, losses)."""
+        now = time.perf_counter()
+        mark_t, mark_steps, mark_updates = self._speed_mark
+        dt = max(now - mark_t, 1e-9)
+        row = {"step": self.env_steps, "wall_s": round(self.wall_s, 1), "updates": self.agent.updates,
+               "env_steps_per_s": round((self.env_steps - mark_steps) / dt, 1),
+               "updates_per_s": round((self.agent.updates - mark_updates) / dt, 2),
+               "episodes": self.episodes, **self._recent_stats(),
+               **{k: self.agent.last.get(k, float("nan")) for k in ("critic_loss", "actor_loss", "q")},
+               "curriculum_level": getattr(self.collector, "level", None),
+               "learning_rate": self.agent.actor_opt.param_groups[0]["lr"]}
+        self._speed_mark = (now, self.env_steps, self.agent.updates)
+        self._logger.row("progress", row, self.env_steps)
+        if self._bar is not None:
+            self._bar.set_postfix(sps=row["env_steps_per_s"], ups=row["updates_per_s"], sr=f"{row['train_sr']:.2f}",
+                                  ret=f"{row['train_return']:.1f}")
+
+    def _evaluation(self) -> None:
+        """The `eval` hook: an eval.csv row, best.pt when it is the best so far."""
+        row = self.last_eval = self.evaluate()
+        self._logger.row("eval", row, self.env_steps)
+        self._keep_if_best(row)
+        if self._bar is not None:
+            self._bar.write(_eval_line(row))
+
     def _recent_stats(self) -> dict:
         if not self.recent:
             return {"train_sr": float("nan"), "train_return": float("nan"), "train_length": float("nan")}
-        return {"train_sr": sum(e[0] == "success" for e in self.recent) / len(self.recent),
-                "train_return": float(np.mean([e[2] for e in self.recent])),
-                "train_length": float(np.mean([e[1] for e in self.recent]))}
+        return {"train_sr": sum(e.end_reason == "success" for e in self.recent) / len(self.recent),
+                "train_return": float(np.mean([e.ret for e in self.recent])),
+                "train_length": float(np.mean([e.length for e in self.recent]))}
 
 
 def _eval_line(row: dict) -> str:

@@ -45,7 +45,7 @@ def tiny():
 
 
 def hand_batch(cfg, n: int = 8, depth: int = 0, clean_depth: int = 255, state: float = -0.5,
-               clean_state: float = 0.5, priv: float = 0.25, reward=None, terminated=None, seed: int = 0) -> dict:
+               clean_state: float = 0.5, priv: float = 0.25, reward=None, terminated=None, seed: int = 0):
     """A ReplayBuffer.sample-shaped batch holding every field (whatever the mode stores), each a constant."""
     c = cfg.camera
     rng = np.random.default_rng(seed)
@@ -60,15 +60,14 @@ def hand_batch(cfg, n: int = 8, depth: int = 0, clean_depth: int = 255, state: f
             "noisy_profile": np.full((n, c.width), 1.0 - depth / 255.0, np.float32),
         }
 
+    from dprl_flight.learn.buffer import Batch
     from dprl_flight.learn.td3 import ActionScale
 
     action = ActionScale(cfg).random(rng, n).astype(np.float32)
-    return {
-        "obs": obs(), "next_obs": obs(), "action": action,
-        "reward": np.asarray(reward if reward is not None else rng.normal(size=n), np.float32),
-        "terminated": np.asarray(terminated if terminated is not None else np.zeros(n), np.float32),
-        "index": np.arange(n),
-    }
+    return Batch(obs=obs(), next_obs=obs(), action=action,
+                 reward=np.asarray(reward if reward is not None else rng.normal(size=n), np.float32),
+                 terminated=np.asarray(terminated if terminated is not None else np.zeros(n), np.float32),
+                 index=np.arange(n))
 
 
 @pytest.fixture

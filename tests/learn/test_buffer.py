@@ -85,19 +85,19 @@ class Driver:
         if not n_samples or not truth:
             return
         b = self.buf.sample(n_samples)
-        ids = b["obs"]["state"][:, 0].astype(int)
-        nids = b["next_obs"]["state"][:, 0].astype(int)
+        ids = b.obs["state"][:, 0].astype(int)
+        nids = b.next_obs["state"][:, 0].astype(int)
         for j, (i, ni) in enumerate(zip(ids, nids)):
             assert i in truth, f"sampled obs {i} is not a stored transition"
             s, want_next, action, reward, term = truth[i]
             assert ni == want_next
-            assert b["index"][j] // self.ring == s
-            np.testing.assert_array_equal(b["action"][j], action)
-            assert b["reward"][j] == reward
-            assert b["terminated"][j] == float(term)
+            assert b.index[j] // self.ring == s
+            np.testing.assert_array_equal(b.action[j], action)
+            assert b.reward[j] == reward
+            assert b.terminated[j] == float(term)
         # depth was stored once per observation and travels with it
-        np.testing.assert_array_equal(b["obs"]["depth"][:, 0, 0, 0], ids % 251)
-        np.testing.assert_array_equal(b["next_obs"]["depth"][:, 0, 0, 0], nids % 251)
+        np.testing.assert_array_equal(b.obs["depth"][:, 0, 0, 0], ids % 251)
+        np.testing.assert_array_equal(b.next_obs["depth"][:, 0, 0, 0], nids % 251)
         if n_samples >= 50 * len(truth):
             assert set(ids) == set(truth), "some sampleable transitions were never drawn"
 
@@ -121,7 +121,7 @@ def test_single_stream_three_episodes():
             oid += 1
     assert len(buf) == 12
     b = buf.sample(2000)
-    o, no = b["obs"]["state"], b["next_obs"]["state"]
+    o, no = b.obs["state"], b.next_obs["state"]
     ep, t = o[:, 1].astype(int), o[:, 2].astype(int)
     lengths = np.array([n for n, _ in episodes])[ep]
     assert (no[:, 1] == ep).all(), "next observation from another episode"
@@ -130,11 +130,11 @@ def test_single_stream_three_episodes():
     assert (no[last, 2] == 1000 + ep[last]).all(), "last transition must lead to the recorded final observation"
     assert (no[:, 0] == o[:, 0] + 1).all()
     assert (t < lengths).all(), "a final observation was sampled as a transition"
-    np.testing.assert_array_equal(b["action"][:, 0], ep * 10 + t + 1)
-    np.testing.assert_allclose(b["reward"], (t + 1) / 10, rtol=1e-6)
+    np.testing.assert_array_equal(b.action[:, 0], ep * 10 + t + 1)
+    np.testing.assert_allclose(b.reward, (t + 1) / 10, rtol=1e-6)
     # terminated only on the last step of episodes 0 and 2; truncation (episode 1) bootstraps: 0.0
     want_term = last & (ep != 1)
-    np.testing.assert_array_equal(b["terminated"], want_term.astype(np.float32))
+    np.testing.assert_array_equal(b.terminated, want_term.astype(np.float32))
     assert len({(a, b_) for a, b_ in zip(ep, t)}) == 12, "all 12 transitions should be drawn"
 
 
@@ -144,12 +144,12 @@ def test_sample_shapes_and_dtypes():
     for _ in range(5):
         d.step([0, 1])
     b = buf.sample(7)
-    assert b["obs"]["depth"].shape == b["next_obs"]["depth"].shape == (7, 1, 4, 5)
-    assert b["obs"]["depth"].dtype == np.uint8 and b["obs"]["state"].dtype == np.float32
-    assert b["action"].shape == (7, A) and b["action"].dtype == np.float32
+    assert b.obs["depth"].shape == b.next_obs["depth"].shape == (7, 1, 4, 5)
+    assert b.obs["depth"].dtype == np.uint8 and b.obs["state"].dtype == np.float32
+    assert b.action.shape == (7, A) and b.action.dtype == np.float32
     for k in ("reward", "terminated"):
-        assert b[k].shape == (7,) and b[k].dtype == np.float32
-    assert b["index"].shape == (7,) and b["index"].dtype == np.int64
+        assert getattr(b, k).shape == (7,) and getattr(b, k).dtype == np.float32
+    assert b.index.shape == (7,) and b.index.dtype == np.int64
 
 
 def test_interleaved_streams_no_wrap():
@@ -201,16 +201,16 @@ def test_n_step_returns_match_ground_truth(capacity, streams, p_end, n):
             continue
         truth = d.sampleable()
         b = buf.sample(64, n_step=n, gamma=gamma)
-        ids = b["obs"]["state"][:, 0].astype(int)
+        ids = b.obs["state"][:, 0].astype(int)
         for j, i0 in enumerate(ids):
             ret, term, steps, boot = _n_step_truth(truth, int(i0), n, gamma)
-            assert b["reward"][j] == pytest.approx(ret, rel=1e-5, abs=1e-6)
-            assert b["terminated"][j] == float(term)
-            assert b["discount"][j] == pytest.approx(gamma ** steps)
-            assert int(b["next_obs"]["state"][j, 0]) == boot
-            np.testing.assert_array_equal(b["action"][j], truth[int(i0)][2])  # the first step's action
+            assert b.reward[j] == pytest.approx(ret, rel=1e-5, abs=1e-6)
+            assert b.terminated[j] == float(term)
+            assert b.discount[j] == pytest.approx(gamma ** steps)
+            assert int(b.next_obs["state"][j, 0]) == boot
+            np.testing.assert_array_equal(b.action[j], truth[int(i0)][2])  # the first step's action
     one = buf.sample(32)  # n_step=1: the plain transition, discount gamma
-    assert np.allclose(one["discount"], 0.99)
+    assert np.allclose(one.discount, 0.99)
 
 
 def test_n_step_stops_at_termination_and_bootstraps_at_truncation_by_hand():
@@ -227,7 +227,7 @@ def test_n_step_stops_at_termination_and_bootstraps_at_truncation_by_hand():
             oid += 1
     b = buf.sample(500, n_step=3, gamma=0.5)
     got = {int(i): (float(r), float(tm), float(dc), int(nx)) for i, r, tm, dc, nx in
-           zip(b["obs"]["state"][:, 0], b["reward"], b["terminated"], b["discount"], b["next_obs"]["state"][:, 0])}
+           zip(b.obs["state"][:, 0], b.reward, b.terminated, b.discount, b.next_obs["state"][:, 0])}
     assert got == {0: (1 + 1 + 1, 1.0, 0.125, 3), 1: (2 + 2, 1.0, 0.25, 3), 2: (4, 1.0, 0.5, 3),
                    4: (1 + 0.5, 0.0, 0.25, 6), 5: (1, 0.0, 0.5, 6)}
     with pytest.raises(ValueError, match="n_step"):
@@ -245,11 +245,11 @@ def test_ring_of_two_pending_obs_is_next_of_oldest():
     buf.append([0], act, [0], [False], [False], make_obs([2], [0], [2]))   # slot 0: o2 overwrites o0; 1 -> 0
     assert len(buf) == 1
     b = buf.sample(50)
-    assert (b["obs"]["state"][:, 0] == 1).all() and (b["next_obs"]["state"][:, 0] == 2).all()
+    assert (b.obs["state"][:, 0] == 1).all() and (b.next_obs["state"][:, 0] == 2).all()
     buf.append([0], act, [0], [True], [False], make_obs([3], [0], [3]))    # slot 1: final o3; o2 -> o3
     b = buf.sample(50)
-    assert len(buf) == 1 and (b["obs"]["state"][:, 0] == 2).all() and (b["next_obs"]["state"][:, 0] == 3).all()
-    assert (b["terminated"] == 1.0).all()
+    assert len(buf) == 1 and (b.obs["state"][:, 0] == 2).all() and (b.next_obs["state"][:, 0] == 3).all()
+    assert (b.terminated == 1.0).all()
     buf.begin([0], make_obs([4], [1], [0]))                     # slot 0: o4 overwrites o2: o2 -> o3 is gone
     assert len(buf) == 0
     with pytest.raises(RuntimeError):
@@ -264,8 +264,8 @@ def test_overwrite_invalidates_predecessor_by_hand():
         buf.append([0], np.zeros((1, A), np.float32), [0], [False], [False], make_obs([t], [0], [t]))
         b = buf.sample(200)
         assert len(buf) == min(t, 2)
-        assert set(b["obs"]["state"][:, 0].astype(int)) == set(range(max(0, t - 2), t))
-        assert (b["next_obs"]["state"][:, 0] == b["obs"]["state"][:, 0] + 1).all()
+        assert set(b.obs["state"][:, 0].astype(int)) == set(range(max(0, t - 2), t))
+        assert (b.next_obs["state"][:, 0] == b.obs["state"][:, 0] + 1).all()
 
 
 # ------------------------------------------------------------------------------------------------ sampling
@@ -277,7 +277,7 @@ def test_sampling_is_uniform(capacity):
     buf.begin([0], make_obs([0], [0], [0]))
     for t in range(1, 11):                                       # 10 transitions
         buf.append([0], np.zeros((1, A), np.float32), [0], [False], [False], make_obs([t], [0], [t]))
-    counts = np.bincount(buf.sample(20000)["obs"]["state"][:, 0].astype(int), minlength=10)
+    counts = np.bincount(buf.sample(20000).obs["state"][:, 0].astype(int), minlength=10)
     assert len(buf) == 10 and counts.size == 10
     assert np.all(np.abs(counts - 2000) < 300), counts
 
@@ -380,18 +380,18 @@ def test_save_load_round_trip(tmp_path):
     other = ReplayBuffer.load(path)
     assert len(other) == len(buf) and other.nbytes == buf.nbytes
     for x, y in ((buf.sample(64), other.sample(64)), (buf.sample(3), other.sample(3))):
-        np.testing.assert_array_equal(x["index"], y["index"])
+        np.testing.assert_array_equal(x.index, y.index)
         for k in ("obs", "next_obs"):
             for f in FIELDS:
-                np.testing.assert_array_equal(x[k][f], y[k][f])
+                np.testing.assert_array_equal(getattr(x, k)[f], getattr(y, k)[f])
         for k in ("action", "reward", "terminated"):
-            np.testing.assert_array_equal(x[k], y[k])
+            np.testing.assert_array_equal(getattr(x, k), getattr(y, k))
     # the stream counters came back too: both continue identically
     for dd in (Driver(buf, seed=99), Driver(other, seed=99)):
         dd.begin([0, 1])                                         # begin mid-episode: the pending obs is dropped
         for _ in range(10):
             dd.step([0, 1])
-    np.testing.assert_array_equal(buf.sample(32)["index"], other.sample(32)["index"])
+    np.testing.assert_array_equal(buf.sample(32).index, other.sample(32).index)
 
 
 def test_load_corrupt_or_mismatched(tmp_path):

@@ -17,15 +17,15 @@ from tests.learn.conftest import tiny_config
 
 
 def _streams_in(buffer: ReplayBuffer) -> set[int]:
-    idx = buffer.sample(4096)["index"]
+    idx = buffer.sample(4096).index
     return set((idx // (buffer.capacity // buffer.num_streams)).tolist())
 
 
 def _check_batch(buffer: ReplayBuffer, cfg) -> None:
     b = buffer.sample(256)
-    assert set(b["obs"]) == set(buffer_fields(cfg))
-    assert b["obs"]["depth"].dtype == np.uint8 and b["obs"]["depth"].shape[1:] == (1, 16, 20)
-    assert np.isfinite(b["reward"]).all() and np.abs(b["obs"]["state"]).max() <= 1.0
+    assert set(b.obs) == set(buffer_fields(cfg))
+    assert b.obs["depth"].dtype == np.uint8 and b.obs["depth"].shape[1:] == (1, 16, 20)
+    assert np.isfinite(b.reward).all() and np.abs(b.obs["state"]).max() <= 1.0
 
 
 def test_async_collector_fills_every_stream_and_takes_weights():
@@ -166,4 +166,4 @@ def test_rollout_worker_chunks_keep_episode_boundaries():
             truncated_seen += trunc and not term
     assert truncated_seen > 0  # timeouts were stored as non-terminal (they bootstrap)
     batch = buffer.sample(512)
-    assert set(np.unique(batch["terminated"]).tolist()) <= {0.0, 1.0}
+    assert set(np.unique(batch.terminated).tolist()) <= {0.0, 1.0}

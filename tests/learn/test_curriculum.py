@@ -3,7 +3,7 @@
 import numpy as np
 
 from dprl_flight.config import load_config
-from dprl_flight.learn.collectors import Curriculum
+from dprl_flight.learn.collectors import Curriculum, EpisodeRecord
 from dprl_flight.sim.env import NavVectorEnv
 from dprl_flight.sim.world import generate_world
 
@@ -13,14 +13,15 @@ def test_curriculum_levels_up_on_recent_success():
                              "train.curriculum_success=0.8", "train.num_envs=2"])
     cur = Curriculum(cfg, window=10)
     assert [len(w.cylinders) for w in cur.worlds()] == [0, 0]
-    assert not cur.observe([("success", 10, 1.0)] * 7 + [("crash", 5, -5.0)] * 3)  # 70 % < 80 %
+    ok, crash = EpisodeRecord("success", 10, 1.0), EpisodeRecord("collision", 5, -5.0)
+    assert not cur.observe([ok] * 7 + [crash] * 3)  # 70 % < 80 %
     assert cur.level == 0
-    assert cur.observe([("success", 10, 1.0)] * 10)  # the last 10: 100 %
+    assert cur.observe([EpisodeRecord("success", 10, 1.0)] * 10)  # the last 10: 100 %
     assert cur.level == 1 and [len(w.cylinders) for w in cur.worlds()] == [10, 10]
-    assert not cur.observe([("success", 10, 1.0)] * 9)  # a new level starts with an empty window
-    assert cur.observe([("success", 10, 1.0)])
+    assert not cur.observe([EpisodeRecord("success", 10, 1.0)] * 9)  # a new level starts with an empty window
+    assert cur.observe([EpisodeRecord("success", 10, 1.0)])
     assert cur.level == 2
-    assert not cur.observe([("success", 10, 1.0)] * 20)  # no level beyond the last
+    assert not cur.observe([EpisodeRecord("success", 10, 1.0)] * 20)  # no level beyond the last
     assert cur.level == 2
 
 

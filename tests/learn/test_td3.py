@@ -164,7 +164,7 @@ def test_terminated_transitions_do_not_bootstrap(monkeypatch, discount):
     batch = hand_batch(cfg, n=4, reward=reward, terminated=terminated)
     gamma_n = np.full(4, cfg.train.gamma, np.float32)
     if discount is not None:
-        gamma_n = batch["discount"] = np.array(discount, np.float32)
+        gamma_n = batch.discount = np.array(discount, np.float32)
     out = agent.update(batch)
 
     target = torch.from_numpy(reward + (1.0 - terminated) * gamma_n * C).unsqueeze(1)
@@ -190,9 +190,9 @@ def test_target_networks_stay_in_eval_mode_and_soft_update_copies_batchnorm_buff
     agent = TD3(cfg)
     rng = np.random.default_rng(1)
     batch = hand_batch(cfg, n=16)
-    for part in ("obs", "next_obs"):  # varied inputs so BatchNorm statistics are non-trivial
-        for k, v in batch[part].items():
-            batch[part][k] = (rng.integers(0, 256, v.shape).astype(np.uint8) if v.dtype == np.uint8
+    for part in (batch.obs, batch.next_obs):  # varied inputs so BatchNorm statistics are non-trivial
+        for k, v in part.items():
+            part[k] = (rng.integers(0, 256, v.shape).astype(np.uint8) if v.dtype == np.uint8
                               else rng.uniform(-1, 1, v.shape).astype(np.float32))
 
     agent.update(batch)  # critic only (policy_delay 2)
@@ -315,3 +315,25 @@ def test_learning_rate_schedule_is_linear_from_learning_starts_to_total_steps():
     agent.set_learning_rate(at(1400))
     assert {g["lr"] for opt in (agent.actor_opt, agent.critic_opt) for g in opt.param_groups} == {at(1400)}
     assert TD3(tiny_config()).learning_rate_at(2400) == pytest.approx(3e-4)  # constant by default
+
+
+# ----------------------------------------------------------------------------------------------- critic modes
+
+
+def test_a_new_critic_mode_is_one_registry_entry(monkeypatch):
+    """Registered alone (no other edit), a mode's fields are stored, routed to its critic, and it trains."""
+    from dprl_flight.learn.critic_modes import CRITIC_MODES, CriticMode
+    from dprl_flight.learn.features import buffer_fields
+
+    monkeypatch.setitem(CRITIC_MODES, "clean-depth-only", CriticMode(("clean_depth",), "cnn", True, "test mode"))
+    cfg = tiny_config()
+    cfg.train.privileged = "clean-depth-only"  # the config's choices are read from the registry at import
+    assert set(buffer_fields(cfg)) == {"depth", "state", "clean_depth"}
+    torch.manual_seed(0)
+    agent = TD3(cfg)
+    seen = []
+    orig = agent.critic.forward
+    monkeypatch.setattr(agent.critic, "forward", lambda inputs, a: seen.append(set(inputs)) or orig(inputs, a))
+    out = agent.update(hand_batch(cfg))
+    assert seen and all(keys == {"clean_depth"} for keys in seen)
+    assert np.isfinite(out["critic_loss"])

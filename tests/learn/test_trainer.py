@@ -348,3 +348,37 @@ def test_scheduled_learning_rate_reaches_its_final_value_and_is_logged(tmp_path)
     # the last updates (after the collection that reached step 800) ran at the final rate
     assert tr.agent.actor_opt.param_groups[0]["lr"] == lr[-1] == pytest.approx(0.25 * 3e-4)
     assert len(set(lr)) > 2  # and it got there in steps, not at once
+
+
+def test_a_caller_hook_runs_at_its_interval_and_when_it_is_due_survives_a_resume(tmp_path):
+    """Trainer hooks: the built-in progress/eval/checkpoint cadence plus a caller's own, every `interval` env steps;
+    the step each is next due at is part of the checkpoint."""
+    from dprl_flight.learn.trainer import Hook
+
+    cfg = tiny_config("train.total_steps=600", "train.learning_starts=200", "train.eval_interval=100000",
+                      "train.checkpoint_interval=300", "train.log_interval=100000")
+    seen: list[int] = []
+    hook = Hook("mine", 150, lambda tr: seen.append(tr.env_steps))
+    Trainer(cfg, tmp_path / "run", progress=False, hooks=[hook]).run()
+    assert [h.name for h in Trainer(cfg, tmp_path / "other", progress=False).hooks] == ["progress", "eval",
+                                                                                         "checkpoint"]
+    # each run at the first collection to reach the next multiple of 150 env steps
+    assert len(seen) == 4 and all(150 * (i + 1) <= s < 150 * (i + 2) for i, s in enumerate(seen)), seen
+    state = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+    assert state["counters"]["next"]["mine"] == hook.next_at == 750
+
+    # a checkpoint from before hooks (counters next_log / next_eval / next_ckpt) resumes on its schedule
+    counters = state["counters"]
+    due = counters.pop("next")
+    counters.update(next_log=due["progress"], next_eval=due["eval"], next_ckpt=due["checkpoint"])
+    torch.save(state, tmp_path / "run" / "checkpoint.pt")
+
+    more = tiny_config("train.total_steps=900", "train.learning_starts=200", "train.eval_interval=100000",
+                       "train.checkpoint_interval=300", "train.log_interval=100000")
+    again: list[int] = []
+    resumed = Trainer(more, tmp_path / "run", resume=True, progress=False,
+                      hooks=[Hook("mine", 150, lambda tr: again.append(tr.env_steps))])
+    # a hook the checkpoint does not know is due at its next multiple from the resumed step
+    assert [h.next_at for h in resumed.hooks] == [due["progress"], due["eval"], due["checkpoint"], 750]
+    resumed.run()
+    assert len(again) == 2 and 750 <= again[0] < 900 <= again[1], again
