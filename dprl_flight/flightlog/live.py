@@ -7,7 +7,12 @@ differ. The server never makes the flight wait: foxglove-sdk queues each client'
 drops the oldest when a client does not keep up; `log` only hands the bytes over.
 
 Topics a viewer needs whenever it connects (the obstacles, the camera mount and calibration: written once per
-flight) are latched: their last message is sent again when a client subscribes to them.
+flight) are latched: their last message is sent again, to that client only, when a client subscribes to them.
+
+Stopping never waits on a viewer either: foxglove-sdk's `stop()` waits until every client's connection has ended,
+which a stuck client (one that stopped reading, its TCP window full) delays until its TCP connection times out.
+`LiveServer.stop()` waits at most `stop_timeout` seconds for it and then returns; the listening socket is closed
+first, so no new viewer connects, and the process exiting closes what is left.
 """
 
 from __future__ import annotations
@@ -60,7 +65,7 @@ class LiveServer:
     manager) ends it; stopping twice is harmless."""
 
     def __init__(self, address: str | int = DEFAULT_PORT, name: str = "dprl-flight", backlog: int = 256,
-                 latched: tuple[str, ...] = LATCHED_TOPICS) -> None:
+                 latched: tuple[str, ...] = LATCHED_TOPICS, stop_timeout: float = 2.0) -> None:
         import foxglove  # imported here: only live views need the SDK loaded
 
         self._foxglove = foxglove
@@ -71,11 +76,13 @@ class LiveServer:
         self._latched: dict[str, tuple[bytes, int]] = {}
         self._lock = threading.Lock()
         self.messages = 0
+        self.stop_timeout = float(stop_timeout)
+        self.stopped_cleanly: bool | None = None  # after stop(): False if a client kept the SDK's stop waiting
         server = self
 
         class _Listener(foxglove.ServerListener):
             def on_subscribe(self, client, channel) -> None:  # a late viewer still gets the scene
-                server._resend(channel.topic)
+                server._resend(channel.topic, getattr(client, "id", None))
 
         try:
             self._server = foxglove.start_server(name=name, host=self.host, port=port, context=self._context,
@@ -117,15 +124,32 @@ class LiveServer:
             ch.log(bytes(data), log_time=int(log_time))
             self.messages += 1
 
-    def _resend(self, topic: str) -> None:
+    def _resend(self, topic: str, client_id: int | None = None) -> None:
         with self._lock:
             last = self._latched.get(topic)
             ch = self._channels.get(topic)
-        if last is not None and ch is not None and not self._stopped:
-            ch.log(last[0], log_time=last[1])
+        if last is None or ch is None or self._stopped:
+            return
+        if client_id is not None:
+            try:  # to the subscribing client only (its id is its sink id), not again to every viewer
+                ch.log(last[0], log_time=last[1], sink_id=int(client_id))
+                return
+            except TypeError:  # an SDK without sink_id
+                pass
+        ch.log(last[0], log_time=last[1])
 
     def stop(self) -> None:
+        """Stop serving: returns within `stop_timeout` seconds even when a client is stuck (see the module)."""
         if self._stopped:
             return
         self._stopped = True
-        self._server.stop()
+        done = threading.Event()
+
+        def _stop() -> None:
+            try:
+                self._server.stop()
+            finally:
+                done.set()
+
+        threading.Thread(target=_stop, name="live-server-stop", daemon=True).start()
+        self.stopped_cleanly = done.wait(self.stop_timeout)
