@@ -16,6 +16,8 @@ EPILOG = """examples:
   dprl-sitl --mavlink udpin:127.0.0.1:14550 --world sim/worlds/paper_train.json &      # a test vehicle
   dprl-fly --mavlink udpout:127.0.0.1:14550 --policy actor.onnx --goal 40 -51 5 \\
            --world sim/worlds/paper_train.json --log flight.mcap
+  dprl-fly --mavlink udpout:127.0.0.1:14550 --policy actor.onnx --goal 40 -51 5 \\
+           --world sim/worlds/paper_train.json --live 8765      # Foxglove: Open connection -> ws://127.0.0.1:8765
   dprl-fly --mavlink /dev/ttyACM0,921600 --policy actor.onnx --goal 30 0 5 --depth udp:127.0.0.1:5600 \\
            --config deploy/fly.toml --set fly.heartbeat_timeout=3
 
@@ -27,6 +29,12 @@ DEVICE[,BAUD] (e.g. /dev/ttyACM0,921600). Each UDP datagram is parsed on its own
 only the autopilot component of the first autopilot heartbeat is listened to (and, on UDP, its address).
 --depth: sim (render --world at the reported pose; --noisy-depth adds the training noise), replay:FLIGHT.mcap, or
 udp:HOST:PORT (a real camera process; datagram format in dprl_flight/fly/depth.py).
+--live [HOST:]PORT: while it flies, serve the channels the flight log records (depth image, pose, trajectory,
+obstacles, vehicle state, policy ticks, setpoints, MAVLink, events) on a Foxglove WebSocket server. A bare PORT
+binds to loopback (127.0.0.1) only; a HOST (e.g. 0.0.0.0, or [::1]:8765) is an explicit choice to serve that
+network, and the server has no authentication. The server starts before anything connects (a taken port exits 2,
+nothing armed), never makes the flight wait (a slow viewer loses messages, not ticks) and stops with the flight.
+With --log as well, the file and the live view carry the same messages.
 --config/--set: the `fly` group of dprl_flight/config.py (rates, timeouts, safety limits, geofence); the flags
 below override it. Every flight log records the resolved group in its metadata.
 
@@ -48,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noisy-depth", action="store_true", help="with --depth sim: add the training noise (actors "
                    "trained on noisy depth need it: see benchmarks/noise_sensitivity.py)")
     p.add_argument("--log", type=Path, help="write the flight to this MCAP file (Foxglove)")
+    p.add_argument("--live", metavar="[HOST:]PORT",
+                   help="serve the flight live to Foxglove (Open connection -> ws://HOST:PORT); a bare PORT binds "
+                        "127.0.0.1 only, another HOST serves that network, unauthenticated (see below)")
     p.add_argument("--config", type=Path, metavar="CFG",
                    help="flight config file (.toml/.yaml/.json) with a [fly] table")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
@@ -83,6 +94,7 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
 
     from dprl_flight.config import ConfigError, FlightConfig, load_config
+    from dprl_flight.flightlog.live import LiveServerError, parse_live_address
     from dprl_flight.flightlog.writer import FlightLogWriter
     from dprl_flight.fly.depth import make_depth_source
     from dprl_flight.fly.transport import parse_endpoint
@@ -104,7 +116,9 @@ def main(argv=None) -> int:
         return fail(ExitCode.USAGE, str(exc))
     try:
         parse_endpoint(args.mavlink)  # before any file is written (the link opens it later)
-    except ValueError as exc:
+        if args.live is not None:
+            parse_live_address(args.live)  # a bad address before the policy loads (a taken port: below)
+    except ValueError as exc:  # LiveServerError included
         return fail(ExitCode.USAGE, str(exc))
     goal_enu = ned_to_enu(np.array(args.goal) * [1, 1, -1])
     problem = goal_problem(goal_enu, fly, world)
@@ -124,10 +138,19 @@ def main(argv=None) -> int:
     opts = FlyOptions(mavlink=args.mavlink, policy=args.policy, goal_enu=goal_enu, world=world, fly=fly,
                       depth=args.depth, noisy_depth=args.noisy_depth, log_path=args.log,
                       accept_radius=runtime.cfg.episode.accept_radius)
+    live = None
+    if args.live is not None:  # before the log file is created and before the link opens: nothing armed
+        from dprl_flight.flightlog.live import LiveServer
+
+        try:
+            live = LiveServer(args.live, name="dprl-fly")
+        except LiveServerError as exc:
+            depth.close()
+            return fail(ExitCode.USAGE, str(exc))
     log = None
     try:
-        if args.log:
-            log = FlightLogWriter(args.log, metadata=policy_metadata(args.policy, runtime.contract, fly))
+        if args.log or live is not None:  # without --log: a live-only writer (no file)
+            log = FlightLogWriter(args.log, metadata=policy_metadata(args.policy, runtime.contract, fly), live=live)
             if world is not None:  # at the flight's start: a log time of 0 made Foxglove's timeline span 57 years
                 log.obstacles(time.time_ns(), world)
         bridge = Bridge(opts, runtime, depth, log)
@@ -135,7 +158,12 @@ def main(argv=None) -> int:
         depth.close()
         if log is not None:
             log.close()
+        if live is not None:
+            live.stop()
         return fail(ExitCode.USAGE, str(exc))
+    if live is not None:
+        print(f"Foxglove: Open connection -> {live.url}" + ("" if live.host in ("127.0.0.1", "::1", "localhost")
+              else f" (listening on {live.host}, no authentication)"), file=opts.out, flush=True)
     try:
         summary = bridge.run()
     finally:
@@ -143,6 +171,8 @@ def main(argv=None) -> int:
         depth.close()
         if log is not None:
             log.close()
+        if live is not None:  # the server ends with the flight: the port is free again
+            live.stop()
     return int(summary.exit_code)
 
 
