@@ -5,11 +5,17 @@
     dprl-sitl --mavlink udpout:127.0.0.1:14550 --autopilot px4     # sends to a GCS listening on 14550
     dprl-sitl --mavlink tcpin:0.0.0.0:5760 --world sim/worlds/paper_train.json --speedup 2 --verbose
     dprl-sitl --mavlink udpin:0.0.0.0:14550 --dynamics jsbsim                # the F450; ATTITUDE is its roll / pitch
+    dprl-sitl --mavlink udpin:127.0.0.1:14550 --world sim/worlds/paper_train.json --live 8765  # ws://127.0.0.1:8765
 
 The vehicle starts landed and disarmed at the world's start (x, y) on the ground (or the origin without --world);
 with jsbsim it stands on its gear (its CG, the reported position, 0.15 m above the ground) and the physics rate
 defaults to 50 Hz (5 FDM steps of 250 Hz per step; other rates carry the fraction of an FDM step).
 Timing rules (EKF delay, GUID_TIMEOUT, COM_OF_LOSS_T, streams) run on simulated time (--speedup times the wall clock).
+--live [HOST:]PORT serves the vehicle as it flies on a Foxglove WebSocket server ("Open connection" ->
+ws://HOST:PORT): /tf, /pose, /trajectory, /vehicle/state and /events (mode changes, arming, crash, STATUSTEXTs) at
+--live-rate Hz of simulated time, /world/obstacles with --world. A bare PORT binds to loopback (127.0.0.1) only;
+another HOST (e.g. 0.0.0.0) is an explicit choice to serve that network, and the server has no authentication.
+A taken port or a bad address is a usage error before the vehicle starts. A viewer never slows the vehicle.
 SIGINT / SIGTERM stop it cleanly (exit 0). A user mistake prints ``dprl-sitl: error: <message>`` and exits 2.
 """
 
@@ -53,6 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id of the vehicle")
     p.add_argument("--max-time", type=float, default=None, metavar="S", help="stop after S wall-clock seconds")
     p.add_argument("--verbose", action="store_true", help="one status line per simulated second")
+    p.add_argument("--live", metavar="[HOST:]PORT", help="serve the vehicle live to Foxglove (ws://HOST:PORT); a bare "
+                   "PORT binds 127.0.0.1 only, another HOST serves that network, unauthenticated")
+    p.add_argument("--live-rate", type=float, default=20.0, metavar="HZ",
+                   help="--live: pose and state messages per simulated second (default 20)")
     g = p.add_argument_group("configuration")
     g.add_argument("--config", metavar="CFG", help="config file (.toml, .yaml or .json): dynamics, crash distance")
     g.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
@@ -79,6 +89,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError(f"--sysid must be in 1..255, got {args.sysid}")
         if args.max_time is not None and args.max_time <= 0:
             raise UsageError(f"--max-time must be > 0, got {args.max_time}")
+        if not args.live_rate > 0:
+            raise UsageError(f"--live-rate must be > 0, got {args.live_rate}")
         try:
             parse_endpoint(args.mavlink)  # one line naming --mavlink for a bad string, before anything starts
         except ValueError as exc:
@@ -88,15 +100,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         backend = getattr(cfg.dynamics, "backend", "light")
         rate = args.rate if args.rate is not None else (50.0 if backend == "jsbsim" else 100.0)
         world = load_world(args.world) if args.world else None
+        live = None
+        if args.live is not None:  # before the vehicle opens its link: a taken port is a usage error, nothing starts
+            from dprl_flight.flightlog.live import LiveServer, LiveServerError
+
+            try:
+                live = LiveServer(args.live, name=PROG)
+            except LiveServerError as exc:
+                raise UsageError(str(exc)) from None
         try:
             vehicle = SitlVehicle(cfg, world, args.autopilot, args.mavlink, home_alt=args.home_alt, rate=rate,
                                   ekf_delay=args.ekf_delay, speedup=args.speedup, sysid=args.sysid,
                                   heading_deg=args.heading, verbose=args.verbose)
         except OSError as exc:  # bind / resolve / connect, serial.SerialException
+            if live is not None:
+                live.stop()
             raise UsageError(f"--mavlink {args.mavlink}: {exc.strerror or exc}") from None
     except (UsageError, ConfigError, WorldError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    writer = None
+    if live is not None:
+        from dprl_flight.flightlog.writer import FlightLogWriter
+        from dprl_flight.sitl.live import LiveFeed
+
+        writer = FlightLogWriter(None, live=live)
+        vehicle.live = LiveFeed(vehicle, writer, rate_hz=args.live_rate)
+        print(f"Foxglove: Open connection -> {live.url}" + ("" if live.host in ("127.0.0.1", "::1", "localhost")
+              else f" (listening on {live.host}, no authentication)"), flush=True)
 
     def _stop(signum, _frame):
         vehicle.log(f"signal {signal.Signals(signum).name}: stopping")
@@ -109,6 +140,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         for s, h in old.items():
             signal.signal(s, h)
         vehicle.close()
+        if writer is not None:
+            vehicle.live = None
+            writer.close()
+            live.stop()
     return 0
 
 

@@ -148,6 +148,7 @@ class SitlVehicle:
         self.acc_filtered = np.zeros(3)
         self._ignored_setpoints = 0
         self._next_status_line = 1.0
+        self.live = None  # a dprl_flight.sitl.live.LiveFeed (dprl-sitl --live): told of every step and state change
         self.server: MavlinkServer = MavlinkServer(self, connection_string, connection=connection)  # attaches itself
         self.log(f"{self.rules.name} SITL sysid {self.sysid} on {connection_string or '<no link>'}; "
                  f"start ENU {self.position.round(2).tolist()} heading {heading_deg:g} deg; "
@@ -192,10 +193,14 @@ class SitlVehicle:
             if old != value:
                 setattr(self.state, key, value)
                 self.log(f"state: {key} {old} -> {value}")
+                if self.live is not None:
+                    self.live.state_changed(key, old, value)
 
     def statustext(self, severity: int, text: str) -> None:
         self.log(f"STATUSTEXT[{severity}] {text}")
         self.server.send_statustext(severity, text)
+        if self.live is not None:
+            self.live.statustext(severity, text)
 
     # ---------------------------------------------------------------------------------------------- control
     def start_hold(self, position: np.ndarray | None = None) -> None:
@@ -415,6 +420,8 @@ class SitlVehicle:
             self.log(f"{self.state.mode:<12} armed={int(self.state.armed)} pos ENU [{p[0]:7.2f} {p[1]:7.2f} "
                      f"{p[2]:6.2f}] vel [{v[0]:5.2f} {v[1]:5.2f} {v[2]:5.2f}] "
                      f"heading {math.degrees(frames.yaw_enu_to_ned(self.yaw)) % 360:5.1f} deg")
+        if self.live is not None:
+            self.live.step()
 
     def _physics(self, dt: float) -> None:
         s = self.state
@@ -475,6 +482,8 @@ class SitlVehicle:
             return
         self.statustext(MAV.MAV_SEVERITY_CRITICAL, f"Crash: {reason}")
         self._out(f"CRASH at t={self.time:.2f} s ENU {p.round(2).tolist()}: {reason} ({detail})")
+        if self.live is not None:
+            self.live.crash(reason, detail)
         self.model.stop(0)
         self.control = "idle"
         self.set_state(crashed=True, armed=False)
