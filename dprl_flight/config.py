@@ -344,6 +344,19 @@ class TrainConfig:
     noisy depth image; `compact` without privileged information, at the same cost)."""
     critic_shared_encoder: bool = False
     """The twin Q heads share one depth encoder (the official code) instead of one each."""
+    critic_layer_norm: bool = False
+    """LayerNorm after each hidden layer of the critics' heads (as in DroQ / RLPD): bounds the features the Q values
+    are read from, against the critic's over-estimation blow-ups."""
+    critic_dropout: float = 0.0
+    """Dropout rate in the critics' heads (DroQ; with critic_layer_norm); 0: none. Target values use the target
+    critic in eval mode (no dropout)."""
+    actor_norm: Literal["batch", "layer"] = "batch"
+    """Normalisation in the actor's depth CNN: `batch` (the paper's BatchNorm) or `layer` (GroupNorm with one group:
+    per-sample, no running statistics, so training and evaluation behave alike and an averaged actor needs no
+    re-estimated statistics)."""
+    augment_shift: int = 0
+    """DrQ image augmentation: each update shifts every sampled depth image (the actor's, and a CNN critic's) by a
+    random whole number of pixels up to this many in each direction (edge pixels repeated); 0: none."""
     num_envs: int = 3
     """Environments (obstacle layouts and seeds) feeding the one buffer; 1 vs 3 is the paper's distributed ablation."""
     world_generator: Literal["paper", "random"] = "paper"

@@ -43,13 +43,17 @@ class DepthEncoder(nn.Module):
     camera preset needs no change here.
     """
 
-    def __init__(self, in_channels: int = 1, channels: Sequence[int] = (8, 16, 25)):
+    def __init__(self, in_channels: int = 1, channels: Sequence[int] = (8, 16, 25), norm: str = "batch"):
         super().__init__()
+        if norm not in ("batch", "layer"):
+            raise ValueError(f"norm must be 'batch' or 'layer', got {norm!r}")
         layers: list[nn.Module] = []
         c_in = in_channels
         for c_out in channels:
             # bias=True as in the paper's code; BatchNorm makes it redundant but it costs 25 parameters at most.
-            layers += [nn.Conv2d(c_in, c_out, kernel_size=3, padding=1), nn.BatchNorm2d(c_out),
+            # `layer`: GroupNorm with one group normalises each sample over (C, H, W): no batch statistics.
+            layers += [nn.Conv2d(c_in, c_out, kernel_size=3, padding=1),
+                       nn.BatchNorm2d(c_out) if norm == "batch" else nn.GroupNorm(1, c_out),
                        nn.ReLU(inplace=True), nn.MaxPool2d(2)]
             c_in = c_out
         self.features = nn.Sequential(*layers)
@@ -60,10 +64,18 @@ class DepthEncoder(nn.Module):
         return torch.flatten(self.pool(self.features(depth)), 1)
 
 
-def _mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
-    """in -> hidden -> hidden -> out with LeakyReLU (the paper's heads)."""
-    return nn.Sequential(nn.Linear(in_dim, hidden), nn.LeakyReLU(), nn.Linear(hidden, hidden), nn.LeakyReLU(),
-                         nn.Linear(hidden, out_dim))
+def _mlp(in_dim: int, hidden: int, out_dim: int, layer_norm: bool = False, dropout: float = 0.0) -> nn.Sequential:
+    """in -> hidden -> hidden -> out with LeakyReLU (the paper's heads); optionally Dropout then LayerNorm after
+    each hidden Linear (DroQ's order)."""
+    layers: list[nn.Module] = []
+    for d_in in (in_dim, hidden):
+        layers.append(nn.Linear(d_in, hidden))
+        if dropout > 0:
+            layers.append(nn.Dropout(dropout))
+        if layer_norm:
+            layers.append(nn.LayerNorm(hidden))
+        layers.append(nn.LeakyReLU())
+    return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
 
 class Actor(nn.Module):
@@ -71,7 +83,7 @@ class Actor(nn.Module):
     [action_low, action_high] (action_low defaults to -action_high, the paper's symmetric ranges)."""
 
     def __init__(self, action_high: Sequence[float], state_dim: int = 8, hidden: int = 128,
-                 action_low: Sequence[float] | None = None):
+                 action_low: Sequence[float] | None = None, norm: str = "batch"):
         super().__init__()
         high = torch.as_tensor(action_high, dtype=torch.float32).flatten()
         low = -high if action_low is None else torch.as_tensor(action_low, dtype=torch.float32).flatten()
@@ -80,7 +92,7 @@ class Actor(nn.Module):
                              f"{low.tolist()} and {high.tolist()}")
         self.action_dim = high.numel()
         self.state_dim = state_dim
-        self.encoder = DepthEncoder()
+        self.encoder = DepthEncoder(norm=norm)
         self.head = _mlp(self.encoder.out_dim + state_dim, hidden, self.action_dim)
         # DDPG/TD3 practice (Lillicrap et al. 2016; Fujimoto's reference TD3 keeps it for the actor too): a small
         # final layer keeps the initial tanh outputs near 0, i.e. unsaturated, so early policy gradients are not
@@ -121,7 +133,8 @@ class TwinCritic(nn.Module):
     """
 
     def __init__(self, mode: str, action_dim: int = 4, state_dim: int = 8, priv_dim: int = 0,
-                 shared_encoder: bool = False, hidden: int = 128, compact_hidden: int = 256):
+                 shared_encoder: bool = False, hidden: int = 128, compact_hidden: int = 256,
+                 layer_norm: bool = False, dropout: float = 0.0):
         super().__init__()
         if mode not in CRITIC_MODES:
             raise ValueError(f"unknown critic mode {mode!r}; choose one of {sorted(CRITIC_MODES)}")
@@ -143,7 +156,7 @@ class TwinCritic(nn.Module):
         n_sets = 0 if not self.depth_keys else (1 if self.shared_encoder else 2)
         self.encoders = nn.ModuleList(
             nn.ModuleDict({k: DepthEncoder() for k in self.depth_keys}) for _ in range(n_sets))
-        self.heads = nn.ModuleList([_mlp(in_dim, width, 1), _mlp(in_dim, width, 1)])
+        self.heads = nn.ModuleList([_mlp(in_dim, width, 1, layer_norm, dropout) for _ in range(2)])
 
     def _head_input(self, i: int, inputs: Mapping[str, Tensor], action: Tensor,
                     cache: dict[int, list[Tensor]]) -> Tensor:

@@ -52,7 +52,20 @@ class ActionScale:
 
 def make_actor(cfg: Config) -> Actor:
     low, high = action_bounds(cfg)
-    return Actor(high.tolist(), state_dim=state_dim(cfg), action_low=low.tolist())
+    return Actor(high.tolist(), state_dim=state_dim(cfg), action_low=low.tolist(), norm=cfg.train.actor_norm)
+
+
+def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """DrQ's augmentation: each (C, H, W) image moved by its own random whole-pixel offset in [-pad, pad] along each
+    axis, the edge pixels repeated into the gap (replicate padding, then a crop at the offset)."""
+    n, c, h, w = images.shape
+    padded = F.pad(images, (pad, pad, pad, pad), mode="replicate")
+    dy, dx = (torch.randint(0, 2 * pad + 1, (2, n), generator=generator, device=images.device))
+    rows = (torch.arange(h, device=images.device)[None, :] + dy[:, None])  # (N, H) rows of the padded image
+    cols = (torch.arange(w, device=images.device)[None, :] + dx[:, None])  # (N, W)
+    batch = torch.arange(n, device=images.device)[:, None, None]
+    out = padded.permute(0, 2, 3, 1)[batch, rows[:, :, None], cols[:, None, :]]  # (N, H, W, C)
+    return out.permute(0, 3, 1, 2).contiguous()
 
 
 def to_tensors(fields: dict[str, np.ndarray], device) -> dict[str, torch.Tensor]:
@@ -116,7 +129,8 @@ class TD3:
         self.actor = make_actor(cfg).to(self.device)
         self.scale = ActionScale(cfg)
         self.critic = TwinCritic(self.mode, action_dim=action_dim(cfg), state_dim=state_dim(cfg),
-                                 priv_dim=critic_vector_dim(cfg), shared_encoder=t.critic_shared_encoder)
+                                 priv_dim=critic_vector_dim(cfg), shared_encoder=t.critic_shared_encoder,
+                                 layer_norm=t.critic_layer_norm, dropout=t.critic_dropout)
         self.critic.to(self.device)
         # The target actor only runs forward passes: in channels_last its convolutions and pools take mkldnn's
         # vectorised path (about 2x faster here); the online actor stays NCHW, faster for forward+backward in bf16.
@@ -168,6 +182,10 @@ class TD3:
         dev = self.device
         obs = to_tensors(batch.obs, dev)
         next_obs = to_tensors(batch.next_obs, dev)
+        if t.augment_shift > 0:
+            for fields in (obs, next_obs):
+                for k in [k for k in fields if k.endswith("depth")]:
+                    fields[k] = random_shift(fields[k], t.augment_shift)
         action = torch.from_numpy(self.scale.to_normalized(batch.action)).to(dev)
         reward = torch.from_numpy(batch.reward).to(dev).unsqueeze(1)
         not_done = 1.0 - torch.from_numpy(batch.terminated).to(dev).unsqueeze(1)

@@ -46,7 +46,8 @@ from dprl_flight.sim.world import generate_worlds
 
 CHECKPOINT_VERSION = 1
 # Config groups that shape the networks or the meaning of their inputs: a checkpoint only fits a config that agrees.
-CONTRACT_KEYS = ("camera", "dynamics", "observation", "train.privileged", "train.critic_shared_encoder")
+CONTRACT_KEYS = ("camera", "dynamics", "observation", "train.privileged", "train.critic_shared_encoder",
+                 "train.critic_layer_norm", "train.critic_dropout", "train.actor_norm")
 
 
 class CheckpointError(RuntimeError):

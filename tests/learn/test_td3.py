@@ -337,3 +337,53 @@ def test_a_new_critic_mode_is_one_registry_entry(monkeypatch):
     out = agent.update(hand_batch(cfg))
     assert seen and all(keys == {"clean_depth"} for keys in seen)
     assert np.isfinite(out["critic_loss"])
+
+
+# --------------------------------------------------------------------------------------- learner options
+
+
+def test_random_shift_is_a_whole_pixel_shift_with_edges_repeated():
+    """Against numpy's edge padding: every output image is the input padded by `pad` (edge mode) and cropped at
+    one offset in [0, 2 pad] per axis; offsets differ between images."""
+    from dprl_flight.learn.td3 import random_shift
+
+    pad = 2
+    x = torch.rand(32, 1, 6, 7)
+    out = random_shift(x, pad, generator=torch.Generator().manual_seed(0)).numpy()
+    offsets = set()
+    for i in range(len(x)):
+        padded = np.pad(x[i, 0].numpy(), pad, mode="edge")
+        hits = [(dy, dx) for dy in range(2 * pad + 1) for dx in range(2 * pad + 1)
+                if np.array_equal(padded[dy:dy + 6, dx:dx + 7], out[i, 0])]
+        assert hits, i
+        offsets.add(hits[0])
+    assert len(offsets) > 5
+
+
+@pytest.mark.parametrize("options", [["train.augment_shift=2"], ["train.critic_layer_norm=true",
+                                                                  "train.critic_dropout=0.01"],
+                                     ["train.actor_norm=layer"]])
+def test_learner_options_build_and_update(options):
+    cfg = tiny_config("train.privileged=clean", *options)
+    torch.manual_seed(0)
+    agent = TD3(cfg)
+    for _ in range(2):
+        out = agent.update(hand_batch(cfg, n=16))
+    assert np.isfinite(out["critic_loss"]) and np.isfinite(out["actor_loss"])
+    names = {type(m).__name__ for m in agent.critic.modules()}
+    assert ("LayerNorm" in names) == cfg.train.critic_layer_norm
+    assert ("Dropout" in names) == (cfg.train.critic_dropout > 0)
+    actor_norms = {type(m).__name__ for m in agent.actor.modules()} & {"BatchNorm2d", "GroupNorm"}
+    assert actor_norms == ({"GroupNorm"} if cfg.train.actor_norm == "layer" else {"BatchNorm2d"})
+
+
+def test_a_layer_norm_actor_behaves_alike_in_train_and_eval_mode():
+    """No batch statistics: a sample's action does not depend on the rest of the batch or on the mode."""
+    cfg = tiny_config("train.actor_norm=layer")
+    torch.manual_seed(0)
+    actor = TD3(cfg).actor
+    depth, state = torch.rand(8, 1, cfg.camera.height, cfg.camera.width), torch.rand(8, 8) * 2 - 1
+    with torch.no_grad():
+        train_mode = actor.train().normalized(depth, state)
+        alone = actor.eval().normalized(depth[:1], state[:1])
+    torch.testing.assert_close(train_mode[:1], alone, rtol=1e-5, atol=1e-6)

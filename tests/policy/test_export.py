@@ -378,3 +378,19 @@ def test_cli_user_errors_exit_2_with_one_line(tmp_path, capsys, make_args):
     assert main(make_args(tmp_path)) == 2
     _one_line_error(capsys)
     assert not (tmp_path / "a.onnx").exists()
+
+
+def test_export_of_a_layer_norm_actor_matches_torch_and_onnxruntime(tmp_path):
+    """train.actor_norm = layer (GroupNorm) exports and runs in onnxruntime as in torch."""
+    cfg = small_cfg("train.actor_norm=layer")
+    actor = lively_actor(cfg)
+    assert any(isinstance(m, torch.nn.GroupNorm) for m in actor.modules())
+    report = export_onnx(actor, cfg, tmp_path / "actor.onnx", run_id="unit-run")
+    assert report["max_abs_diff"] <= 1e-5
+    rng = np.random.default_rng(3)
+    depth = rng.random((5, 1, 16, 20), dtype=np.float32)
+    state = rng.uniform(-1, 1, (5, 8)).astype(np.float32)
+    with torch.no_grad():
+        want = actor.eval()(torch.from_numpy(depth), torch.from_numpy(state)).numpy()
+    got = ort.InferenceSession(str(tmp_path / "actor.onnx")).run(["action"], {"depth": depth, "state": state})[0]
+    np.testing.assert_allclose(got, want, atol=1e-5)
