@@ -50,6 +50,7 @@ EXAMPLES = """examples:
   dprl-eval planner --worlds random:0-9 --episodes 10 --out eval/planner --set camera.width=50 --set camera.height=40
   dprl-eval compare DPRL=pretrained TD3=runs/td3/checkpoint.pt planner=planner --out eval/table3
   dprl-eval pretrained --worlds paper:3024 --episodes 3 --out eval/logged --log-mcap && dprl-eval logs eval/logged
+  dprl-eval pretrained --worlds paper:3024-3025 --episodes 4 --out eval/live --live 8765    # ws://127.0.0.1:8765
 """
 
 

@@ -5,7 +5,8 @@ Two things are served while the batch of drones flies:
 - `/eval/drones` (foxglove.SceneUpdate): every episode of the batch as its own entity, id "world<w>-ep<k>" (the
   episode's world and index, as in the report), an arrow at the drone's pose coloured by its state: flying (blue),
   reached (green), crashed (red), out of area (orange), timeout (grey); metadata: world, episode, state, steps.
-  A finished episode stays where it ended in its colour. All drones share the world frame: drones of other worlds
+  A finished episode stays where it ended in its colour. At most `scene_hz` updates a second, and one whenever
+  an episode ends. All drones share the world frame: drones of other worlds
   than the chosen episode's fly through obstacles of their own, which are not drawn.
 - One chosen episode (`episode` = (world, k), by default the first) in full, with the flight log's channels
   (`FlightLogWriter(None, live=server)`: /pose, /tf, /trajectory, /camera/depth, /vehicle/state, /policy/tick,
@@ -151,12 +152,14 @@ class LiveEvaluation:
         self.step += 1
         self._ticks_in_episode += 1
         now = info.get("final_privileged", info["privileged"])
+        changed = False
         for i in np.flatnonzero(term | trunc):
             if self.done[i] < self.wanted[i]:
                 end = END_REASONS[int(info["end_reason"][i])]
                 w, k = self._key(i)
                 self.finished[f"world{w}-ep{k}"] = (now["position"][i].copy(), float(now["yaw"][i]),
                                                     _END_STATE.get(end, end), int(self._ticks_in_episode[i]))
+                changed = True
                 if i == self.chosen_drone and self.done[i] == self.chosen_index and self.log is not None:
                     from dprl_flight.eval.evaluate import log_episode_end
 
@@ -165,7 +168,7 @@ class LiveEvaluation:
                     self.chosen_state = "ended"
             self.done[i] += 1
             self._ticks_in_episode[i] = 0
-        self._publish_scene(env)
+        self._publish_scene(env, force=changed)  # an episode's end always goes out (the last one too)
         if self.rate > 0 and self.chosen_state != "ended":
             due = self._wall0 + self.step * self.dt / self.rate
             delay = due - time.monotonic()
