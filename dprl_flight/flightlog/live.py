@@ -8,6 +8,12 @@ drops the oldest when a client does not keep up; `log` only hands the bytes over
 
 Topics a viewer needs whenever it connects (the obstacles, the camera mount and calibration: written once per
 flight) are latched: their last message is sent again, to that client only, when a client subscribes to them.
+Channels are advertised on their first message, so a viewer already connected could not have subscribed to that
+message in time (the first /events entry, the first depth frame): a channel's first `EARLY_MESSAGES` messages of
+its first `EARLY_WINDOW_S` seconds are sent to a client that subscribes within that window.
+foxglove-sdk 0.30 sometimes answers a subscription sent right after an advertisement with an "Unknown channel ID"
+status (its server is still registering the channel); a client that subscribes again gets it (Foxglove's app
+subscribes again when it reconnects).
 
 Stopping never waits on a viewer either: foxglove-sdk's `stop()` waits until every client's connection has ended,
 which a stuck client (one that stopped reading, its TCP window full) delays until its TCP connection times out.
@@ -19,13 +25,19 @@ from __future__ import annotations
 
 import ipaddress
 import threading
+import time
 
-__all__ = ["LiveServer", "LiveServerError", "parse_live_address", "DEFAULT_PORT", "LATCHED_TOPICS"]
+__all__ = ["LiveServer", "LiveServerError", "parse_live_address", "DEFAULT_PORT", "LATCHED_TOPICS", "EARLY_WINDOW_S",
+           "EARLY_MESSAGES"]
 
 DEFAULT_PORT = 8765
 """Foxglove's default WebSocket port."""
 LATCHED_TOPICS = ("/world/obstacles", "/tf_static", "/camera/calibration")
 """Topics whose last message a client gets when it subscribes, however late it connects."""
+EARLY_WINDOW_S = 2.0
+EARLY_MESSAGES = 16
+"""A channel's first messages (at most EARLY_MESSAGES, logged in its first EARLY_WINDOW_S seconds) go to a client
+that subscribes within that window: it could not have subscribed before the channel was advertised."""
 
 
 class LiveServerError(ValueError):
@@ -74,6 +86,7 @@ class LiveServer:
         self._channels: dict[str, object] = {}
         self._latched_topics = frozenset(latched)
         self._latched: dict[str, tuple[bytes, int]] = {}
+        self._early: dict[str, tuple[float, list[tuple[bytes, int]]]] = {}  # topic -> (created, first messages)
         self._lock = threading.Lock()
         self.messages = 0
         self.stop_timeout = float(stop_timeout)
@@ -110,6 +123,7 @@ class LiveServer:
             if topic in self._channels:
                 return
             fg = self._foxglove
+            self._early[topic] = (time.monotonic(), [])
             self._channels[topic] = fg.Channel(
                 topic, schema=fg.Schema(name=schema_name, encoding=schema_encoding, data=bytes(schema_data)),
                 message_encoding=message_encoding, context=self._context)
@@ -120,23 +134,35 @@ class LiveServer:
         if topic in self._latched_topics:
             with self._lock:
                 self._latched[topic] = (bytes(data), int(log_time))
+        elif topic in self._early:
+            with self._lock:
+                created, first = self._early.get(topic, (0.0, []))
+                if time.monotonic() - created < EARLY_WINDOW_S and len(first) < EARLY_MESSAGES:
+                    first.append((bytes(data), int(log_time)))
+                else:
+                    self._early.pop(topic, None)
         if not self._stopped:
             ch.log(bytes(data), log_time=int(log_time))
             self.messages += 1
 
     def _resend(self, topic: str, client_id: int | None = None) -> None:
         with self._lock:
-            last = self._latched.get(topic)
             ch = self._channels.get(topic)
-        if last is None or ch is None or self._stopped:
+            if topic in self._latched:
+                pending = [self._latched[topic]]
+            else:
+                created, first = self._early.get(topic, (0.0, []))
+                pending = list(first) if time.monotonic() - created < EARLY_WINDOW_S else []
+        if ch is None or self._stopped:
             return
-        if client_id is not None:
-            try:  # to the subscribing client only (its id is its sink id), not again to every viewer
-                ch.log(last[0], log_time=last[1], sink_id=int(client_id))
-                return
-            except TypeError:  # an SDK without sink_id
-                pass
-        ch.log(last[0], log_time=last[1])
+        for data, log_time in pending:
+            if client_id is not None:
+                try:  # to the subscribing client only (its id is its sink id), not again to every viewer
+                    ch.log(data, log_time=log_time, sink_id=int(client_id))
+                    continue
+                except TypeError:  # an SDK without sink_id
+                    client_id = None
+            ch.log(data, log_time=log_time)
 
     def stop(self) -> None:
         """Stop serving: returns within `stop_timeout` seconds even when a client is stuck (see the module)."""
