@@ -8,6 +8,8 @@ before it. Writes one JSON line per run.
 
     PYTHONPATH=. .venv/bin/python benchmarks/tiny_task_seeds.py --out /tmp/seeds_avx2.jsonl
     PYTHONPATH=. ATEN_CPU_CAPABILITY=default .venv/bin/python benchmarks/tiny_task_seeds.py --out /tmp/seeds_default.jsonl
+    PYTHONPATH=. .venv/bin/python benchmarks/tiny_task_seeds.py --variants tiny --steps 2400 --every 400 --n-steps 3 \
+        --seeds 0 1 2 3 4 5 6 7 --learners base drq critic-ln actor-ln batch256 droq --out runs/tiny_learners.jsonl
 """
 
 from __future__ import annotations
@@ -36,6 +38,17 @@ VARIANTS = {
 }
 
 
+# Learner changes to compare on a task (issue 18's candidates for run-to-run variance), one change each.
+LEARNERS = {
+    "base": [],
+    "drq": ["train.augment_shift=2"],  # DrQ shifts: 2 px of the 20x16 image (DrQ: 4 px of 84)
+    "critic-ln": ["train.critic_layer_norm=true"],
+    "actor-ln": ["train.actor_norm=layer"],
+    "batch256": ["train.batch_size=256"],
+    "droq": ["train.critic_layer_norm=true", "train.critic_dropout=0.01", "train.updates_per_step=4"],
+}
+
+
 def untrained_sr(cfg) -> dict:
     worlds = eval_worlds(cfg)["heldout"]
     per_world = max(1, round(cfg.train.eval_episodes / len(worlds)))
@@ -46,21 +59,27 @@ def untrained_sr(cfg) -> dict:
     return {"sr": m["sr"], "aer": m["aer"]}
 
 
-def one_run(variant: str, seed: int, n_step: int, steps: int, every: int) -> dict:
+def one_run(variant: str, seed: int, n_step: int, steps: int, every: int, learner: str = "base") -> dict:
     cfg = tiny_config(*VARIANTS[variant], f"train.n_step={n_step}", f"seed={seed}", f"train.total_steps={steps}",
-                      f"train.eval_interval={every}")
+                      f"train.eval_interval={every}", *LEARNERS[learner])
     before = untrained_sr(cfg)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         Trainer(cfg, f"{tmp}/run", progress=False).run()
         wall = time.perf_counter() - t0
         rows = [l.split(",") for l in open(f"{tmp}/run/eval.csv").read().splitlines()]
+        progress = [l.split(",") for l in open(f"{tmp}/run/progress.csv").read().splitlines()]
+    # the critic's state over the run: its TD loss and mean Q at each progress row
+    ph = progress[0]
+    trace = {name: {int(r[ph.index("step")]): round(float(r[ph.index(name)]), 4) for r in progress[1:]
+                    if r[ph.index(name)] not in ("", "nan")} for name in ("critic_loss", "q")}
     head = rows[0]
     col = lambda r, name: float(r[head.index(name)]) if name in head and r[head.index(name)] else None
     at = lambda name: {int(r[head.index("step")]): col(r, name) for r in rows[1:]}
-    return {"variant": variant, "seed": seed, "n_step": n_step, "untrained_sr": before["sr"],
+    return {"variant": variant, "learner": learner, "seed": seed, "n_step": n_step, "untrained_sr": before["sr"],
             "heldout_sr": at("heldout_sr"), "heldout_crash": at("heldout_crash_rate"),
-            "heldout_out_of_area": at("heldout_out_of_area_rate"), "heldout_timeout": at("heldout_timeout_rate"), "wall_s": round(wall, 1)}
+            "heldout_out_of_area": at("heldout_out_of_area_rate"), "heldout_timeout": at("heldout_timeout_rate"),
+            "critic_loss": trace["critic_loss"], "q": trace["q"], "wall_s": round(wall, 1)}
 
 
 def summarize(paths: list[str]) -> dict:
@@ -71,7 +90,7 @@ def summarize(paths: list[str]) -> dict:
     for r in runs:
         if r.get("check"):
             continue
-        key = f"{r['kernels']} {r['variant']} n_step={r['n_step']}"
+        key = f"{r['kernels']} {r['variant']} {r.get('learner', 'base')} n_step={r['n_step']}"
         for step, sr in r["heldout_sr"].items():
             best = max(x for t, x in r["heldout_sr"].items() if int(t) <= int(step))
             cell = table.setdefault(key, {}).setdefault(step, {"seeds": [], "final_sr": [], "best_sr": []})
@@ -93,6 +112,7 @@ def main() -> None:
     p.add_argument("--n-steps", type=int, nargs="+", default=[1, 3])
     p.add_argument("--steps", type=int, nargs="+", default=[8000, 4000], help="per variant")
     p.add_argument("--every", type=int, nargs="+", default=[800, 400], help="per variant")
+    p.add_argument("--learners", nargs="+", default=["base"], choices=list(LEARNERS), help="learner changes")
     p.add_argument("--check", action="store_true", help="also the test's exact 2 400-step runs at seed 0")
     args = p.parse_args()
     if args.summarize:
@@ -100,6 +120,11 @@ def main() -> None:
             json.dump(summarize(args.summarize), f, indent=1)
         return
     kernels = os.environ.get("ATEN_CPU_CAPABILITY", "") or torch.backends.cpu.get_cpu_capability()
+    done = set()
+    if os.path.exists(args.out):
+        for line in open(args.out):
+            if line.strip() and not (r := json.loads(line)).get("check"):
+                done.add((r["variant"], r.get("learner", "base"), r["seed"], r["n_step"], r["kernels"]))
     with open(args.out, "a") as f:
         if args.check:
             for n in args.n_steps:
@@ -107,10 +132,13 @@ def main() -> None:
                 f.write(json.dumps(row) + "\n"), f.flush()
         for variant, steps, every in zip(args.variants, args.steps, args.every):
             for seed in args.seeds:
-                for n in args.n_steps:
-                    row = one_run(variant, seed, n, steps, every) | {"kernels": kernels}
-                    print(json.dumps(row), flush=True)
-                    f.write(json.dumps(row) + "\n"), f.flush()
+                for learner in args.learners:
+                    for n in args.n_steps:
+                        if (variant, learner, seed, n, kernels) in done:  # resumable: --out keeps what ran
+                            continue
+                        row = one_run(variant, seed, n, steps, every, learner) | {"kernels": kernels}
+                        print(json.dumps(row), flush=True)
+                        f.write(json.dumps(row) + "\n"), f.flush()
 
 
 if __name__ == "__main__":

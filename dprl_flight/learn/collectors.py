@@ -42,7 +42,7 @@ class EpisodeRecord(NamedTuple):
     """One finished training episode, as collectors report it."""
 
     end_reason: str
-    """success | collision | out_of_area | timeout (dprl_flight.sim.env.END_REASONS)."""
+    """success | crash | out_of_area | timeout (dprl_flight.sim.env.END_REASONS)."""
     length: int
     """Steps it took."""
     ret: float

@@ -13,7 +13,7 @@ def test_curriculum_levels_up_on_recent_success():
                              "train.curriculum_success=0.8", "train.num_envs=2"])
     cur = Curriculum(cfg, window=10)
     assert [len(w.cylinders) for w in cur.worlds()] == [0, 0]
-    ok, crash = EpisodeRecord("success", 10, 1.0), EpisodeRecord("collision", 5, -5.0)
+    ok, crash = EpisodeRecord("success", 10, 1.0), EpisodeRecord("crash", 5, -5.0)
     assert not cur.observe([ok] * 7 + [crash] * 3)  # 70 % < 80 %
     assert cur.level == 0
     assert cur.observe([EpisodeRecord("success", 10, 1.0)] * 10)  # the last 10: 100 %
