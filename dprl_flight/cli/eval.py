@@ -57,7 +57,8 @@ EXAMPLES = """examples:
 def _eval_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__, epilog=EXAMPLES,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("policy", help="an .onnx file, a .pt checkpoint, or pretrained | planner | map-planner")
+    p.add_argument("policy", help="an .onnx file, a .pt checkpoint, a run folder (its selected policy), or "
+                                  "pretrained | planner | map-planner")
     p.add_argument("--worlds", required=True, help="FILE.json, a folder of them, paper:SEEDS or random:SEEDS")
     _common(p)
     p.add_argument("--live", metavar="[HOST:]PORT", help="serve the evaluation live to Foxglove (bare port: loopback)")

@@ -1,5 +1,6 @@
 """dprl-export: export a trained actor to ONNX (verified against PyTorch) and inspect exported models.
 
+    dprl-export onnx runs/fast --out actor.onnx       (a run folder: the policy its training selected, best.pt)
     dprl-export onnx runs/fast/checkpoint.pt --out actor.onnx [--averaged] [--opset 17] [--observations 100]
     dprl-export onnx --random --out actor.onnx [--config cfg.toml] [--set k=v ...] [--seed S]
     dprl-export inspect actor.onnx
@@ -15,11 +16,14 @@ from pathlib import Path
 from dprl_flight.config import ConfigError
 
 EPILOG = """examples:
+  dprl-export onnx runs/fast --out actor.onnx                 # the run's selected policy (best.pt; see below)
   dprl-export onnx runs/fast/checkpoint.pt --out actor.onnx
   dprl-export onnx runs/fast/checkpoint.pt --averaged --out averaged.onnx
   dprl-export onnx --random --out untrained.onnx --set camera.width=64
   dprl-export inspect actor.onnx
 
+A run folder exports the policy the run selected: the actor or averaged actor whose training-world SR was the best
+at any evaluation (held-out worlds unused, so their SR of it stays unbiased; summary.json "best").
 The model is written only after onnxruntime reproduces the PyTorch actor to --atol on --observations simulator
 observations. Exit status: 0 done, 2 user error (missing or corrupt checkpoint, bad config, failed verification,
 not a dprl-flight model).
@@ -31,7 +35,8 @@ def _parser() -> argparse.ArgumentParser:
                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True, metavar="{onnx,inspect}")
     o = sub.add_parser("onnx", help="export a checkpoint's actor (or an untrained one) to ONNX")
-    o.add_argument("checkpoint", nargs="?", type=Path, help="dprl-train checkpoint (run folder/checkpoint.pt)")
+    o.add_argument("checkpoint", nargs="?", type=Path,
+                   help="a dprl-train run folder (its selected policy) or checkpoint file (.pt)")
     o.add_argument("--random", action="store_true", help="export an untrained actor built from the config instead")
     o.add_argument("--averaged", action="store_true",
                    help="export the checkpoint's averaged actor (runs trained with train.actor_ema; eval.csv's ema_* "
@@ -54,7 +59,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _onnx(args) -> int:
     from dprl_flight.config import config_hash, load_config
-    from dprl_flight.policy.export import actor_from_checkpoint, export_onnx
+    from dprl_flight.policy.export import actor_from_checkpoint, export_onnx, selected_checkpoint
 
     if args.random:
         if args.checkpoint is not None or args.averaged:
@@ -73,7 +78,16 @@ def _onnx(args) -> int:
         if args.config or args.overrides:
             raise ConfigError("--config/--set apply to --random only; a checkpoint's actor uses the checkpoint's "
                               "config")
-        actor, cfg, run_id = actor_from_checkpoint(args.checkpoint, averaged=args.averaged)
+        checkpoint, averaged = args.checkpoint, args.averaged
+        if checkpoint.is_dir():  # a run folder: the actor its training selected (best.pt)
+            if args.averaged:
+                raise ConfigError("--averaged: a run folder exports the actor its training selected; give a "
+                                  "checkpoint file to choose the averaged actor yourself")
+            checkpoint, averaged, best = selected_checkpoint(checkpoint)
+            print(f"{args.checkpoint}: the selected policy: the {'averaged actor' if averaged else 'actor'} at "
+                  f"{best.get('step')} steps ({best.get('on')} world SR {best.get('sr', float('nan')):.1%}), "
+                  f"{checkpoint}")
+        actor, cfg, run_id = actor_from_checkpoint(checkpoint, averaged=averaged)
     report = export_onnx(actor, cfg, args.out, run_id=run_id, opset=args.opset, atol=args.atol,
                          observations=args.observations)
     print(f"wrote {report['path']}: max |onnx - torch| {report['max_abs_diff']:.2e} over {report['observations']} "

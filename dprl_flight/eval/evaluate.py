@@ -166,6 +166,20 @@ def load_policy(spec: str, overrides=(), averaged: bool = False) -> tuple[Policy
         raise EvalError(f"--set {bad[0]}: a learned policy brings its own camera, noise, observation and action "
                         f"contract; this override would contradict it")
     path = Path(spec)
+    if path.is_dir():  # a run folder: the policy its training selected (best.pt, the actor or the averaged one)
+        from dprl_flight.learn.trainer import CheckpointError
+        from dprl_flight.policy.export import selected_checkpoint
+
+        if averaged:
+            raise EvalError("--averaged: a run folder flies the actor its training selected; give a checkpoint "
+                            "file to choose the averaged actor yourself")
+        try:
+            best_path, best_averaged, _ = selected_checkpoint(path)
+        except CheckpointError as exc:
+            raise EvalError(str(exc)) from None
+        policy, bind = load_policy(str(best_path), overrides, averaged=best_averaged)
+        policy.name = path.name + "-selected"
+        return policy, bind
     if not path.is_file():
         raise EvalError(f"{spec}: no such policy file (or name: {', '.join(NAMED)})")
     if path.suffix == ".onnx":

@@ -7,10 +7,11 @@ A run folder holds:
                        with train.actor_ema also the averaged actor's (ema_* columns)
     tb/                the same scalars for TensorBoard
     checkpoint.pt      written atomically every `checkpoint_interval` env steps, at the end, and on SIGINT/SIGTERM
-    best.pt            the checkpoint at the evaluation with the best training-world SR so far (held-out SR when
-                       the training world is not evaluated; ties: the higher AER);
-                       TD3's deterministic SR swings between evaluations, so this is the actor to export (with
-                       train.actor_ema, the final checkpoint's averaged actor swings less and usually scores higher)
+    best.pt            the checkpoint at the evaluation where the actor or the averaged actor scored the best
+                       training-world SR so far (held-out SR when the training world is not evaluated; ties: the
+                       higher AER); summary.json's "best" says which actor and when. TD3's deterministic SR swings
+                       between evaluations and can decline late in a run, so this selection, made without the
+                       held-out worlds, is the policy the run hands over: dprl-export onnx RUN_FOLDER
     buffer.npz         the replay buffer, only with train.save_buffer (otherwise a resumed run refills it with
                        `learning_starts` transitions from the current policy before updating again)
     summary.json       final figures
@@ -266,16 +267,23 @@ class Trainer:
         return path
 
     def _keep_if_best(self, row: dict) -> None:
-        """best.pt <- this state when its evaluation beats the best so far (SR, then AER). Chosen on the training
-        world where it is evaluated, so that the held-out SR of best.pt stays an unbiased figure (the held-out
-        worlds are the test set); on the held-out worlds otherwise."""
+        """best.pt <- this state when one of its actors (the actor, or with train.actor_ema the averaged actor)
+        beats the best evaluation so far (SR, then AER); `best["actor"]` says which. Chosen on the training world
+        where it is evaluated, so that the held-out SR of the selected actor stays an unbiased figure (the held-out
+        worlds are the test set); on the held-out worlds otherwise. This is the policy a run hands over
+        (dprl-export onnx RUN_FOLDER): a late decline of the final actors does not reach it."""
         which = "train" if "train_sr" in row else "heldout"
-        sr, aer = row.get(f"{which}_sr"), row.get(f"{which}_aer")
-        if sr is None or not math.isfinite(sr):
-            return
-        aer = aer if aer is not None and math.isfinite(aer) else None
         key = lambda b: (b["sr"], -math.inf if b["aer"] is None else b["aer"])
-        candidate = {"step": self.env_steps, "sr": sr, "aer": aer, "on": which}
+        candidates = []
+        for actor, prefix in (("actor", ""), ("averaged", "ema_")):
+            sr, aer = row.get(f"{prefix}{which}_sr"), row.get(f"{prefix}{which}_aer")
+            if sr is None or not math.isfinite(sr):
+                continue
+            aer = aer if aer is not None and math.isfinite(aer) else None
+            candidates.append({"step": self.env_steps, "sr": sr, "aer": aer, "on": which, "actor": actor})
+        if not candidates:
+            return
+        candidate = max(candidates, key=key)
         if self.best is None or self.best["on"] != which or key(candidate) > key(self.best):
             self.best = candidate
             self.save_checkpoint(self.out / "best.pt")

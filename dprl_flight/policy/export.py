@@ -292,6 +292,21 @@ def export_onnx(actor: torch.nn.Module, cfg: Config, path: str | os.PathLike, ru
 # ---------------------------------------------------------------------------------------- checkpoints
 
 
+def selected_checkpoint(run: str | os.PathLike) -> tuple[Path, bool, dict]:
+    """The policy a run hands over: (its best.pt, whether that is the averaged actor, the selection record
+    {"step", "sr", "aer", "on", "actor"}) as the trainer chose it without the held-out worlds (trainer.py best.pt).
+
+    Raises trainer.CheckpointError when the folder holds no best.pt (a run that never evaluated)."""
+    from dprl_flight.learn.trainer import CheckpointError, load_checkpoint
+
+    path = Path(run) / "best.pt"
+    if not path.is_file():
+        raise CheckpointError(f"{run}: no best.pt in this run folder (a run writes it at its first evaluation); give "
+                              f"a checkpoint file instead")
+    best = (load_checkpoint(path).get("counters") or {}).get("best") or {}
+    return path, best.get("actor", "actor") == "averaged", best
+
+
 def actor_from_checkpoint(path: str | os.PathLike, averaged: bool = False):
     """(actor in eval mode, cfg, run_id) from a dprl-train checkpoint; run_id = '<run folder>-<config hash>'.
     With `averaged`, the averaged actor of a run with train.actor_ema (its BatchNorm statistics those of its latest

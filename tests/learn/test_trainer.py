@@ -236,11 +236,11 @@ def test_best_pt_follows_the_best_evaluation_and_survives_a_resume(tmp_path):
         # chosen on the training world; the held-out SR (here the opposite ranking) plays no part
         tr._keep_if_best({"train_sr": sr, "train_aer": aer, "heldout_sr": 1.0 - sr if sr == sr else 1.0})
         assert saved_step() == kept, step
-    assert tr.best == {"step": 600, "sr": 0.9, "aer": 1.0, "on": "train"}
+    assert tr.best == {"step": 600, "sr": 0.9, "aer": 1.0, "on": "train", "actor": "actor"}
     assert not (out / "best.pt.tmp").exists()
     tr.env_steps = 700  # a run without a training-world evaluation chooses on the held-out worlds
     tr._keep_if_best({"heldout_sr": 0.2, "heldout_aer": 0.0})
-    assert tr.best == {"step": 700, "sr": 0.2, "aer": 0.0, "on": "heldout"} and saved_step() == 700
+    assert tr.best == {"step": 700, "sr": 0.2, "aer": 0.0, "on": "heldout", "actor": "actor"} and saved_step() == 700
     tr.env_steps = 800
     tr._keep_if_best({"heldout_sr": 0.1, "heldout_aer": 5.0})
     assert saved_step() == 700
@@ -249,6 +249,44 @@ def test_best_pt_follows_the_best_evaluation_and_survives_a_resume(tmp_path):
     assert again.best == tr.best
     actor, cfg, _ = actor_from_checkpoint(out / "best.pt")  # exportable like checkpoint.pt
     assert cfg == tr.cfg and not actor.training
+
+
+def test_the_selected_policy_is_the_better_of_actor_and_averaged_actor_on_the_training_world(tmp_path):
+    """With an averaged actor, best.pt follows whichever of the two scored the best training-world SR (the held-out
+    SR plays no part); a run folder exports and evaluates as that selection."""
+    from dprl_flight.eval.evaluate import load_policy
+    from dprl_flight.policy.export import selected_checkpoint
+
+    out = tmp_path / "run"
+    tr = Trainer(tiny_config(*SHORT, "train.actor_ema=0.01"), out, progress=False)
+    tr.env_steps = 100
+    tr._keep_if_best({"train_sr": 0.5, "train_aer": 1.0, "ema_train_sr": 0.7, "ema_train_aer": 0.0,
+                      "heldout_sr": 0.9, "ema_heldout_sr": 0.1})
+    assert tr.best == {"step": 100, "sr": 0.7, "aer": 0.0, "on": "train", "actor": "averaged"}
+    tr.env_steps = 200  # the late decline of the averaged actor does not replace it; the actor's 0.6 does not either
+    tr._keep_if_best({"train_sr": 0.6, "train_aer": 9.0, "ema_train_sr": 0.4, "ema_train_aer": 9.0})
+    assert tr.best["step"] == 100
+    tr.env_steps = 300
+    tr._keep_if_best({"train_sr": 0.8, "train_aer": 2.0, "ema_train_sr": 0.75, "ema_train_aer": 9.0})
+    assert tr.best == {"step": 300, "sr": 0.8, "aer": 2.0, "on": "train", "actor": "actor"}
+    path, averaged, best = selected_checkpoint(out)
+    assert path == out / "best.pt" and not averaged and best == tr.best
+    policy, _ = load_policy(str(out))
+    assert policy.kind == "checkpoint" and policy.name == "run-selected"
+
+
+def test_export_of_a_run_folder_takes_its_selected_policy(tmp_path, capsys):
+    from dprl_flight.cli.export import main as export_main
+
+    out = tmp_path / "run"
+    tr = Trainer(tiny_config(*SHORT, "train.actor_ema=0.01"), out, progress=False)
+    assert export_main(["onnx", str(out), "--out", str(tmp_path / "a.onnx")]) == 2  # no evaluation yet: no best.pt
+    assert "no best.pt" in capsys.readouterr().err
+    tr.env_steps = 100
+    tr._keep_if_best({"train_sr": 0.5, "train_aer": 1.0, "ema_train_sr": 0.7, "ema_train_aer": 0.0})
+    assert export_main(["onnx", str(out), "--out", str(tmp_path / "a.onnx")]) == 0
+    said = capsys.readouterr().out
+    assert "the averaged actor at 100 steps" in said and "-averaged" in said  # the run id names the averaged actor
 
 
 def test_interval_evaluation_at_the_last_step_is_the_final_one_not_a_duplicate(tmp_path):
