@@ -159,7 +159,7 @@ def _raw_array(what: str) -> dict:
 MAV_FRAME_LOCAL_NED = 1
 MAV_FRAME_BODY_NED = 8
 TYPE_MASK_VELOCITY_YAW_RATE = 1479
-SETPOINT_KEYS = ("coordinate_frame", "type_mask", "vx", "vy", "vz", "yaw_rate", "source")
+SETPOINT_KEYS = ("coordinate_frame", "type_mask", "vx", "vy", "vz", "yaw_rate", "source", "action_frame")
 
 # What every JSON channel carries. Foxglove parses these with its own JSON-schema reader (@foxglove/mcap-support
 # parseJsonSchema), which drops a channel whose schema it cannot read: every object declares "properties", every
@@ -233,6 +233,8 @@ _JSON_SCHEMAS: dict[str, dict] = {
             "yaw_rate": _num("rad/s, clockwise positive (NED)"),
             "source": {"type": "string", "enum": list(SETPOINT_SOURCES),
                        "description": "who commanded it: policy, align (yaw to face the goal) or safety"},
+            "action_frame": {"type": "string", "description": "optional: the policy's action frame (heading or "
+                                                              "world) the setpoint was converted from"},
         },
     },
     "/mavlink/in": {
@@ -858,12 +860,17 @@ class FlightLogWriter:
                 if "yaw_rate" in out:
                     out["yaw_rate"] = float(frames.yaw_rate_enu_to_ned(float(out["yaw_rate"])))
                 out["coordinate_frame"] = MAV_FRAME_BODY_NED if frame == "heading" else MAV_FRAME_LOCAL_NED
+                out.setdefault("action_frame", frame)
             else:
                 out["coordinate_frame"] = frame
         out.setdefault("type_mask", TYPE_MASK_VELOCITY_YAW_RATE)
+        if "coordinate_frame" not in out:
+            raise ValueError("setpoint: coordinate_frame (the MAV_FRAME of vx, vy, vz) is missing")
         unknown = sorted(set(out) - set(SETPOINT_KEYS))
         if unknown:
             raise ValueError(f"setpoint: keys {unknown} are not in the schema (allowed: {list(SETPOINT_KEYS)})")
+        if "action_frame" in out and out["action_frame"] not in ("heading", "world"):
+            raise ValueError(f"setpoint action_frame must be 'heading' or 'world', got {out['action_frame']!r}")
         for key in ("coordinate_frame", "type_mask"):
             if isinstance(out[key], bool) or not isinstance(out[key], (int, np.integer)):
                 raise TypeError(f"setpoint {key} must be an int, got {out[key]!r}")

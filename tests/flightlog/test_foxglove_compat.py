@@ -391,11 +391,17 @@ def test_a_legacy_setpoint_frame_is_converted_to_the_mavlink_frame(tmp_path):
             log.setpoint(13, {"coordinate_frame": 1, "vx": 0.0, "speed": 1.0})
         with pytest.raises(TypeError):
             log.setpoint(13, {"coordinate_frame": "heading"})
+        with pytest.raises(ValueError, match="coordinate_frame"):
+            log.setpoint(13, {"vx": 1.0})
+        with pytest.raises(ValueError, match="action_frame"):
+            log.setpoint(13, {"coordinate_frame": 1, "action_frame": "body"})
+        log.setpoint(14, {"coordinate_frame": 1, "vx": 0.0, "action_frame": "world"})
     sp = [m for _, m in read_flight_log(path).messages("/mavlink/setpoint")]
     assert sp[0] == {"vx": 1.0, "vy": -2.0, "vz": -3.0, "yaw_rate": -0.5, "source": "policy", "coordinate_frame": 8,
-                     "type_mask": 1479}
+                     "type_mask": 1479, "action_frame": "heading"}
     assert (sp[1]["coordinate_frame"], sp[1]["vx"], sp[1]["vy"], sp[1]["vz"]) == (1, 2.0, 1.0, -3.0)
-    assert sp[2]["coordinate_frame"] == 8 and "frame" not in sp[2]
+    assert sp[2]["coordinate_frame"] == 8 and "frame" not in sp[2] and "action_frame" not in sp[2]
+    assert sp[3]["action_frame"] == "world"
 
 
 def test_nothing_the_writer_stamps_precedes_the_first_message(tmp_path):
