@@ -152,7 +152,7 @@ def main(argv=None) -> int:
         if args.log or live is not None:  # without --log: a live-only writer (no file)
             log = FlightLogWriter(args.log, metadata=policy_metadata(args.policy, runtime.contract, fly), live=live)
             if world is not None:  # at the flight's start: a log time of 0 made Foxglove's timeline span 57 years
-                log.obstacles(time.time_ns(), world)
+                log.obstacles(time.time_ns(), world, goal=goal_enu, goal_radius=opts.accept_radius)
         bridge = Bridge(opts, runtime, depth, log)
     except (ValueError, OSError) as exc:
         depth.close()
