@@ -361,6 +361,10 @@ class TrainConfig:
     """Environments (obstacle layouts and seeds) feeding the one buffer; 1 vs 3 is the paper's distributed ablation."""
     world_generator: Literal["paper", "random"] = "paper"
     """Generator of the training layouts; env i uses world seed `world_seed + i`."""
+    world_variants: tuple[str, ...] = ()
+    """A mix of training layouts: env i's layout comes from entry i % len, each `GENERATOR` or `GENERATOR; KEY=VALUE;
+    ...` with `world` fields, e.g. `random; num_obstacles=110; radius=[1.0, 4.0]`; () = every env from
+    `world_generator` and `world`. Evaluations keep `world_generator` and `world` (the held-out test set)."""
     world_seed: int = 2024
     """World seed of env 0 (2024 = sim/worlds/paper_train.json)."""
     total_steps: int = 330_000
@@ -628,6 +632,18 @@ def to_dict(obj: Any) -> dict:
     return out
 
 
+def world_variant(cfg: Config, entry: str) -> tuple[str, WorldConfig]:
+    """(generator, world config) of one train.world_variants entry; a ConfigError names the entry."""
+    generator, *fields = [part.strip() for part in str(entry).split(";")]
+    if generator not in ("paper", "random"):
+        raise ConfigError(f"train.world_variants: {entry!r}: the generator must be paper or random, got {generator!r}")
+    try:
+        varied = apply_overrides(cfg, ["train.world_variants=[]", *(f"world.{f}" for f in fields if f)])
+    except ConfigError as exc:
+        raise ConfigError(f"train.world_variants: {entry!r}: {exc}") from None
+    return generator, varied.world
+
+
 def _check_values(cfg: Config) -> None:
     """Range checks that types alone cannot express."""
 
@@ -636,6 +652,8 @@ def _check_values(cfg: Config) -> None:
             raise ConfigError(f"{key}: {msg}")
 
     w, c, n, d, r, e = cfg.world, cfg.camera, cfg.noise, cfg.dynamics, cfg.reward, cfg.episode
+    for entry in cfg.train.world_variants:
+        world_variant(cfg, entry)
     need(w.num_obstacles >= 0, "world.num_obstacles", "must be >= 0")
     for key, (lo, hi) in (("world.radius", w.radius), ("world.height", w.height)):
         need(0 < lo <= hi, key, f"need 0 < min <= max, got {lo}, {hi}")

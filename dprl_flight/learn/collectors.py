@@ -27,15 +27,23 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dprl_flight.config import Config, from_dict, to_dict
+from dprl_flight.config import Config, from_dict, to_dict, world_variant
 from dprl_flight.learn.features import transition_fields
 from dprl_flight.sim.env import END_REASONS, NavVectorEnv
 from dprl_flight.sim.world import World, generate_worlds, world_from_dict, world_to_dict
 
 
-def training_worlds(cfg: Config) -> list[World]:
+def training_worlds(cfg: Config, world_cfg=None) -> list[World]:
+    """Env i's layout: world seed `world_seed + i` from `world_generator` and `world_cfg` (default cfg.world), or
+    with train.world_variants from variant i % len (its generator and world fields over `world_cfg`)."""
     t = cfg.train
-    return generate_worlds(t.world_generator, [t.world_seed + i for i in range(t.num_envs)], cfg.world)
+    world_cfg = cfg.world if world_cfg is None else world_cfg
+    if not t.world_variants:
+        return generate_worlds(t.world_generator, [t.world_seed + i for i in range(t.num_envs)], world_cfg)
+    base = dataclasses.replace(cfg, world=world_cfg)
+    variants = [world_variant(base, v) for v in t.world_variants]
+    return [generate_worlds(variants[i % len(variants)][0], [t.world_seed + i], variants[i % len(variants)][1])[0]
+            for i in range(t.num_envs)]
 
 
 class EpisodeRecord(NamedTuple):
@@ -165,7 +173,7 @@ class Curriculum:
     def worlds(self) -> list[World]:
         t = self.cfg.train
         world_cfg = dataclasses.replace(self.cfg.world, num_obstacles=t.curriculum_levels[self.level])
-        return generate_worlds(t.world_generator, [t.world_seed + i for i in range(t.num_envs)], world_cfg)
+        return training_worlds(self.cfg, world_cfg)
 
     def observe(self, episodes: list) -> bool:
         """Record finished episodes; True when the level went up (the caller swaps the worlds)."""

@@ -45,6 +45,13 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
     "fast-td3": ("the paper's TD3 baseline in its own form at the `fast` budget: the critic's own CNN on the actor's "
                  "noisy depth + noisy state, d_o from the noisy depth; otherwise exactly `fast-dprl`",
                  ["train.privileged=none", "reward.obstacle_distance_source=depth", *_FAST]),
+    "fast-mix": ("`fast` trained on a mix of layouts for worlds beyond the paper's generator (issue 18; not yet "
+                 "measured): of the 8 envs, 4 paper forests and 4 random-generator worlds of 100-130 obstacles, "
+                 "radii 1-4 m, heights 3-15 m; evaluated on the paper generator's held-out worlds as every run",
+                 ["train.privileged=compact", *_FAST,
+                  'train.world_variants=["paper", "random; num_obstacles=100; radius=[1.0, 4.0]", "paper", '
+                  '"random; num_obstacles=130", "paper", "random; height=[3.0, 15.0]; num_obstacles=100", "paper", '
+                  '"random; num_obstacles=110; radius=[1.0, 4.0]; height=[3.0, 15.0]"]']),
     "fast-dr": ("`fast` with depth-noise domain randomisation (per episode: noise level 0.5-2x, blur 1/3/5 px), for "
                 "actors meant for a real camera: they keep their SR on clean or unblurred depth",
                 ["train.privileged=compact", *_FAST, "noise.level_range=[0.5, 2.0]", "noise.blur_kernels=[1, 3, 5]"]),

@@ -38,7 +38,7 @@ from dprl_flight import __version__
 from dprl_flight.config import Config, ConfigError, config_hash, from_dict, save_config, to_dict
 from dprl_flight.eval.metrics import evaluate_policy
 from dprl_flight.learn.buffer import ReplayBuffer
-from dprl_flight.learn.collectors import CollectorLost, make_collector
+from dprl_flight.learn.collectors import CollectorLost, make_collector, training_worlds
 from dprl_flight.learn.features import buffer_fields
 from dprl_flight.learn.precision import annotate_config
 from dprl_flight.learn.td3 import TD3, policy_actions, refit_batchnorm
@@ -67,13 +67,15 @@ def eval_config(cfg: Config) -> Config:
 
 
 def eval_worlds(cfg: Config) -> dict[str, list]:
-    """Held-out layouts (seeds never used for training) and, optionally, env 0's training layout."""
+    """Held-out layouts (seeds never used for training, from `world_generator` and `world` even when training mixes
+    train.world_variants) and, optionally, env 0's training layout."""
     t = cfg.train
     sets = {"heldout": generate_worlds(t.world_generator, [t.world_seed + 1000 + i for i in range(t.eval_worlds)],
                                        cfg.world)}
     if t.eval_train_world:
         # copies of env 0's layout, so that its episodes run in parallel (each copy draws its own goals)
-        sets["train"] = generate_worlds(t.world_generator, [t.world_seed], cfg.world) * max(1, min(10, t.eval_episodes))
+        train0 = training_worlds(dataclasses.replace(cfg, train=dataclasses.replace(t, num_envs=1)))
+        sets["train"] = train0 * max(1, min(10, t.eval_episodes))
     return {k: v for k, v in sets.items() if v}
 
 

@@ -167,3 +167,29 @@ def test_rollout_worker_chunks_keep_episode_boundaries():
     assert truncated_seen > 0  # timeouts were stored as non-terminal (they bootstrap)
     batch = buffer.sample(512)
     assert set(np.unique(batch.terminated).tolist()) <= {0.0, 1.0}
+
+
+def test_world_variants_mix_the_training_layouts_and_leave_the_held_out_worlds_alone():
+    from dprl_flight.config import ConfigError, load_config
+    from dprl_flight.learn.trainer import eval_worlds
+    from dprl_flight.sim.world import generate_worlds
+
+    base = load_config(None, ["train.num_envs=4"])
+    mixed = load_config(None, ["train.num_envs=4",
+                               'train.world_variants=["paper", "random; num_obstacles=30; radius=[1.0, 2.0]"]'])
+    plain, mix = training_worlds(base), training_worlds(mixed)
+    assert [len(w.cylinders) for w in mix] == [70, 30, 70, 30]
+    for i in (0, 2):  # the paper entries are exactly the layouts of a run without variants
+        np.testing.assert_array_equal(mix[i].cylinders, plain[i].cylinders)
+    want = generate_worlds("random", [mixed.train.world_seed + 1], mixed.world.__class__(num_obstacles=30,
+                                                                                       radius=(1.0, 2.0)))[0]
+    np.testing.assert_array_equal(mix[1].cylinders, want.cylinders)
+    radii = np.concatenate([w.cylinders[:, 2] for w in mix[1::2]])
+    assert radii.min() >= 1.0 and radii.max() <= 2.0
+    held, held_plain = eval_worlds(mixed)["heldout"], eval_worlds(base)["heldout"]
+    assert all(np.array_equal(a.cylinders, b.cylinders) for a, b in zip(held, held_plain))
+    for bad, named in (('["forest"]', "generator"), ('["random; num_obstacles=-3"]', "num_obstacles"),
+                       ('["random; no_such_field=1"]', "no_such_field")):
+        with pytest.raises(ConfigError, match="train.world_variants") as err:
+            load_config(None, [f"train.world_variants={bad}"])
+        assert named in str(err.value)
