@@ -26,8 +26,6 @@ import json
 import os
 import platform
 import re
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -42,21 +40,7 @@ WORLD = ROOT / "sim" / "worlds" / "paper_train.json"
 URL = re.compile(r"Foxglove: Open connection -> (ws://127\.0\.0\.1:\d+)")
 PERIOD_MS = 100.0
 
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.kill(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=5)
+from benchmarks.sitl_flights import _free_udp_port, _stop  # noqa: E402 - the SITL flight benchmark's helpers
 
 
 def _wait_text(path: Path, pattern, timeout: float, proc: subprocess.Popen) -> re.Match | None:
