@@ -27,7 +27,7 @@ import ipaddress
 import threading
 import time
 
-__all__ = ["LiveServer", "LiveServerError", "parse_live_address", "DEFAULT_PORT", "LATCHED_TOPICS", "EARLY_WINDOW_S",
+__all__ = ["LiveServer", "LiveServerError", "parse_live_address", "ws_url", "DEFAULT_PORT", "LATCHED_TOPICS", "EARLY_WINDOW_S",
            "EARLY_MESSAGES"]
 
 DEFAULT_PORT = 8765
@@ -72,6 +72,11 @@ def parse_live_address(text: str | int, default_host: str = "127.0.0.1") -> tupl
     return host, port
 
 
+def ws_url(host: str, port: int) -> str:
+    """The URL a viewer connects to (IPv6 hosts in brackets)."""
+    return f"ws://[{host}]:{port}" if ":" in host else f"ws://{host}:{port}"
+
+
 class LiveServer:
     """A Foxglove WebSocket server carrying flight-log channels; see the module docstring. `stop()` (or the context
     manager) ends it; stopping twice is harmless."""
@@ -107,8 +112,7 @@ class LiveServer:
 
     @property
     def url(self) -> str:
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"ws://{host}:{self.port}"
+        return ws_url(self.host, self.port)
 
     def __enter__(self) -> "LiveServer":
         return self

@@ -26,7 +26,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dprl_flight.flightlog.live import DEFAULT_PORT, LATCHED_TOPICS, LiveServerError, parse_live_address
+from dprl_flight.flightlog.live import DEFAULT_PORT, LATCHED_TOPICS, LiveServerError, parse_live_address, ws_url
 from dprl_flight.flightlog.reader import FlightLogError
 
 __all__ = ["Recording", "Replay", "load_recording", "DEFAULT_PORT"]
@@ -184,8 +184,7 @@ class Replay:
 
     @property
     def url(self) -> str:
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"ws://{host}:{self.port}"
+        return ws_url(self.host, self.port)
 
     def __enter__(self) -> "Replay":
         return self
