@@ -27,8 +27,8 @@ import ipaddress
 import threading
 import time
 
-__all__ = ["LiveServer", "LiveServerError", "parse_live_address", "ws_url", "DEFAULT_PORT", "LATCHED_TOPICS", "EARLY_WINDOW_S",
-           "EARLY_MESSAGES"]
+__all__ = ["LiveServer", "LiveServerError", "parse_live_address", "ws_url", "DEFAULT_PORT", "LATCHED_TOPICS",
+           "EARLY_WINDOW_S", "EARLY_MESSAGES"]
 
 DEFAULT_PORT = 8765
 """Foxglove's default WebSocket port."""
