@@ -183,7 +183,8 @@ def main() -> None:
                                       ("0.2-0.3", lambda v: 0.2 <= v < 0.3), (">= 0.3", lambda v: v >= 0.3)]),
     }
     crashes = [r for r in rows if r["end"] == "crash"]
-    summary = {"episodes": len(rows), "sr": m["sr"], "outcomes": {o: sum(r["end"] == o for r in rows) for o in OUTCOMES},
+    summary = {"episodes": len(rows), "sr": m["sr"],
+               "outcomes": {o: sum(r["end"] == o for r in rows) for o in OUTCOMES},
                "crash_speed_mean": round(float(np.mean([r["end_speed"] for r in crashes])), 2) if crashes else None,
                "success_mean_speed": round(float(np.mean([r["mean_speed"] for r in rows if r["end"] == "success"])),
                                            2) if m["sr"] else None,

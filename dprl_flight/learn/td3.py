@@ -3,7 +3,8 @@
 The actor maps the noisy observation (depth, state) to an action; the twin critics score (critic inputs, action)
 where the critic inputs depend on `train.privileged` (the registry critic_modes.CRITIC_MODES): in `clean` mode the
 critic sees only the noise-free depth and state, so value estimates are not corrupted by the sensor noise the actor
-must live with. Everything else is Fujimoto et al.'s TD3: clipped double Q, delayed policy updates, target policy smoothing.
+must live with. Everything else is Fujimoto et al.'s TD3: clipped double Q, delayed policy updates, target policy
+smoothing.
 
 Actions inside the learner are normalised to [-1, 1] (the actor's tanh output); the env gets them mapped onto the
 action ranges (ActionScale). BatchNorm: the online networks train in train mode; target networks always run in eval
