@@ -515,6 +515,10 @@ class FlightLogWriter:
         self.close()
 
     @property
+    def _name(self) -> str:  # for messages: the file, or the live view a writer without one feeds
+        return str(self.path) if self.path is not None else "live view"
+
+    @property
     def closed(self) -> bool:
         return self._closed
 
@@ -573,7 +577,7 @@ class FlightLogWriter:
 
     def _check_open(self) -> None:
         if self._closed:
-            raise ValueError(f"{self.path}: the flight log is closed")
+            raise ValueError(f"{self._name}: the flight log is closed")
 
     def _write_proto(self, topic: str, t: int, message: Any) -> None:
         self._emit(self._channel_proto(topic, message), topic, t, message.SerializeToString())
@@ -631,7 +635,7 @@ class FlightLogWriter:
         with self._lock:
             self._check_open()
             if self._camera is not None:
-                raise RuntimeError(f"{self.path}: camera() was already called for this log")
+                raise RuntimeError(f"{self._name}: camera() was already called for this log")
             self._camera = camera
             self._timestamp(tf, t)
             self._write_proto(TOPICS["tf_static"], t, tf)
@@ -762,7 +766,7 @@ class FlightLogWriter:
         with self._lock:
             self._check_open()
             if self._obstacles_written:
-                raise RuntimeError(f"{self.path}: obstacles() was already called for this log")
+                raise RuntimeError(f"{self._name}: obstacles() was already called for this log")
             self._write_proto(TOPICS["obstacles"], t, SceneUpdate(entities=entities))
             self._obstacles_written = True
             if explicit_goal is not None and self._goal is None:
