@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -76,6 +77,19 @@ def run_demo(out: Path, config: str | None = None, overrides=(), seed: int = 0, 
     return summary
 
 
+def smoke_trainer(cfg, run_dir: Path):
+    """The demo's training: a killed demo continues its run; a run an older version left, which this config cannot
+    continue (its dynamics or camera changed since), is replaced by a new one, said in one line."""
+    from dprl_flight.learn.trainer import CheckpointError, Trainer
+
+    try:
+        return Trainer(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists(), progress=False)
+    except CheckpointError as exc:
+        print(f"demo: {exc}; training a new one", flush=True)
+        shutil.rmtree(run_dir)
+        return Trainer(cfg, run_dir, progress=False)
+
+
 def run_pipeline(out: Path, seed: int = 0, fly_time: float = 20.0) -> dict:
     """Steps 2-5: smoke training, export, SITL flight over MAVLink, replay. Returns a summary dict."""
     import socket
@@ -84,14 +98,13 @@ def run_pipeline(out: Path, seed: int = 0, fly_time: float = 20.0) -> dict:
     from dprl_flight.flightlog.reader import read_flight_log
     from dprl_flight.flightlog.replay import flight_metrics, rerun_policy
     from dprl_flight.learn.presets import preset_overrides
-    from dprl_flight.learn.trainer import Trainer
     from dprl_flight.policy.export import actor_from_checkpoint, export_onnx
     from dprl_flight.policy.runtime import PolicyRuntime, policy_path
 
     run_dir = out / "smoke-run"
     print(f"demo: 2/5 training the smoke preset into {run_dir} ...", flush=True)
     cfg = load_config(None, [f"seed={seed}"], base_overrides=preset_overrides("smoke"))
-    train = Trainer(cfg, run_dir, resume=(run_dir / "checkpoint.pt").exists(), progress=False).run()
+    train = smoke_trainer(cfg, run_dir).run()
     print("demo: 3/5 exporting the actor to ONNX ...", flush=True)
     actor, acfg, run_id = actor_from_checkpoint(run_dir / "checkpoint.pt")
     report = export_onnx(actor, acfg, out / "actor.onnx", run_id=run_id)
