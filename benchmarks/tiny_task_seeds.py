@@ -46,6 +46,7 @@ LEARNERS = {
     "actor-ln": ["train.actor_norm=layer"],
     "batch256": ["train.batch_size=256"],
     "droq": ["train.critic_layer_norm=true", "train.critic_dropout=0.01", "train.updates_per_step=4"],
+    "ln-both": ["train.critic_layer_norm=true", "train.actor_norm=layer"],
 }
 
 
