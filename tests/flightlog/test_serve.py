@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import re
 import struct
 import threading
 import time
@@ -48,10 +49,10 @@ class FoxgloveClient:
     def close(self) -> None:
         self._stack.close()
 
-    def subscribe(self, channel_ids) -> None:
+    def subscribe(self, channel_ids, again: bool = False) -> None:
         subs = []
         for c in channel_ids:
-            if c in self.subscriptions.values():
+            if c in self.subscriptions.values() and not again:
                 continue
             sid = len(self.subscriptions) + 1
             self.subscriptions[sid] = c
@@ -78,6 +79,13 @@ class FoxgloveClient:
                     self.channels.update({ch["id"]: ch for ch in msg["channels"]})
                     if subscribe_all:
                         self.subscribe(new)
+                elif msg.get("op") == "status":
+                    # foxglove-sdk 0.30 can refuse a subscription sent right after an advertisement while it is
+                    # still registering the channel ("Unknown channel ID: N"; dprl_flight/flightlog/live.py): again
+                    m = re.search(r"[Uu]nknown channel(?: ID)?:? (\d+)", str(msg.get("message", "")))
+                    if m and int(m.group(1)) in self.channels:
+                        time.sleep(0.05)
+                        self.subscribe([int(m.group(1))], again=True)
             elif frame[0] == 0x01:
                 sid, t = struct.unpack_from("<IQ", frame, 1)
                 self.messages.append((self.channels[self.subscriptions[sid]]["topic"], t, bytes(frame[13:])))
