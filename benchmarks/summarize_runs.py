@@ -6,7 +6,10 @@
 A run folder with seed*/ subfolders is summarised per seed and as the mean over seeds. "Time to target" is the
 first evaluation whose held-out SR reaches the target: its env steps and its wall-clock (training + evaluation time,
 as the trainer records it). "Picked on train" is the evaluation with the best training-world SR and the held-out SR
-there: the checkpoint one would keep without peeking at the held-out worlds. "From step" is the late-run steadiness:
+there: the checkpoint one would keep without peeking at the held-out worlds. "Selected" replays best.pt's own rule
+(dprl_flight.learn.trainer.selection_candidate: the actor or the averaged actor, whichever scored the better
+training-world SR, over all evaluations) and gives the held-out SR of the actor it picks: the policy a run hands
+over, against the final averaged actor's `final_sr` under `--averaged`. "From step" is the late-run steadiness:
 the mean held-out SR over the evaluations from that step on, and the mean change between consecutive ones.
 `--averaged` reads the averaged actor's columns (ema_*, runs with train.actor_ema) instead of the actor's.
 `--pool NAME` adds an entry NAME with the means over every seed of all the given folders (one experiment's seeds
@@ -20,6 +23,8 @@ import csv
 import json
 import sys
 from pathlib import Path
+
+from dprl_flight.learn.trainer import beats_selection, selection_candidate
 
 
 def _rows(path: Path) -> list[dict]:
@@ -64,7 +69,23 @@ def summarize_seed(path: Path, target: float, at_steps: list[int], from_step: in
         out.update({"picked_on_train_step": int(pick["step"]),
                     "picked_on_train_train_sr": round(pick[f"{train}_sr"], 3),
                     "picked_on_train_heldout_sr": round(pick[sr], 3)})
+    out.update(replay_selection(rows))
     return out
+
+
+def replay_selection(rows: list[dict]) -> dict:
+    """best.pt's selection replayed over an eval.csv's rows, and the held-out figures of the actor it picks."""
+    best, at = None, None
+    for r in rows:
+        candidate = selection_candidate(r)
+        if candidate is not None and beats_selection(candidate, best):
+            best, at = candidate, r
+    if best is None:
+        return {}
+    prefix = "ema_" if best["actor"] == "averaged" else ""
+    return {"selected_step": best["step"], "selected_actor": best["actor"], "selected_on": best["on"],
+            "selected_heldout_sr": round(at[f"{prefix}heldout_sr"], 3),
+            "selected_heldout_asse": round(at[f"{prefix}heldout_asse"], 1)}
 
 
 def _average(values: list) -> float | None:
@@ -78,6 +99,7 @@ def _means(per: list[dict], args) -> dict:
     return {"seeds": per, "mean_final_sr": mean("final_sr"), "mean_final_train_sr": mean("final_train_sr"),
             "mean_best_sr": mean("best_sr"), "mean_sr_at_steps": at_mean,
             "mean_picked_on_train_heldout_sr": mean("picked_on_train_heldout_sr"),
+            "mean_selected_heldout_sr": mean("selected_heldout_sr"),
             "mean_sr_from_step": mean("mean_sr_from_step"),
             "seeds_reaching_target": sum(s[f"first_step_sr_ge_{args.target}"] is not None for s in per)}
 

@@ -183,6 +183,40 @@ class Hook:
 _LEGACY_COUNTERS = {"progress": "next_log", "eval": "next_eval", "checkpoint": "next_ckpt"}
 
 
+def selection_candidate(row: dict) -> dict | None:
+    """The better of an evaluation's actors (the actor, or with train.actor_ema the averaged actor) by SR, then AER,
+    as best.pt's {"step", "sr", "aer", "on", "actor"}; None when neither was scored. Chosen on the training world
+    where it is evaluated, so that the held-out SR of the selected actor stays an unbiased figure (the held-out
+    worlds are the test set); on the held-out worlds otherwise. This is the policy a run hands over
+    (dprl-export onnx RUN_FOLDER): a late decline of the final actors does not reach it. benchmarks/summarize_runs.py
+    replays the same rule on an eval.csv."""
+    which = "train" if "train_sr" in row else "heldout"
+    candidates = []
+    for actor, prefix in (("actor", ""), ("averaged", "ema_")):
+        sr, aer = row.get(f"{prefix}{which}_sr"), row.get(f"{prefix}{which}_aer")
+        if not _finite(sr):
+            continue
+        candidates.append({"step": int(row.get("step", 0)), "sr": sr, "aer": aer if _finite(aer) else None,
+                           "on": which, "actor": actor})
+    return max(candidates, key=_selection_key) if candidates else None
+
+
+def beats_selection(candidate: dict, best: dict | None) -> bool:
+    """Whether `candidate` replaces the selection `best` (strictly better; a change of world always replaces)."""
+    return best is None or best["on"] != candidate["on"] or _selection_key(candidate) > _selection_key(best)
+
+
+def _selection_key(b: dict) -> tuple[float, float]:
+    return b["sr"], -math.inf if b["aer"] is None else b["aer"]
+
+
+def _finite(x) -> bool:
+    try:
+        return x is not None and math.isfinite(x)
+    except TypeError:
+        return False
+
+
 class Trainer:
     """`Trainer(cfg, out).run()` trains to `train.total_steps`; `resume=True` continues from out/checkpoint.pt."""
 
@@ -269,24 +303,12 @@ class Trainer:
         return path
 
     def _keep_if_best(self, row: dict) -> None:
-        """best.pt <- this state when one of its actors (the actor, or with train.actor_ema the averaged actor)
-        beats the best evaluation so far (SR, then AER); `best["actor"]` says which. Chosen on the training world
-        where it is evaluated, so that the held-out SR of the selected actor stays an unbiased figure (the held-out
-        worlds are the test set); on the held-out worlds otherwise. This is the policy a run hands over
-        (dprl-export onnx RUN_FOLDER): a late decline of the final actors does not reach it."""
-        which = "train" if "train_sr" in row else "heldout"
-        key = lambda b: (b["sr"], -math.inf if b["aer"] is None else b["aer"])
-        candidates = []
-        for actor, prefix in (("actor", ""), ("averaged", "ema_")):
-            sr, aer = row.get(f"{prefix}{which}_sr"), row.get(f"{prefix}{which}_aer")
-            if sr is None or not math.isfinite(sr):
-                continue
-            aer = aer if aer is not None and math.isfinite(aer) else None
-            candidates.append({"step": self.env_steps, "sr": sr, "aer": aer, "on": which, "actor": actor})
-        if not candidates:
+        """best.pt <- this state when one of its actors beats the best evaluation so far (`selection_candidate`)."""
+        candidate = selection_candidate(row)
+        if candidate is None:
             return
-        candidate = max(candidates, key=key)
-        if self.best is None or self.best["on"] != which or key(candidate) > key(self.best):
+        candidate["step"] = self.env_steps
+        if beats_selection(candidate, self.best):
             self.best = candidate
             self.save_checkpoint(self.out / "best.pt")
 

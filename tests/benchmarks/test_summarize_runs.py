@@ -52,6 +52,12 @@ def test_actor_and_averaged_actor_figures(tmp_path, capsys):
     assert averaged["mean_sr_from_step"] == pytest.approx(0.80, abs=1e-3)
     assert averaged["picked_on_train_step"] == 60000 and averaged["picked_on_train_heldout_sr"] == 0.70
 
+    # best.pt's rule, whichever columns are summarised: the better actor on the training world per evaluation, kept
+    # until strictly beaten: averaged 0.90 at 60 k, then the actor's 0.95 (AER 75) at 100 k, not its 0.95 (70) later
+    for figures in (actor, averaged):
+        assert (figures["selected_step"], figures["selected_actor"], figures["selected_on"]) == (100000, "actor", "train")
+        assert figures["selected_heldout_sr"] == 0.70
+
 
 def test_averaged_on_a_run_without_one_names_the_file(tmp_path):
     _write(tmp_path / "plain", with_ema=False)
