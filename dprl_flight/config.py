@@ -421,6 +421,12 @@ class TrainConfig:
     """Episodes per evaluation (spread over the held-out worlds)."""
     eval_worlds: int = 10
     """Held-out evaluation layouts (generator `world_generator`, seeds never used for training)."""
+    eval_validation_worlds: int = 0
+    """Validation layouts (generator `world_generator`, seeds apart from the training and held-out ones), scored
+    like the held-out worlds (eval.csv columns validation_*); 0: none. With them best.pt is selected on them instead
+    of on the training world: one layout the policy trained in is a noisy, optimistic proxy of the held-out SR
+    (replayed over 8 `fast` seeds, the training-world selection scored 1.5 points under the final averaged actor,
+    docs/results.md), while fresh layouts from the same generator estimate it without touching the test set."""
     eval_train_world: bool = True
     """Also evaluate in env 0's training layout (the paper's 'training world' figure)."""
     checkpoint_interval: int = 10_000
@@ -726,6 +732,8 @@ def _check_values(cfg: Config) -> None:
         need(getattr(t, key) >= 1, f"train.{key}", "must be >= 1")
     need(t.learning_starts >= 0 and t.eval_worlds >= 0 and t.torch_threads >= 0, "train.learning_starts/eval_worlds",
          "must be >= 0")
+    for key in ("eval_worlds", "eval_validation_worlds"):  # held-out seeds start 1000, validation 2000 after env 0's
+        need(0 <= getattr(t, key) <= 1000, f"train.{key}", "must be in [0, 1000]")
     need(t.buffer_size >= 2 * t.num_envs, "train.buffer_size", f"must be at least 2 * num_envs = {2 * t.num_envs}")
     need(t.bf16 is True or t.bf16 is False or t.bf16 == "auto", "train.bf16",
          f'must be "auto", true or false, got {t.bf16!r}')

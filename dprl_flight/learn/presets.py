@@ -4,9 +4,10 @@
 from __future__ import annotations
 
 # what `fast` and its control share (they must differ only in what the critic sees). The averaged actor
-# (actor_ema) only ever runs in evaluations: training is bit-identical with or without it.
+# (actor_ema) and the validation worlds only ever run in evaluations: training is bit-identical with or without them.
 _FAST = ["camera.width=50", "camera.height=40", "train.num_envs=8", "train.updates_per_step=2", "train.n_step=3",
-         "train.total_steps=150000", "train.eval_interval=10000", "train.eval_episodes=100", "train.actor_ema=0.001"]
+         "train.total_steps=150000", "train.eval_interval=10000", "train.eval_episodes=100", "train.actor_ema=0.001",
+         "train.eval_validation_worlds=10"]
 
 # OAK-D Pro W stereo (75 mm baseline, 0.08 px subpixel sigma, 1/8 px steps, 95 px search at its 1280 px capture),
 # expressed at the paper camera's 320 px capture (every disparity quantity scales with the focal length: / 4), so that

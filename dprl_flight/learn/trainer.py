@@ -8,8 +8,8 @@ A run folder holds:
     tb/                the same scalars for TensorBoard
     checkpoint.pt      written atomically every `checkpoint_interval` env steps, at the end, and on SIGINT/SIGTERM
     best.pt            the checkpoint at the evaluation where the actor or the averaged actor scored the best
-                       training-world SR so far (held-out SR when the training world is not evaluated; ties: the
-                       higher AER); summary.json's "best" says which actor and when. TD3's deterministic SR swings
+                       validation SR so far (train.eval_validation_worlds; without them the training-world SR, and
+                       the held-out SR when neither is evaluated; ties: the higher AER); summary.json's "best" says which actor and when. TD3's deterministic SR swings
                        between evaluations and can decline late in a run, so this selection, made without the
                        held-out worlds, is the policy the run hands over: dprl-export onnx RUN_FOLDER
     buffer.npz         the replay buffer, only with train.save_buffer (otherwise a resumed run refills it with
@@ -68,10 +68,11 @@ def eval_config(cfg: Config) -> Config:
 
 def eval_worlds(cfg: Config) -> dict[str, list]:
     """Held-out layouts (seeds never used for training, from `world_generator` and `world` even when training mixes
-    train.world_variants) and, optionally, env 0's training layout."""
+    train.world_variants), optionally validation layouts (the same generator, other seeds) and env 0's training
+    layout."""
     t = cfg.train
-    sets = {"heldout": generate_worlds(t.world_generator, [t.world_seed + 1000 + i for i in range(t.eval_worlds)],
-                                       cfg.world)}
+    fresh = lambda first, n: generate_worlds(t.world_generator, [t.world_seed + first + i for i in range(n)], cfg.world)
+    sets = {"heldout": fresh(1000, t.eval_worlds), "validation": fresh(2000, t.eval_validation_worlds)}
     if t.eval_train_world:
         # copies of env 0's layout, so that its episodes run in parallel (each copy draws its own goals)
         train0 = training_worlds(dataclasses.replace(cfg, train=dataclasses.replace(t, num_envs=1)))
@@ -185,12 +186,13 @@ _LEGACY_COUNTERS = {"progress": "next_log", "eval": "next_eval", "checkpoint": "
 
 def selection_candidate(row: dict) -> dict | None:
     """The better of an evaluation's actors (the actor, or with train.actor_ema the averaged actor) by SR, then AER,
-    as best.pt's {"step", "sr", "aer", "on", "actor"}; None when neither was scored. Chosen on the training world
-    where it is evaluated, so that the held-out SR of the selected actor stays an unbiased figure (the held-out
-    worlds are the test set); on the held-out worlds otherwise. This is the policy a run hands over
+    as best.pt's {"step", "sr", "aer", "on", "actor"}; None when neither was scored. Chosen on the validation
+    worlds (train.eval_validation_worlds) or else the training world where they are evaluated, so that the held-out
+    SR of the selected actor stays an unbiased figure (the held-out worlds are the test set); on the held-out worlds
+    otherwise. This is the policy a run hands over
     (dprl-export onnx RUN_FOLDER): a late decline of the final actors does not reach it. benchmarks/summarize_runs.py
     replays the same rule on an eval.csv."""
-    which = "train" if "train_sr" in row else "heldout"
+    which = "validation" if "validation_sr" in row else "train" if "train_sr" in row else "heldout"
     candidates = []
     for actor, prefix in (("actor", ""), ("averaged", "ema_")):
         sr, aer = row.get(f"{prefix}{which}_sr"), row.get(f"{prefix}{which}_aer")
@@ -466,12 +468,13 @@ class Trainer:
 
 def _eval_line(row: dict) -> str:
     parts = [f"eval @ {row['step']} steps ({row['wall_s']} s)"]
-    for name in ("heldout", "train"):
+    for name in ("heldout", "validation", "train"):
         if f"{name}_sr" in row:
             parts.append(f"{name}: SR {row[f'{name}_sr']:.1%} ASSE {row[f'{name}_asse']:.0f} "
                          f"AER {row[f'{name}_aer']:.1f} clearance {row.get(f'{name}_clearance', float('nan')):.2f} m "
                          f"({row[f'{name}_episodes']} ep)")
-    averaged = [f"{name} SR {row[f'ema_{name}_sr']:.1%}" for name in ("heldout", "train") if f"ema_{name}_sr" in row]
+    averaged = [f"{name} SR {row[f'ema_{name}_sr']:.1%}" for name in ("heldout", "validation", "train")
+                if f"ema_{name}_sr" in row]
     if averaged:
         parts.append("averaged actor: " + ", ".join(averaged))
     return " | ".join(parts)

@@ -275,6 +275,53 @@ def test_the_selected_policy_is_the_better_of_actor_and_averaged_actor_on_the_tr
     assert policy.kind == "checkpoint" and policy.name == "run-selected"
 
 
+def test_validation_worlds_are_fresh_layouts_and_take_over_the_selection(tmp_path):
+    """train.eval_validation_worlds: layouts of the held-out generator that neither training nor the held-out test
+    set uses, and where they are scored, best.pt is chosen on them; the training world and held-out SR play no part."""
+    from dprl_flight.learn.collectors import training_worlds
+    from dprl_flight.learn.trainer import eval_worlds
+
+    cfg = tiny_config("world.num_obstacles=30", "train.eval_worlds=3", "train.eval_validation_worlds=2",
+                      "train.eval_train_world=true")
+    sets = eval_worlds(cfg)
+    assert [len(sets[k]) for k in ("heldout", "validation")] == [3, 2]
+    layout = lambda w: w.cylinders.tobytes()
+    seen = {layout(w) for w in training_worlds(cfg)} | {layout(w) for w in sets["heldout"]}
+    assert not {layout(w) for w in sets["validation"]} & seen
+    assert "validation" not in eval_worlds(tiny_config("train.eval_validation_worlds=0"))
+
+    out = tmp_path / "run"
+    tr = Trainer(tiny_config(*SHORT, "train.actor_ema=0.01", "train.eval_validation_worlds=2"), out, progress=False)
+    tr._eval_worlds = eval_worlds(tr.cfg)
+    row = tr.evaluate()  # both actors scored on the validation worlds too, with the held-out protocol
+    assert row["validation_episodes"] == row["ema_validation_episodes"] == row["heldout_episodes"] == 4
+    tr.env_steps = 100
+    tr._keep_if_best({"validation_sr": 0.6, "validation_aer": 1.0, "ema_validation_sr": 0.5, "train_sr": 1.0,
+                      "ema_train_sr": 1.0, "heldout_sr": 1.0})
+    assert tr.best == {"step": 100, "sr": 0.6, "aer": 1.0, "on": "validation", "actor": "actor"}
+    tr.env_steps = 200
+    tr._keep_if_best({"validation_sr": 0.5, "ema_validation_sr": 0.7, "ema_validation_aer": 3.0, "train_sr": 0.0})
+    assert tr.best == {"step": 200, "sr": 0.7, "aer": 3.0, "on": "validation", "actor": "averaged"}
+    with pytest.raises(ConfigError, match="train.eval_validation_worlds"):
+        tiny_config("train.eval_validation_worlds=1001")
+
+
+def test_what_only_evaluations_see_leaves_the_training_unchanged(tmp_path):
+    """The averaged actor and the validation worlds (the `fast` presets' evaluation-only options) do not touch the
+    training: the same seed trains the same actor with or without them. (Both after a first run: inside one process
+    the first run's numbers depend on how torch's thread pool was started, see the bit-for-bit test above.)"""
+    base = ("train.eval_episodes=4", "train.total_steps=800", "train.eval_interval=400")
+    Trainer(tiny_config("train.total_steps=440"), tmp_path / "warm-up", progress=False).run()
+    plain = Trainer(tiny_config(*base), tmp_path / "plain", progress=False)
+    plain.run()
+    scored = Trainer(tiny_config(*base, "train.actor_ema=0.01", "train.eval_validation_worlds=2"), tmp_path / "scored",
+                     progress=False)
+    scored.run()
+    assert "validation_sr" in _rows(tmp_path / "scored" / "eval.csv")[-1]
+    for name, w in plain.agent.actor.state_dict().items():
+        assert torch.equal(w, scored.agent.actor.state_dict()[name]), name
+
+
 def test_export_of_a_run_folder_takes_its_selected_policy(tmp_path, capsys):
     from dprl_flight.cli.export import main as export_main
 
