@@ -18,8 +18,9 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python -m dprl_flight.cli.demo --out logs/demo
 
+# two workers: the real-time flights on one (tests/conftest.py groups them), the CPU-bound tests on the other
 test: $(STAMP)
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2 --dist loadgroup
 
 bench: $(STAMP)
 	$(BIN)/dprl-sim bench --envs 64 --steps 1000
