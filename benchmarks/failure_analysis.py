@@ -10,7 +10,11 @@ the paper's rules in a square), each cell against the paper-generator baseline w
     PYTHONPATH=. .venv/bin/python benchmarks/failure_analysis.py --policy pretrained --out docs/results/failures
     PYTHONPATH=. .venv/bin/python benchmarks/failure_analysis.py --policy runs/x/checkpoint.pt --averaged --out /tmp/f
 
-Writes failures.json (per-episode rows and the tables), generalisation.json and failures.png.
+Writes failures.json (per-episode rows and the tables), generalisation.json and failures.png. `--compare` draws
+the generalisation cells of earlier outputs side by side (generalisation_compare.png) and prints them as a table:
+
+    PYTHONPATH=. .venv/bin/python benchmarks/failure_analysis.py --compare fast=docs/results/failures/fast-seed0 \
+        fast-mix=docs/results/failures/fast-mix-seed0 --out docs/results/failures
 """
 
 from __future__ import annotations
@@ -153,6 +157,45 @@ def figure(rows: list[dict], gen: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def compare(entries: list[str], out: Path) -> None:
+    """Grouped bars (SR and 95 % interval per generalisation cell) of several outputs, NAME=DIR each, and a table."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = []
+    for entry in entries:
+        name, sep, folder = entry.partition("=")
+        path = Path(folder) / "generalisation.json"
+        if not sep or not path.is_file():
+            raise SystemExit(f"failure_analysis: --compare {entry}: expected NAME=DIR with DIR/generalisation.json")
+        runs.append((name, json.loads(path.read_text())["cells"]))
+    cells = [c["cell"] for c in runs[0][1]]
+    if any([c["cell"] for c in r] != cells for _, r in runs):
+        raise SystemExit("failure_analysis: --compare: the outputs do not have the same cells")
+    fig, ax = plt.subplots(figsize=(11, 4.5))
+    width = 0.8 / len(runs)
+    x = np.arange(len(cells))
+    for k, (name, rs) in enumerate(runs):
+        sr = np.array([c["sr"] for c in rs]) * 100
+        lo, hi = (np.array([c["sr_95"][i] for c in rs]) * 100 for i in (0, 1))
+        ax.bar(x + (k - (len(runs) - 1) / 2) * width, sr, width, yerr=[sr - lo, hi - sr], capsize=3, label=name)
+    ax.set_xticks(x, [c.replace(" (", "\n(") for c in cells], rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("SR % (95 % interval)")
+    ax.set_ylim(0, 100)
+    ax.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(runs), frameon=False)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    out.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out / "generalisation_compare.png", dpi=110)
+    plt.close(fig)
+    print("| worlds | " + " | ".join(name for name, _ in runs) + " |")
+    print("|---|" + "---|" * len(runs))
+    for i, cell in enumerate(cells):
+        print(f"| {cell} | " + " | ".join(f"{r[i]['sr']:.0%}" for _, r in runs) + " |")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default="pretrained", help="as for dprl-eval (default: the shipped policy)")
@@ -163,7 +206,10 @@ def main() -> None:
     p.add_argument("--corridor", type=float, default=1.0, help="margin around the straight line (m)")
     p.add_argument("--seed", type=int, default=12345)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--compare", nargs="+", metavar="NAME=DIR", help="draw earlier outputs' cells side by side")
     args = p.parse_args()
+    if args.compare:
+        return compare(args.compare, args.out)
     args.out.mkdir(parents=True, exist_ok=True)
     policy, bind = load_policy(args.policy, averaged=args.averaged)
     cfg = policy.cfg
