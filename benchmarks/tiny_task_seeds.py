@@ -47,6 +47,11 @@ LEARNERS = {
     "batch256": ["train.batch_size=256"],
     "droq": ["train.critic_layer_norm=true", "train.critic_dropout=0.01", "train.updates_per_step=4"],
     "ln-both": ["train.critic_layer_norm=true", "train.actor_norm=layer"],
+    # more exploration: the failing seeds' small Q and TD error say they have not yet found the goal's reward
+    "noise-0.2": ["train.exploration_noise=0.2"],
+    "noise-0.3": ["train.exploration_noise=0.3"],
+    "noise-0.5": ["train.exploration_noise=0.5"],
+    "ln-noise-0.3": ["train.critic_layer_norm=true", "train.actor_norm=layer", "train.exploration_noise=0.3"],
 }
 
 
