@@ -47,8 +47,9 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
                  "noisy depth + noisy state, d_o from the noisy depth; otherwise exactly `fast-dprl`",
                  ["train.privileged=none", "reward.obstacle_distance_source=depth", *_FAST]),
     "fast-mix": ("`fast` trained on a mix of layouts for worlds beyond the paper's generator (seed 0: the densest "
-                 "mixed worlds 67 -> 85 %, docs/results.md): of the 8 envs, 4 paper forests and 4 random-generator worlds of 100-130 obstacles, "
-                 "radii 1-4 m, heights 3-15 m; evaluated on the paper generator's held-out worlds as every run",
+                 "mixed worlds 67 -> 85 %, docs/results.md): of the 8 envs, 4 paper forests and 4 random-generator "
+                 "worlds of 100-130 obstacles, radii 1-4 m, heights 3-15 m; evaluated on the paper generator's "
+                 "held-out worlds as every run",
                  ["train.privileged=compact", *_FAST,
                   'train.world_variants=["paper", "random; num_obstacles=100; radius=[1.0, 4.0]", "paper", '
                   '"random; num_obstacles=130", "paper", "random; height=[3.0, 15.0]; num_obstacles=100", "paper", '

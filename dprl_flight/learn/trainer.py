@@ -9,9 +9,10 @@ A run folder holds:
     checkpoint.pt      written atomically every `checkpoint_interval` env steps, at the end, and on SIGINT/SIGTERM
     best.pt            the checkpoint at the evaluation where the actor or the averaged actor scored the best
                        validation SR so far (train.eval_validation_worlds; without them the training-world SR, and
-                       the held-out SR when neither is evaluated; ties: the higher AER); summary.json's "best" says which actor and when. TD3's deterministic SR swings
-                       between evaluations and can decline late in a run, so this selection, made without the
-                       held-out worlds, is the policy the run hands over: dprl-export onnx RUN_FOLDER
+                       the held-out SR when neither is evaluated; ties: the higher AER); summary.json's "best" says
+                       which actor and when. TD3's deterministic SR swings between evaluations and can decline late
+                       in a run, so this selection, made without the held-out worlds, is the policy the run hands
+                       over: dprl-export onnx RUN_FOLDER
     buffer.npz         the replay buffer, only with train.save_buffer (otherwise a resumed run refills it with
                        `learning_starts` transitions from the current policy before updating again)
     summary.json       final figures
@@ -189,9 +190,8 @@ def selection_candidate(row: dict) -> dict | None:
     as best.pt's {"step", "sr", "aer", "on", "actor"}; None when neither was scored. Chosen on the validation
     worlds (train.eval_validation_worlds) or else the training world where they are evaluated, so that the held-out
     SR of the selected actor stays an unbiased figure (the held-out worlds are the test set); on the held-out worlds
-    otherwise. This is the policy a run hands over
-    (dprl-export onnx RUN_FOLDER): a late decline of the final actors does not reach it. benchmarks/summarize_runs.py
-    replays the same rule on an eval.csv."""
+    otherwise. This is the policy a run hands over (dprl-export onnx RUN_FOLDER): a late decline of the final actors
+    does not reach it. benchmarks/summarize_runs.py replays the same rule on an eval.csv."""
     which = "validation" if "validation_sr" in row else "train" if "train_sr" in row else "heldout"
     candidates = []
     for actor, prefix in (("actor", ""), ("averaged", "ema_")):

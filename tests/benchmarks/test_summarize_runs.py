@@ -55,7 +55,8 @@ def test_actor_and_averaged_actor_figures(tmp_path, capsys):
     # best.pt's rule, whichever columns are summarised: the better actor on the training world per evaluation, kept
     # until strictly beaten: averaged 0.90 at 60 k, then the actor's 0.95 (AER 75) at 100 k, not its 0.95 (70) later
     for figures in (actor, averaged):
-        assert (figures["selected_step"], figures["selected_actor"], figures["selected_on"]) == (100000, "actor", "train")
+        selected = (figures["selected_step"], figures["selected_actor"], figures["selected_on"])
+        assert selected == (100000, "actor", "train")
         assert figures["selected_heldout_sr"] == 0.70
 
 
