@@ -142,7 +142,8 @@ class TD3:
         frozen = [self.actor_target, self.critic_target] + ([self.actor_ema] if self.actor_ema is not None else [])
         for p in (p for net in frozen for p in net.parameters()):
             p.requires_grad_(False)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=t.learning_rate)
+        self._actor_params = list(self.actor.parameters())
+        self.actor_opt = torch.optim.Adam(self._actor_params, lr=t.learning_rate)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=t.learning_rate)
         self.updates = 0
         self.critic_fields = CRITIC_MODES[self.mode].inputs
@@ -213,12 +214,7 @@ class TD3:
         out = {"critic_loss": critic_loss.item(), "q": q1.detach().float().mean().item()}
 
         if self.updates % t.policy_delay == 0:
-            with self._autocast():
-                pi = self.actor.normalized(*actor_in(obs))
-                actor_loss = -self.critic.q1(critic_in(obs), pi.float()).float().mean()
-            self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            self.actor_opt.step()
+            actor_loss = self.actor_step(actor_in(obs), critic_in(obs))
             soft_update(self.actor_target, self.actor, t.tau)
             soft_update(self.critic_target, self.critic, t.tau)
             if self.actor_ema is not None:
@@ -227,6 +223,29 @@ class TD3:
             out["actor_loss"] = actor_loss.item()
         self.last.update(out)
         return out
+
+    def actor_gradients(self, actor_in: tuple[torch.Tensor, torch.Tensor],
+                        critic_in: dict[str, torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor | None]]:
+        """TD3's actor loss -Q1(s, pi(s)) and its gradient for each actor parameter, nothing else.
+
+        autograd.grad on the actor's parameters (rather than loss.backward()) leaves out what the step does not
+        use: the critic's weight gradients and, for a CNN critic, the whole backward pass of its encoder, whose
+        input is the observation and not the action. Same gradients as loss.backward() gives the actor
+        (tests/learn/test_td3.py); `dprl-train bench` has the time saved."""
+        with self._autocast():
+            pi = self.actor.normalized(*actor_in)
+            actor_loss = -self.critic.q1(critic_in, pi.float()).float().mean()
+        grads = torch.autograd.grad(actor_loss, self._actor_params, allow_unused=True)
+        return actor_loss, list(grads)
+
+    def actor_step(self, actor_in: tuple[torch.Tensor, torch.Tensor],
+                   critic_in: dict[str, torch.Tensor]) -> torch.Tensor:
+        """One Adam step of the actor on its loss; returns the loss."""
+        actor_loss, grads = self.actor_gradients(actor_in, critic_in)
+        for p, g in zip(self._actor_params, grads):
+            p.grad = g
+        self.actor_opt.step()
+        return actor_loss
 
     # --------------------------------------------------------------------------------------- checkpoints
 

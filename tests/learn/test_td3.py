@@ -3,12 +3,14 @@ transitions do not bootstrap, and target networks stay in eval mode with copied 
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
 
 from dprl_flight.eval.metrics import evaluate_policy
-from dprl_flight.learn.td3 import TD3
+from dprl_flight.learn.td3 import TD3, to_tensors
 from dprl_flight.learn.trainer import Trainer, eval_seed, eval_worlds
 from tests.learn.conftest import hand_batch, tiny_config
 
@@ -387,3 +389,36 @@ def test_a_layer_norm_actor_behaves_alike_in_train_and_eval_mode():
         train_mode = actor.train().normalized(depth, state)
         alone = actor.eval().normalized(depth[:1], state[:1])
     torch.testing.assert_close(train_mode[:1], alone, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["clean", "compact"])
+def test_the_actor_step_takes_the_gradient_loss_backward_would_give_the_actor(mode):
+    """actor_gradients skips the critic's weight gradients and its encoder's backward pass; the actor's own
+    gradients must be those of the textbook -Q1(s, pi(s)).mean().backward(), and the critic must be left as it was
+    (weights, BatchNorm statistics and .grad)."""
+    cfg = tiny_config(f"train.privileged={mode}")
+    torch.manual_seed(0)
+    agent = TD3(cfg)
+    agent.update(hand_batch(cfg, n=16))  # one critic step, so the critic is not at its initialisation
+    batch = hand_batch(cfg, n=16)
+    obs = to_tensors(batch.obs, agent.device)
+    obs["depth"] = obs["depth"] + torch.rand_like(obs["depth"]) * 0.5  # not a constant image: BatchNorm has work
+    actor_in, critic_in = (obs["depth"], obs["state"]), {k: obs[k] for k in agent.critic_fields}
+
+    ref_actor, ref_critic = copy.deepcopy(agent.actor), copy.deepcopy(agent.critic)
+    ref_loss = -ref_critic.q1(critic_in, ref_actor.normalized(*actor_in)).mean()
+    ref_loss.backward()
+    critic_before = copy.deepcopy(agent.critic.state_dict())
+    critic_grads = [p.grad.clone() for p in agent.critic.parameters()]  # from the critic step
+
+    loss, grads = agent.actor_gradients(actor_in, critic_in)
+    assert loss.item() == pytest.approx(ref_loss.item(), rel=1e-6)
+    for (name, p), g in zip(ref_actor.named_parameters(), grads):
+        assert g is not None, name
+        torch.testing.assert_close(g, p.grad, rtol=1e-5, atol=1e-7, msg=name)
+    assert any(g.abs().sum() > 0 for g in grads)
+    for name, value in agent.critic.state_dict().items():
+        if not name.endswith("num_batches_tracked"):
+            torch.testing.assert_close(value, ref_critic.state_dict()[name], msg=name)  # same BatchNorm update
+            assert torch.equal(critic_before[name], value) or "running" in name, name
+    assert all(torch.equal(p.grad, g) for p, g in zip(agent.critic.parameters(), critic_grads))
