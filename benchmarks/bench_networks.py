@@ -63,10 +63,12 @@ def _autocast(bf16: bool):
 
 def bench_actor(warmup: int, iters: int) -> dict:
     out = {}
-    actor = Actor(ACTION_HIGH).train()  # the learner's forward passes run in train mode (BatchNorm batch stats)
+    # the learner's forward passes run in train mode (BatchNorm batch stats); the networks build in channels_last,
+    # so the NCHW figures convert a copy back
+    actor = Actor(ACTION_HIGH).train().to(memory_format=torch.contiguous_format)
     x = _inputs(BATCH)
     xc = _inputs(BATCH, channels_last=True)
-    actor_cl = Actor(ACTION_HIGH).train().to(memory_format=torch.channels_last)
+    actor_cl = Actor(ACTION_HIGH).train()
 
     def fwd(m, inp, bf16):
         def f():

@@ -31,6 +31,14 @@ def _cpu_model() -> str | None:
     return platform.processor() or None
 
 
+def machine_record() -> dict:
+    """What a timing was measured on: CPU, cores, platform, torch and its kernel path, native bf16 flags."""
+    flags = cpu_flags()
+    return {"cpu_count": os.cpu_count(), "cpu": _cpu_model(), "platform": platform.platform(),
+            "torch": torch.__version__, "aten_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "native_bf16_flags": None if flags is None else sorted(flags & {"amx_bf16", "avx512_bf16"})}
+
+
 def run_bench(cfg: Config, modes: list[str], batch_size: int, updates: int,
               precisions: tuple[str, ...] = ("fp32", "bf16")) -> dict:
     """updates_per_s[mode][precision]; with both precisions also `faster` (per mode) and `bf16_vs_fp32` (bf16
@@ -39,12 +47,8 @@ def run_bench(cfg: Config, modes: list[str], batch_size: int, updates: int,
     if unknown or not precisions:
         raise ValueError(f"precisions: {unknown or precisions} (choices: {', '.join(PRECISIONS)})")
     auto = resolve_precision("auto", cfg.train.device)
-    flags = cpu_flags()
     result = {"batch_size": batch_size, "precisions": list(precisions), "torch_threads": torch.get_num_threads(),
-              "image": f"{cfg.camera.width}x{cfg.camera.height}",
-              "machine": {"cpu_count": os.cpu_count(), "cpu": _cpu_model(), "platform": platform.platform(),
-                          "torch": torch.__version__, "aten_cpu_capability": torch.backends.cpu.get_cpu_capability(),
-                          "native_bf16_flags": None if flags is None else sorted(flags & {"amx_bf16", "avx512_bf16"})},
+              "image": f"{cfg.camera.width}x{cfg.camera.height}", "machine": machine_record(),
               "auto": auto.record(), "updates_per_s": {}}
     for mode in modes:
         c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, privileged=mode, batch_size=batch_size))

@@ -59,6 +59,11 @@ class DepthEncoder(nn.Module):
         self.features = nn.Sequential(*layers)
         self.pool = nn.AdaptiveAvgPool2d(1)
         self.out_dim = c_in
+        # channels_last weights make every layer run in NHWC: with so few channels the NCHW max-pool is ~6x slower.
+        # TD3 updates/s of the `fast` preset, compact / CNN critic: 1.50x / 1.33x in fp32 and 1.36x / 1.26x in
+        # bf16 on an AVX-512 AMD EPYC; 1.38x / 1.29x in fp32 on its AVX2 kernels (benchmarks/memory_format_ab.py,
+        # docs/results/memory_format_ab*.json). A 1-channel input image is both layouts at once: no conversion.
+        self.to(memory_format=torch.channels_last)
 
     def forward(self, depth: Tensor) -> Tensor:
         return torch.flatten(self.pool(self.features(depth)), 1)

@@ -133,9 +133,7 @@ class TD3:
                                  priv_dim=critic_vector_dim(cfg), shared_encoder=t.critic_shared_encoder,
                                  layer_norm=t.critic_layer_norm, dropout=t.critic_dropout)
         self.critic.to(self.device)
-        # The target actor only runs forward passes: in channels_last its convolutions and pools take mkldnn's
-        # vectorised path (about 2x faster here); the online actor stays NCHW, faster for forward+backward in bf16.
-        self.actor_target = copy.deepcopy(self.actor).eval().to(memory_format=torch.channels_last)
+        self.actor_target = copy.deepcopy(self.actor).eval()
         self.critic_target = copy.deepcopy(self.critic).eval()
         # the averaged actor only ever runs forward (evaluation), like the target actor
         self.actor_ema = copy.deepcopy(self.actor).eval() if t.actor_ema > 0 else None
@@ -199,8 +197,8 @@ class TD3:
 
         with torch.no_grad(), self._autocast():
             noise = (torch.randn_like(action) * t.target_noise).clamp(-t.target_noise_clip, t.target_noise_clip)
-            next_depth = next_obs["depth"].contiguous(memory_format=torch.channels_last)
-            next_action = (self.actor_target.normalized(next_depth, next_obs["state"]).float() + noise).clamp(-1, 1)
+            next_action = (self.actor_target.normalized(next_obs["depth"], next_obs["state"]).float()
+                           + noise).clamp(-1, 1)
             q1_t, q2_t = self.critic_target(critic_in(next_obs), next_action)
             target = reward + not_done * discount * torch.min(q1_t, q2_t).float()
 

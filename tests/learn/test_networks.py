@@ -414,3 +414,34 @@ def test_actor_exports_to_onnx_and_onnxruntime_matches(tmp_path):
         worst = max(worst, float(np.abs(out - ref).max()))
     assert worst < 1e-5
     print(f"onnxruntime vs torch max abs diff over 20 inputs: {worst:.2e}")
+
+
+def test_channels_last_weights_compute_what_nchw_weights_compute():
+    """The encoders build in channels_last (for speed, benchmarks/memory_format_ab.py); the layout must not change
+    the function: same actions and critic values, same gradients, and checkpoints load across the two layouts."""
+    torch.manual_seed(0)
+    actor = Actor(ACTION_HIGH).train()
+    assert actor.encoder.features[4].weight.is_contiguous(memory_format=torch.channels_last)
+    nchw = copy.deepcopy(actor).to(memory_format=torch.contiguous_format)
+    assert not nchw.encoder.features[4].weight.is_contiguous(memory_format=torch.channels_last)
+    x = _inputs(16)
+    for net in (actor, nchw):
+        net.zero_grad()
+        net.normalized(x["depth"], x["state"]).square().sum().backward()
+    torch.testing.assert_close(actor.normalized(x["depth"], x["state"]), nchw.normalized(x["depth"], x["state"]),
+                               rtol=1e-5, atol=1e-6)
+    for (name, p), q in zip(actor.named_parameters(), nchw.parameters()):
+        torch.testing.assert_close(p.grad, q.grad, rtol=1e-4, atol=1e-6, msg=name)
+
+    fresh = Actor(ACTION_HIGH).eval()
+    fresh.load_state_dict(nchw.state_dict())  # an NCHW checkpoint (older code) into a channels_last actor
+    assert fresh.encoder.features[4].weight.is_contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        torch.testing.assert_close(fresh(x["depth"], x["state"]), nchw.eval()(x["depth"], x["state"]),
+                                   rtol=1e-5, atol=1e-6)
+
+    critic = TwinCritic("clean").train()
+    critic_nchw = copy.deepcopy(critic).to(memory_format=torch.contiguous_format)
+    a = torch.rand(16, 4) * 2 - 1
+    for q_cl, q_nchw in zip(critic(x, a), critic_nchw(x, a)):
+        torch.testing.assert_close(q_cl, q_nchw, rtol=1e-5, atol=1e-6)
