@@ -34,7 +34,8 @@ examples:
 A run folder holds config.toml, progress.csv, eval.csv, tb/ (TensorBoard), checkpoint.pt and summary.json.
 Exit status: 0 finished, 2 user error (bad preset, flag, config, checkpoint, or a --ray-address nobody answers at),
 3 experience collection lost mid-run (a Ray head or worker died, async workers went silent) after writing a
-checkpoint (--resume continues), 130/143 interrupted by SIGINT/SIGTERM after writing a checkpoint.
+checkpoint (--resume continues), 130/143 interrupted by SIGINT/SIGTERM after writing a checkpoint (with --seeds,
+a signal to the launcher reaches every running seed).
 """
 
 
@@ -128,13 +129,42 @@ def _train_seeds(args, argv) -> int:
         cmd[out_i + 1] = str(args.out / f"seed{s}")
         cmds.append([sys.executable, "-m", "dprl_flight.cli.train", *cmd, "--seed", str(s)]
                     + (["--no-progress"] if args.parallel else []))
-    if args.parallel:
-        env = dict(os.environ, NUMBA_NUM_THREADS="1")
-        procs = [subprocess.Popen(c, env=env) for c in cmds]
-        codes = [p.wait() for p in procs]
-    else:
-        codes = [subprocess.call(c) for c in cmds]
-    return max(codes)
+    env = dict(os.environ, NUMBA_NUM_THREADS="1") if args.parallel else None
+    return _run_seed_processes(cmds, args.parallel, env)
+
+
+def _run_seed_processes(cmds: list[list[str]], parallel: bool, env: dict | None) -> int:
+    """Runs the per-seed trainings and passes a SIGINT / SIGTERM sent to this launcher on to every seed that is
+    running, as the signal each trainer stops on: it checkpoints and exits, and no seed is left training on its own
+    (a signal to the launcher alone used to leave them). After a signal no further seed starts. The exit code is the
+    highest of the seeds'."""
+    import signal
+
+    procs: list[subprocess.Popen] = []
+    stop: list[int] = []
+
+    def forward(signum, frame):
+        stop.append(signum)
+        for proc in procs:
+            if proc.poll() is None:
+                proc.send_signal(signum)
+
+    handled = (signal.SIGINT, signal.SIGTERM)
+    old = {s: signal.signal(s, forward) for s in handled}
+    try:
+        if parallel:
+            procs += [subprocess.Popen(c, env=env) for c in cmds]
+        for i, cmd in enumerate(cmds):
+            if not parallel:
+                if stop:
+                    break
+                procs.append(subprocess.Popen(cmd, env=env))
+            procs[i].wait()  # resumed after the handler runs (PEP 475)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    codes = [proc.returncode for proc in procs]
+    return max(codes) if not stop else max(codes + [128 + stop[0]])
 
 
 def bench_main(argv) -> int:

@@ -198,6 +198,51 @@ def test_sigterm_checkpoints_exits_143_and_resumes(tmp_path):
     assert summary2["updates"] >= summary["updates"]
 
 
+def _processes_naming(text: str) -> list[int]:
+    """pids of the processes whose command line contains `text` (Linux /proc)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text in (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                    pids.append(int(d.name))
+            except OSError:
+                continue
+    return pids
+
+
+def test_sigterm_to_the_seed_launcher_stops_every_parallel_seed_with_a_checkpoint(tmp_path):
+    """`dprl-train --seeds 0 1 --parallel` signalled alone (not its process group: a `kill PID`, a job scheduler):
+    each seed checkpoints and stops, the launcher exits 143, and no seed is left training on its own."""
+    out = tmp_path / "runs"
+    cmd = _cli(out, "train.total_steps=100000") + ["--seeds", "0", "1", "--parallel"]
+    log = (tmp_path / "train.log").open("w")
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.monotonic() + 120
+        progress = [out / f"seed{s}" / "progress.csv" for s in (0, 1)]
+        while time.monotonic() < deadline and proc.poll() is None:
+            if all(p.exists() and any(int(r["updates"] or 0) > 0 for r in _rows(p)) for p in progress):
+                break
+            time.sleep(0.5)
+        assert proc.poll() is None, (tmp_path / "train.log").read_text()
+        assert len(_processes_naming(str(out / "seed"))) == 2
+        proc.send_signal(signal.SIGTERM)
+        code = _wait(proc, 90)
+    finally:
+        for pid in _processes_naming(str(out)):  # whatever is left of this test's processes
+            os.kill(pid, signal.SIGKILL)
+        log.close()
+    text = (tmp_path / "train.log").read_text()
+    assert code == 143, text
+    assert _processes_naming(str(out)) == []
+    for s in (0, 1):
+        summary = json.loads((out / f"seed{s}" / "summary.json").read_text())
+        assert summary["status"] == "interrupted" and summary["signal"] == signal.SIGTERM, (s, text)
+        assert (out / f"seed{s}" / "checkpoint.pt").exists()
+    assert "Traceback" not in text
+
+
 def test_a_seed_repeats_bit_for_bit_in_fresh_processes(tmp_path):
     """What the README promises: the same seed, config and CPU, one torch thread, the inline collector -> the same
     run, in the precision `train.bf16 = "auto"` picks there (bf16 autocast on AMX / AVX512-BF16 CPUs, fp32 elsewhere:
