@@ -1,7 +1,8 @@
 """The learner's precision: `train.bf16 = "auto"` resolved for the machine the run is on.
 
 bf16 autocast pays only where the hardware computes in bf16: on a CPU with AMX (`amx_bf16`) or AVX512-BF16
-(`avx512_bf16`), where oneDNN's bf16 kernels run natively (~30 % faster than fp32 on the CI machine); elsewhere
+(`avx512_bf16`), where oneDNN's bf16 kernels run natively (~30 % faster than fp32 on the CI machine, an AMX Xeon;
+1.09-1.18x on an AMD Zen 4 EPYC with AVX512-BF16 and no AMX, docs/results/memory_format_ab.json); elsewhere
 (AVX2, AVX-512 without BF16) the bf16 kernels are emulated and the learner is several times slower (measured 8.7x on
 an AVX2-only AMD EPYC). So "auto" reads the CPU's flags from /proc/cpuinfo (Linux, x86); where no x86 flags can be
 read (another OS, another architecture) a short timed probe of the learner's kind of work (a convolution and a
