@@ -9,7 +9,8 @@ as the trainer records it). "Picked on train" is the evaluation with the best tr
 there: the checkpoint one would keep without peeking at the held-out worlds. "Selected" replays best.pt's own rule
 (dprl_flight.learn.trainer.selection_candidate: the actor or the averaged actor, whichever scored the better
 validation SR, or training-world SR in runs without validation worlds, over all evaluations) and gives the held-out
-SR of the actor it picks: the policy a run hands over, against the final averaged actor's `final_sr` under `--averaged`. "From step" is the late-run steadiness:
+SR of the actor it picks: the policy a run hands over, against the final averaged actor's `final_sr` under
+`--averaged`. "From step" is the late-run steadiness:
 the mean held-out SR over the evaluations from that step on, and the mean change between consecutive ones.
 `--averaged` reads the averaged actor's columns (ema_*, runs with train.actor_ema) instead of the actor's.
 `--pool NAME` adds an entry NAME with the means over every seed of all the given folders (one experiment's seeds

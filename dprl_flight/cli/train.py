@@ -137,7 +137,7 @@ def _run_seed_processes(cmds: list[list[str]], parallel: bool, env: dict | None)
     """Runs the per-seed trainings and passes a SIGINT / SIGTERM sent to this launcher on to every seed that is
     running, as the signal each trainer stops on: it checkpoints and exits, and no seed is left training on its own
     (a signal to the launcher alone used to leave them). After a signal no further seed starts. The exit code is the
-    highest of the seeds'."""
+    highest of the seeds' (at least 128 + the signal after one)."""
     import signal
 
     procs: list[subprocess.Popen] = []
@@ -154,12 +154,14 @@ def _run_seed_processes(cmds: list[list[str]], parallel: bool, env: dict | None)
     try:
         if parallel:
             procs += [subprocess.Popen(c, env=env) for c in cmds]
-        for i, cmd in enumerate(cmds):
-            if not parallel:
+            for proc in procs:
+                proc.wait()  # resumed after the handler runs (PEP 475)
+        else:
+            for cmd in cmds:
                 if stop:
                     break
                 procs.append(subprocess.Popen(cmd, env=env))
-            procs[i].wait()  # resumed after the handler runs (PEP 475)
+                procs[-1].wait()
     finally:
         for s, h in old.items():
             signal.signal(s, h)
