@@ -22,13 +22,9 @@ from pathlib import Path
 import torch
 
 from dprl_flight.config import load_config
-from dprl_flight.learn.bench import machine_record
-from dprl_flight.learn.buffer import ReplayBuffer
-from dprl_flight.learn.collectors import RolloutWorker, training_worlds
-from dprl_flight.learn.features import buffer_fields
+from dprl_flight.learn.bench import machine_record, random_batch
 from dprl_flight.learn.presets import preset_overrides
 from dprl_flight.learn.td3 import TD3
-from dprl_flight.observation import action_dim
 
 FORMATS = {"nchw": torch.contiguous_format, "channels_last": torch.channels_last}
 
@@ -54,10 +50,7 @@ def run(preset: str, modes: list[str], updates: int, rounds: int) -> dict:
            "env": {k: os.environ[k] for k in ("ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA") if k in os.environ},
            "updates_per_s": {}, "channels_last_vs_nchw": {}}
     for mode in modes:
-        c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, privileged=mode))
-        buffer = ReplayBuffer(4 * bs + 64, c.train.num_envs, buffer_fields(c), action_dim(c))
-        RolloutWorker(c, training_worlds(c), 0, seed=0).run((4 * bs) // c.train.num_envs, random=True).ingest(buffer)
-        batch = buffer.sample(bs)
+        batch, _ = random_batch(dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, privileged=mode)), bs)
         agents = _agents(cfg, mode)
         best = dict.fromkeys(agents, 0.0)
         for _ in range(rounds):

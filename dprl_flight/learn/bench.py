@@ -39,6 +39,15 @@ def machine_record() -> dict:
             "native_bf16_flags": None if flags is None else sorted(flags & {"amx_bf16", "avx512_bf16"})}
 
 
+def random_batch(cfg: Config, batch_size: int):
+    """A buffer sample of `batch_size` transitions of the random warm-up policy in the training world (4x as many
+    collected, seed 0), and the batch steps that took: the fixed batch the learner benchmarks time updates on."""
+    buffer = ReplayBuffer(4 * batch_size + 64, cfg.train.num_envs, buffer_fields(cfg), action_dim(cfg))
+    steps = (4 * batch_size) // cfg.train.num_envs
+    RolloutWorker(cfg, training_worlds(cfg), 0, seed=0).run(steps, random=True).ingest(buffer)
+    return buffer.sample(batch_size), steps
+
+
 def run_bench(cfg: Config, modes: list[str], batch_size: int, updates: int,
               precisions: tuple[str, ...] = ("fp32", "bf16")) -> dict:
     """updates_per_s[mode][precision]; with both precisions also `faster` (per mode) and `bf16_vs_fp32` (bf16
@@ -52,13 +61,9 @@ def run_bench(cfg: Config, modes: list[str], batch_size: int, updates: int,
               "auto": auto.record(), "updates_per_s": {}}
     for mode in modes:
         c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, privileged=mode, batch_size=batch_size))
-        buffer = ReplayBuffer(4 * batch_size + 64, c.train.num_envs, buffer_fields(c), action_dim(c))
-        worker = RolloutWorker(c, training_worlds(c), 0, seed=0)
         t0 = time.perf_counter()
-        steps = (4 * batch_size) // c.train.num_envs
-        worker.run(steps, random=True).ingest(buffer)
+        batch, steps = random_batch(c, batch_size)
         collect_s = time.perf_counter() - t0
-        batch = buffer.sample(batch_size)
         result["updates_per_s"][mode] = {}
         for name in precisions:
             torch.manual_seed(0)

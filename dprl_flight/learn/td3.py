@@ -229,7 +229,7 @@ class TD3:
         autograd.grad on the actor's parameters (rather than loss.backward()) leaves out what the step does not
         use: the critic's weight gradients and, for a CNN critic, the whole backward pass of its encoder, whose
         input is the observation and not the action. Same gradients as loss.backward() gives the actor
-        (tests/learn/test_td3.py); `dprl-train bench` has the time saved."""
+        (tests/learn/test_td3.py); it saves 2-3 % of an update with a CNN critic, nothing with the compact one."""
         with self._autocast():
             pi = self.actor.normalized(*actor_in)
             actor_loss = -self.critic.q1(critic_in, pi.float()).float().mean()
