@@ -52,6 +52,9 @@ LEARNERS = {
     "noise-0.3": ["train.exploration_noise=0.3"],
     "noise-0.5": ["train.exploration_noise=0.5"],
     "ln-noise-0.3": ["train.critic_layer_norm=true", "train.actor_norm=layer", "train.exploration_noise=0.3"],
+    # keeps the actor's tanh out of saturation, where it passes no gradient (benchmarks/seed_diagnosis.py)
+    "preact-1e-3": ["train.actor_preact_penalty=0.001"],
+    "preact-1e-2": ["train.actor_preact_penalty=0.01"],
 }
 
 

@@ -401,6 +401,11 @@ class TrainConfig:
     """Actor and target updates every `policy_delay` critic updates."""
     exploration_noise: float = 0.1
     """Gaussian exploration noise std, as a fraction of each action's range."""
+    actor_preact_penalty: float = 0.0
+    """Weight of mean(u^2), u the actor's pre-tanh outputs, added to its loss (the SAC reference code's
+    pre-activation regulariser); 0: none. A tanh deep in saturation passes the actor almost no gradient, however
+    much the critic asks for another action: trained `fast` actors sit at |u| ~ 7-9 on vx and 3-8 on vy
+    (benchmarks/seed_diagnosis.py)."""
     target_noise: float = 0.2
     """Target policy smoothing noise std (fraction of the action range)."""
     target_noise_clip: float = 0.5
@@ -745,6 +750,7 @@ def _check_values(cfg: Config) -> None:
     need(t.actor_ema_refit >= 2, "train.actor_ema_refit", "must be >= 2 (observations to estimate BatchNorm on)")
     need(t.learning_rate > 0 and t.updates_per_step > 0, "train.learning_rate/updates_per_step", "must be positive")
     need(min(t.exploration_noise, t.target_noise, t.target_noise_clip) >= 0, "train.*_noise", "must be >= 0")
+    need(t.actor_preact_penalty >= 0, "train.actor_preact_penalty", "must be >= 0")
     need(len(t.curriculum_levels) >= 1 and all(n >= 0 for n in t.curriculum_levels), "train.curriculum_levels",
          "need at least one level, counts >= 0")
     need(0 < t.curriculum_success <= 1, "train.curriculum_success", "must be in (0, 1]")

@@ -115,9 +115,13 @@ class Actor(nn.Module):
             state_dict[prefix + "action_low"] = -state_dict[prefix + "action_high"]
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
+    def preactivation(self, depth: Tensor, state: Tensor) -> Tensor:
+        """(N, action_dim): the head's output before the tanh."""
+        return self.head(torch.cat([self.encoder(depth), state], dim=1))
+
     def normalized(self, depth: Tensor, state: Tensor) -> Tensor:
         """(N, action_dim) in [-1, 1]: the tanh output before scaling (the scale TD3's noise and critics use)."""
-        return torch.tanh(self.head(torch.cat([self.encoder(depth), state], dim=1)))
+        return torch.tanh(self.preactivation(depth, state))
 
     def forward(self, depth: Tensor, state: Tensor) -> Tensor:
         """(N, action_dim) physical action (m/s, m/s, m/s, rad/s for the paper's action space)."""

@@ -224,15 +224,19 @@ class TD3:
 
     def actor_gradients(self, actor_in: tuple[torch.Tensor, torch.Tensor],
                         critic_in: dict[str, torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor | None]]:
-        """TD3's actor loss -Q1(s, pi(s)) and its gradient for each actor parameter, nothing else.
+        """TD3's actor loss -Q1(s, pi(s)) (+ train.actor_preact_penalty * mean(u^2) on the pre-tanh outputs u) and its
+        gradient for each actor parameter, nothing else.
 
         autograd.grad on the actor's parameters (rather than loss.backward()) leaves out what the step does not
         use: the critic's weight gradients and, for a CNN critic, the whole backward pass of its encoder, whose
         input is the observation and not the action. Same gradients as loss.backward() gives the actor
         (tests/learn/test_td3.py); it saves 2-3 % of an update with a CNN critic, nothing with the compact one."""
+        penalty = self.cfg.train.actor_preact_penalty
         with self._autocast():
-            pi = self.actor.normalized(*actor_in)
-            actor_loss = -self.critic.q1(critic_in, pi.float()).float().mean()
+            u = self.actor.preactivation(*actor_in).float()
+            actor_loss = -self.critic.q1(critic_in, torch.tanh(u)).float().mean()
+            if penalty > 0:
+                actor_loss = actor_loss + penalty * u.pow(2).mean()
         grads = torch.autograd.grad(actor_loss, self._actor_params, allow_unused=True)
         return actor_loss, list(grads)
 

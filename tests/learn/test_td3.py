@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from dprl_flight.config import ConfigError
 from dprl_flight.eval.metrics import evaluate_policy
 from dprl_flight.learn.td3 import TD3, to_tensors
 from dprl_flight.learn.trainer import Trainer, eval_seed, eval_worlds
@@ -422,3 +423,35 @@ def test_the_actor_step_takes_the_gradient_loss_backward_would_give_the_actor(mo
             torch.testing.assert_close(value, ref_critic.state_dict()[name], msg=name)  # same BatchNorm update
             assert torch.equal(critic_before[name], value) or "running" in name, name
     assert all(torch.equal(p.grad, g) for p, g in zip(agent.critic.parameters(), critic_grads))
+
+
+def test_the_preactivation_penalty_adds_its_own_gradient_and_nothing_else():
+    """actor_preact_penalty = w adds w * mean(u^2) to the actor's loss, u the pre-tanh outputs: its gradients are
+    those of the plain loss plus w times the gradient of mean(u^2), and w = 0 is the plain TD3 loss."""
+    torch.manual_seed(0)
+    w = 0.05
+    agents = {}
+    for penalty in (0.0, w):
+        torch.manual_seed(0)
+        agents[penalty] = TD3(tiny_config("train.privileged=compact", f"train.actor_preact_penalty={penalty}"))
+    plain, penalised = agents[0.0], agents[w]
+    batch = hand_batch(plain.cfg, n=16)
+    obs = to_tensors(batch.obs, plain.device)
+    obs["depth"] = obs["depth"] + torch.rand_like(obs["depth"]) * 0.5  # not a constant image: BatchNorm has work
+    actor_in, critic_in = (obs["depth"], obs["state"]), {k: obs[k] for k in plain.critic_fields}
+    loss0, g0 = plain.actor_gradients(actor_in, critic_in)
+    loss1, g1 = penalised.actor_gradients(actor_in, critic_in)
+
+    ref = copy.deepcopy(plain.actor)
+    u = ref.preactivation(*actor_in)
+    (u.pow(2).mean()).backward()
+    assert loss1.item() == pytest.approx(loss0.item() + w * u.pow(2).mean().item(), rel=1e-5)
+    for (name, p), a, b in zip(ref.named_parameters(), g0, g1):
+        torch.testing.assert_close(b, a + w * p.grad, rtol=1e-4, atol=1e-6, msg=name)
+    with torch.no_grad():  # normalized() is the tanh of preactivation()
+        torch.testing.assert_close(plain.actor.normalized(*actor_in), torch.tanh(plain.actor.preactivation(*actor_in)))
+
+
+def test_a_negative_preactivation_penalty_is_refused_by_name():
+    with pytest.raises(ConfigError, match="train.actor_preact_penalty"):
+        tiny_config("train.actor_preact_penalty=-0.1")
