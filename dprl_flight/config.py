@@ -277,6 +277,15 @@ class RewardConfig:
     """Weight of the path penalty p_p (distance to the start-goal line and height error)."""
     eta_o: float = 1.0
     """Weight of the obstacle penalty p_o."""
+    eta_v: float = 0.0
+    """Weight of the view penalty p_v, not in the paper (0: none): the horizontal speed as a fraction of vxy_max
+    (at most 1) times how far outside the view cone the vehicle flies, clip((|b| - c) / (pi - c), 0, 1), b the
+    angle of the horizontal velocity from the heading and c `view_half_angle_deg`. The paper's action space flies
+    any way regardless of where the camera looks, and the privileged critic sees obstacles all round, so nothing
+    in the paper's reward tells the actor that it is blind flying sideways or backwards; a `fast` seed that never
+    learned flew backwards (|b| > 90 deg) in a quarter of its steps (benchmarks/seed_diagnosis.py)."""
+    view_half_angle_deg: float | None = None
+    """Half-angle c of the view cone of p_v (degrees); None: half the camera's horizontal field of view."""
     progress_form: Literal["metres", "per_goal_distance"] = "metres"
     """`metres`: progress in metres clipped to +-1 per step (the official code; learns); `per_goal_distance`:
     equation 1 as printed, progress divided by the start-goal distance d_g (hovering is a trap: docs/conventions.md,
@@ -726,6 +735,9 @@ def _check_values(cfg: Config) -> None:
         need(getattr(d, key) >= 0, f"dynamics.{key}", "must be >= 0")
     need(r.safe_distance > r.crash_distance >= 0, "reward.safe_distance", "need safe_distance > crash_distance >= 0")
     need(r.shaped_divisor is None or r.shaped_divisor > 0, "reward.shaped_divisor", "must be positive")
+    need(r.eta_v >= 0, "reward.eta_v", "must be >= 0")
+    need(r.view_half_angle_deg is None or 0 < r.view_half_angle_deg < 180, "reward.view_half_angle_deg",
+         "must be in (0, 180) degrees, or unset (half the camera's field of view)")
     need(e.max_steps >= 1, "episode.max_steps", "must be >= 1")
     need(e.accept_radius > 0, "episode.accept_radius", "must be positive")
     need(all(s > 0 for s in cfg.observation.goal_scale), "observation.goal_scale", "must be positive")

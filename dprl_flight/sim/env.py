@@ -17,6 +17,7 @@ speed, vz, yaw_rate] with ``dynamics.action_space = "forward"``; out-of-range va
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import gymnasium as gym
@@ -265,6 +266,16 @@ class NavVectorEnv(VectorEnv):
             out[n] = above.min() if above.size else cam.max_range  # looking at the ground only: nothing above
         return out
 
+    def _view_penalty(self) -> np.ndarray:
+        """p_v (reward.eta_v): horizontal speed / vxy_max (at most 1) times how far outside the view cone it flies."""
+        r = self.cfg.reward
+        half = math.radians(r.view_half_angle_deg if r.view_half_angle_deg is not None
+                            else self.cfg.camera.hfov_deg / 2)
+        v = self.model.velocity[:, :2]
+        off = np.abs((np.arctan2(v[:, 1], v[:, 0]) - self.model.yaw + np.pi) % (2 * np.pi) - np.pi)
+        speed = np.minimum(np.linalg.norm(v, axis=1) / self.cfg.dynamics.vxy_max, 1.0)
+        return speed * np.clip((off - half) / (np.pi - half), 0.0, 1.0)
+
     def _reward_and_end(self):
         cfg, r = self.cfg, self.cfg.reward
         pos = self.model.position
@@ -286,7 +297,8 @@ class NavVectorEnv(VectorEnv):
         d_o = self.obstacle_distance if r.obstacle_distance_source == "map" else self._depth_obstacle_distance()
         p_o = np.where(d_o < r.safe_distance,
                        1.0 - np.clip((d_o - r.crash_distance) / (r.safe_distance - r.crash_distance), 0.0, 1.0), 0.0)
-        shaped = np.clip((r.eta_r * r_e - r.eta_p * p_p - r.eta_o * p_o) / r.divisor, -1.0, 1.0)
+        p_v = self._view_penalty()
+        shaped = np.clip((r.eta_r * r_e - r.eta_p * p_p - r.eta_o * p_o - r.eta_v * p_v) / r.divisor, -1.0, 1.0)
 
         b = self.bounds
         crash = (self.obstacle_distance < r.crash_distance) | (pos[:, 2] < b[:, 2, 0])
@@ -296,7 +308,8 @@ class NavVectorEnv(VectorEnv):
         reason = np.select([crash, outside, success], [CRASH, OUT_OF_AREA, SUCCESS], RUNNING)
         reward = np.select([reason == SUCCESS, (reason == CRASH) | (reason == OUT_OF_AREA)],
                            [r.goal_reward, r.crash_reward], shaped)
-        terms = {"reward_progress": r_e, "penalty_path": p_p, "penalty_obstacle": p_o, "reward_shaped": shaped,
+        terms = {"reward_progress": r_e, "penalty_path": p_p, "penalty_obstacle": p_o, "penalty_view": p_v,
+                 "reward_shaped": shaped,
                  "obstacle_distance_used": d_o, "goal_distance": goal_distance, "line_distance": d_line}
         return reward, terms, {"end_reason": reason, "success": reason == SUCCESS}
 

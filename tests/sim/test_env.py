@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from dprl_flight.config import Config
+from dprl_flight.config import Config, ConfigError
 from dprl_flight.observation import build_state, decode_depth
 from dprl_flight.sim.camera import ray_norms
 from dprl_flight.sim.env import CRASH, OUT_OF_AREA, RUNNING, SUCCESS, TIMEOUT, NavVectorEnv
@@ -194,6 +194,51 @@ def test_obstacle_penalty(env_cyl, gap, expected):
     r_e = float(np.clip(info["reward_progress"][0], -1, 1))
     assert info["reward_shaped"][0] == pytest.approx(_shaped(env.cfg, r_e, p_p, expected), abs=1e-9)
     assert not term[0]
+
+
+@pytest.mark.parametrize("velocity, half_angle, outside", [
+    ((3.0, 0.0, 0.0), None, 0.0),  # along the heading: in view
+    ((-3.0, 0.0, 0.0), None, 1.0),  # backwards: as far outside as can be
+    ((0.0, 3.0, 0.0), None, (90 - 60) / (180 - 60)),  # sideways, 30 deg beyond the 120 deg camera's half-angle
+    ((0.0, -3.0, 0.0), None, (90 - 60) / (180 - 60)),
+    ((2.0, 2.0, 0.0), None, 0.0),  # 45 deg off: in view
+    ((0.0, 3.0, 0.0), 100.0, 0.0),  # a wider cone
+    ((-1.0, 0.0, 0.0), 45.0, 1.0),
+])
+def test_view_penalty_hand_cases(velocity, half_angle, outside):
+    """p_v = min(speed / vxy_max, 1) * clip((|b| - c) / (pi - c), 0, 1), b the horizontal flight direction from the
+    heading (the drone starts facing +x, the goal), c the view cone's half-angle; eta_v weighs it in the shaped
+    reward."""
+    cfg = _cfg(reward__eta_v=2.0, reward__view_half_angle_deg=half_angle)
+    env = NavVectorEnv(cfg, worlds=[empty_world()])
+    env.reset(seed=0)
+    _place(env, 0, [10.0, 0.0, 5.0], velocity)
+    _, _, _, _, info = _hover_step(env)
+    v = info["privileged"]["velocity"][0]
+    assert info["privileged"]["yaw"][0] == pytest.approx(0.0, abs=1e-9)
+    assert math.atan2(v[1], v[0]) == pytest.approx(math.atan2(velocity[1], velocity[0]), abs=1e-9)
+    speed = min(math.hypot(v[0], v[1]) / cfg.dynamics.vxy_max, 1.0)
+    assert 0.2 < speed <= 1.0
+    assert info["penalty_view"][0] == pytest.approx(speed * outside, abs=1e-9)
+    p = info
+    expected = np.clip((5.0 * p["reward_progress"][0] - 0.5 * p["penalty_path"][0] - p["penalty_obstacle"][0]
+                        - 2.0 * p["penalty_view"][0]) / 3.0, -1.0, 1.0)
+    assert p["reward_shaped"][0] == pytest.approx(expected, abs=1e-9)
+
+
+def test_view_penalty_is_off_by_default_and_its_settings_are_checked():
+    env = NavVectorEnv(Config(), worlds=[empty_world()])
+    env.reset(seed=0)
+    _place(env, 0, [10.0, 0.0, 5.0], (-3.0, 0.0, 0.0))
+    _, _, _, _, info = _hover_step(env)
+    assert info["penalty_view"][0] > 0.5  # measured, but weighs 0: the paper's reward
+    assert info["reward_shaped"][0] == pytest.approx(_shaped(env.cfg, info["reward_progress"][0],
+                                                             info["penalty_path"][0], 0.0), abs=1e-9)
+    for key, value in (("eta_v", -1.0), ("view_half_angle_deg", 180.0), ("view_half_angle_deg", 0.0)):
+        cfg = Config()
+        setattr(cfg.reward, key, value)
+        with pytest.raises(ConfigError, match=f"reward.{key}"):
+            cfg.validate()
 
 
 # ------------------------------------------------------------------------------------------ episode ends
