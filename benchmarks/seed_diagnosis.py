@@ -42,6 +42,18 @@ from dprl_flight.observation import action_dim
 PER_DIM = ("action_mean", "action_std", "saturated", "pre_tanh_abs", "dq_da", "dq_da_abs", "actor_signal")
 
 
+def flight_direction(state: np.ndarray, vxy_max: float, hfov_deg: float, min_speed: float = 0.5) -> dict:
+    """From 8-dim heading-frame states (N, 8): the fraction of those flying faster than `min_speed` (m/s) whose
+    horizontal flight direction lies outside the camera's horizontal field of view, the fraction flown backwards
+    (over 90 deg off the heading), and the mean |yaw deviation| from the goal bearing in degrees (as the state
+    holds it, saturating at 90)."""
+    v = state[:, 3:5] * vxy_max  # both horizontal axes are divided by vxy_max: the angle is the flight direction's
+    off = np.abs(np.arctan2(v[:, 1], v[:, 0]))[np.linalg.norm(v, axis=1) > min_speed]
+    return {"outside_view": float((off > np.radians(hfov_deg / 2)).mean()) if off.size else 0.0,
+            "backwards": float((off > np.pi / 2).mean()) if off.size else 0.0,
+            "yaw_deviation_deg": float(np.degrees(np.abs(state[:, 6]) * np.pi / 2).mean())}
+
+
 def fresh_buffer(agent: TD3, cfg, steps: int, seed: int) -> ReplayBuffer:
     """`steps` steps of every training env, acted by the agent's actor with the training's exploration noise."""
     t = cfg.train
@@ -70,17 +82,13 @@ def diagnose(run: Path, steps: int, batches: int, batch_size: int, seed: int) ->
     fields = CRITIC_MODES[agent.mode].inputs
     rows: dict[str, list] = {k: [] for k in ("td_error", "q", "bn_gap", "outside_view", "backwards", "yaw_deviation_deg",
                                              *PER_DIM)}
-    half_fov = np.radians(cfg.camera.hfov_deg / 2)
     for _ in range(batches):
         b = buffer.sample(batch_size, t.n_step, t.gamma)
         obs, nxt = to_tensors(b.obs, agent.device), to_tensors(b.next_obs, agent.device)
-        # the state's velocity is in the heading frame, both horizontal axes divided by vxy_max: its angle is b
-        true_state = b.obs.get("clean_state", b.obs["state"])
-        v = true_state[:, 3:5] * cfg.dynamics.vxy_max
-        off = np.abs(np.arctan2(v[:, 1], v[:, 0]))[np.linalg.norm(v, axis=1) > 0.5]
-        rows["outside_view"].append(float((off > half_fov).mean()) if off.size else 0.0)
-        rows["backwards"].append(float((off > np.pi / 2).mean()) if off.size else 0.0)
-        rows["yaw_deviation_deg"].append(float(np.degrees(np.abs(true_state[:, 6]) * np.pi / 2).mean()))
+        figures = flight_direction(b.obs.get("clean_state", b.obs["state"]), cfg.dynamics.vxy_max,
+                                   cfg.camera.hfov_deg)
+        for k, v in figures.items():
+            rows[k].append(v)
         action = torch.from_numpy(agent.scale.to_normalized(b.action))
         with torch.no_grad():
             noise = (torch.randn_like(action) * t.target_noise).clamp(-t.target_noise_clip, t.target_noise_clip)
