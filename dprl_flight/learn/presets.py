@@ -54,6 +54,10 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
                   'train.world_variants=["paper", "random; num_obstacles=100; radius=[1.0, 4.0]", "paper", '
                   '"random; num_obstacles=130", "paper", "random; height=[3.0, 15.0]; num_obstacles=100", "paper", '
                   '"random; num_obstacles=110; radius=[1.0, 4.0]; height=[3.0, 15.0]"]']),
+    "fast-view": ("`fast` with the view penalty in the reward (reward.eta_v = 1: flying outside the camera's field of "
+                  "view costs up to 1 per step), the candidate for `fast`'s default: the `fast` seed that never learned "
+                  "flew backwards in 30 % of its steps, and with the penalty the same seed reached 88 % held-out",
+                  ["train.privileged=compact", *_FAST, "reward.eta_v=1.0"]),
     "fast-dr": ("`fast` with depth-noise domain randomisation (per episode: noise level 0.5-2x, blur 1/3/5 px), for "
                 "actors meant for a real camera: they keep their SR on clean or unblurred depth",
                 ["train.privileged=compact", *_FAST, "noise.level_range=[0.5, 2.0]", "noise.blur_kernels=[1, 3, 5]"]),

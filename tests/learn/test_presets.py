@@ -56,3 +56,11 @@ def test_the_paper_pair_at_the_fast_budget_differs_only_in_what_the_cnn_critic_s
     assert td3 == dprl
     dprl.train.privileged = "compact"
     assert dprl == fast
+
+
+def test_fast_view_is_fast_with_the_view_penalty_only():
+    fast = load_config(None, [], base_overrides=preset_overrides("fast"))
+    view = load_config(None, [], base_overrides=preset_overrides("fast-view"))
+    assert (fast.reward.eta_v, view.reward.eta_v) == (0.0, 1.0)
+    view.reward.eta_v = 0.0
+    assert view == fast
