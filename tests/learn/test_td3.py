@@ -98,13 +98,14 @@ def _record_critic(monkeypatch, module, name: str, calls: list, tag: str):
 
 
 def _record_actor(monkeypatch, module, calls: list, tag: str):
-    orig = module.normalized
+    # every forward pass of an actor goes through preactivation (normalized() is its tanh)
+    orig = module.preactivation
 
     def wrapper(depth, state):
         calls.append((tag, {"depth": _values(depth), "state": _values(state)}))
         return orig(depth, state)
 
-    monkeypatch.setattr(module, "normalized", wrapper)
+    monkeypatch.setattr(module, "preactivation", wrapper)
 
 
 @pytest.mark.parametrize("mode", ["clean", "none", "compact", "clean+noisy", "noisy-compact"])
