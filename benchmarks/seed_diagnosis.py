@@ -80,8 +80,8 @@ def diagnose(run: Path, steps: int, batches: int, batch_size: int, seed: int) ->
     buffer = fresh_buffer(agent, cfg, steps, seed)
     t = cfg.train
     fields = CRITIC_MODES[agent.mode].inputs
-    rows: dict[str, list] = {k: [] for k in ("td_error", "q", "bn_gap", "outside_view", "backwards", "yaw_deviation_deg",
-                                             *PER_DIM)}
+    scalars = ("td_error", "q", "bn_gap", "outside_view", "backwards", "yaw_deviation_deg")
+    rows: dict[str, list] = {k: [] for k in (*scalars, *PER_DIM)}
     for _ in range(batches):
         b = buffer.sample(batch_size, t.n_step, t.gamma)
         obs, nxt = to_tensors(b.obs, agent.device), to_tensors(b.next_obs, agent.device)
