@@ -323,17 +323,22 @@ class Trainer:
     def _on_signal(self, signum, frame) -> None:
         self.stop_signal = signum
 
+    def _refit_averaged(self) -> None:
+        """The averaged actor's own BatchNorm statistics, on a sample of the training layouts' observations (never
+        the test worlds)."""
+        a = self.agent
+        if a.actor_ema is not None and len(self.buffer) >= 2:
+            rng = np.random.default_rng([self.cfg.seed, self.env_steps])
+            seen = self.buffer.sample_observations(self.cfg.train.actor_ema_refit, rng, ("depth", "state"))
+            refit_batchnorm(a.actor_ema, seen["depth"], seen["state"])
+
     def evaluate(self) -> dict:
         """Scores the actor (columns heldout_*, train_*) and, when there is one, the averaged actor (ema_*) on the
         same worlds, goals and noise draws."""
         t = self.cfg.train
         a = self.agent
         actors = {"": a.actor} | ({"ema_": a.actor_ema} if a.actor_ema is not None else {})
-        if a.actor_ema is not None and len(self.buffer) >= 2:
-            # its own BatchNorm statistics, on a sample of the training layouts' observations (never the test worlds)
-            rng = np.random.default_rng([self.cfg.seed, self.env_steps])
-            seen = self.buffer.sample_observations(t.actor_ema_refit, rng, ("depth", "state"))
-            refit_batchnorm(a.actor_ema, seen["depth"], seen["state"])
+        self._refit_averaged()
         row = {"step": self.env_steps, "wall_s": round(self.wall_s, 1), "updates": a.updates}
         for prefix, actor in actors.items():
             policy = lambda obs, priv, actor=actor: policy_actions(actor, obs["depth"], obs["state"], a.scale)
@@ -411,6 +416,10 @@ class Trainer:
             logger.row("eval", final, self.env_steps)
             self._keep_if_best(final)
             print(_eval_line(final))
+        if final is None:
+            # stopped between evaluations: the averaged weights have moved on since the last refit, and `dprl-export
+            # --averaged` takes the statistics the checkpoint holds
+            self._refit_averaged()
         # after the final evaluation, so that it holds the averaged actor's statistics that were scored; a kill during
         # that evaluation still loses at most one checkpoint interval
         path = self.save_checkpoint()

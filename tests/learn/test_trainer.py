@@ -512,3 +512,35 @@ def test_a_caller_hook_runs_at_its_interval_and_when_it_is_due_survives_a_resume
     assert [h.next_at for h in resumed.hooks] == [due["progress"], due["eval"], due["checkpoint"], 750]
     resumed.run()
     assert len(again) == 2 and 750 <= again[0] < 900 <= again[1], again
+
+
+def test_a_run_stopped_between_evaluations_saves_its_averaged_actor_with_statistics_of_its_weights(tmp_path):
+    """The averaged actor's weights move on after an evaluation's BatchNorm refit; a run stopped before the next
+    evaluation refits them once more before the checkpoint, so `dprl-export --averaged` gets statistics that belong
+    to the exported weights."""
+    import copy
+
+    import numpy as np
+
+    from dprl_flight.learn.td3 import refit_batchnorm
+    from dprl_flight.learn.trainer import Hook, load_checkpoint
+
+    cfg = tiny_config("train.total_steps=2000", "train.learning_starts=200", "train.actor_ema=0.01",
+                      "train.eval_interval=400", "train.actor_ema_refit=200")
+
+    def stop(tr):
+        tr.stop_signal = signal.SIGTERM
+
+    tr = Trainer(cfg, tmp_path / "run", progress=False, hooks=[Hook("stop", 600, stop)])
+    summary = tr.run()
+    assert summary["status"] == "interrupted" and summary["env_steps"] < 800  # after the 400-step evaluation only
+    saved = load_checkpoint(tmp_path / "run" / "checkpoint.pt")["agent"]
+    ref = copy.deepcopy(tr.agent.actor_ema)
+    rng = np.random.default_rng([cfg.seed, tr.env_steps])
+    seen = tr.buffer.sample_observations(cfg.train.actor_ema_refit, rng, ("depth", "state"))
+    refit_batchnorm(ref, seen["depth"], seen["state"])
+    stats = {k: v for k, v in ref.state_dict().items() if "running" in k}
+    assert stats
+    ema_key = next(k for k in saved if "ema" in k)
+    for name, value in stats.items():
+        torch.testing.assert_close(saved[ema_key][name], value, msg=name)
