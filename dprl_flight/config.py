@@ -283,7 +283,7 @@ class RewardConfig:
     angle of the horizontal velocity from the heading and c `view_half_angle_deg`. The paper's action space flies
     any way regardless of where the camera looks, and the privileged critic sees obstacles all round, so nothing
     in the paper's reward tells the actor that it is blind flying sideways or backwards; a `fast` seed that never
-    learned flew backwards (|b| > 90 deg) in a quarter of its steps (benchmarks/seed_diagnosis.py)."""
+    learned flew backwards (|b| > 90 deg) in 30 % of its steps (benchmarks/seed_diagnosis.py)."""
     view_half_angle_deg: float | None = None
     """Half-angle c of the view cone of p_v (degrees); None: half the camera's horizontal field of view."""
     progress_form: Literal["metres", "per_goal_distance"] = "metres"
@@ -413,7 +413,7 @@ class TrainConfig:
     actor_preact_penalty: float = 0.0
     """Weight of mean(u^2), u the actor's pre-tanh outputs, added to its loss (the SAC reference code's
     pre-activation regulariser); 0: none. A tanh deep in saturation passes the actor almost no gradient, however
-    much the critic asks for another action: trained `fast` actors sit at |u| ~ 7-9 on vx and 3-8 on vy
+    much the critic asks for another action: trained `fast` actors sit at |u| ~ 6-9 on vx and 3-8 on vy
     (benchmarks/seed_diagnosis.py)."""
     target_noise: float = 0.2
     """Target policy smoothing noise std (fraction of the action range)."""
