@@ -102,7 +102,7 @@ def diagnose(run: Path, steps: int, batches: int, batch_size: int, seed: int) ->
             agent.actor.train()
             a_train = agent.actor.normalized(obs["depth"], obs["state"])
             agent.actor.eval()
-            pre = agent.actor.head(torch.cat([agent.actor.encoder(obs["depth"]), obs["state"]], dim=1))
+            pre = agent.actor.preactivation(obs["depth"], obs["state"])
         a = torch.tanh(pre).requires_grad_(True)
         dq = torch.autograd.grad(agent.critic.q1({k: obs[k] for k in fields}, a).sum(), a)[0]
         a = a.detach()

@@ -25,6 +25,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from dprl_flight import frames
 from dprl_flight.config import Config
 from dprl_flight.observation import action_bounds, action_to_command, build_state, state_dim
 from dprl_flight.sim.camera import BatchCamera, camera_rotation, intrinsics, ray_norms
@@ -272,7 +273,7 @@ class NavVectorEnv(VectorEnv):
         half = math.radians(r.view_half_angle_deg if r.view_half_angle_deg is not None
                             else self.cfg.camera.hfov_deg / 2)
         v = self.model.velocity[:, :2]
-        off = np.abs((np.arctan2(v[:, 1], v[:, 0]) - self.model.yaw + np.pi) % (2 * np.pi) - np.pi)
+        off = np.abs(frames.wrap_angle(np.arctan2(v[:, 1], v[:, 0]) - self.model.yaw))
         speed = np.minimum(np.linalg.norm(v, axis=1) / self.cfg.dynamics.vxy_max, 1.0)
         return speed * np.clip((off - half) / (np.pi - half), 0.0, 1.0)
 
