@@ -27,15 +27,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from dprl_flight.config import Config, from_dict
 from dprl_flight.learn.bench import machine_record
 from dprl_flight.learn.buffer import ReplayBuffer
 from dprl_flight.learn.collectors import make_collector
-from dprl_flight.learn.critic_modes import CRITIC_MODES
 from dprl_flight.learn.features import buffer_fields
-from dprl_flight.learn.td3 import TD3, to_tensors
+from dprl_flight.learn.td3 import TD3
 from dprl_flight.learn.trainer import load_checkpoint
 from dprl_flight.observation import action_dim
 
@@ -79,25 +77,18 @@ def diagnose(run: Path, steps: int, batches: int, batch_size: int, seed: int) ->
     agent.load_state_dict(state["agent"])
     buffer = fresh_buffer(agent, cfg, steps, seed)
     t = cfg.train
-    fields = CRITIC_MODES[agent.mode].inputs
+    fields = agent.critic_fields
     scalars = ("td_error", "q", "bn_gap", "outside_view", "backwards", "yaw_deviation_deg")
     rows: dict[str, list] = {k: [] for k in (*scalars, *PER_DIM)}
     for _ in range(batches):
         b = buffer.sample(batch_size, t.n_step, t.gamma)
-        obs, nxt = to_tensors(b.obs, agent.device), to_tensors(b.next_obs, agent.device)
         figures = flight_direction(b.obs.get("clean_state", b.obs["state"]), cfg.dynamics.vxy_max,
                                    cfg.camera.hfov_deg)
         for k, v in figures.items():
             rows[k].append(v)
-        action = torch.from_numpy(agent.scale.to_normalized(b.action))
         with torch.no_grad():
-            noise = (torch.randn_like(action) * t.target_noise).clamp(-t.target_noise_clip, t.target_noise_clip)
-            next_a = (agent.actor_target.normalized(nxt["depth"], nxt["state"]) + noise).clamp(-1, 1)
-            q1_t, q2_t = agent.critic_target({k: nxt[k] for k in fields}, next_a)
-            target = (torch.from_numpy(b.reward).unsqueeze(1) + (1 - torch.from_numpy(b.terminated).unsqueeze(1))
-                      * torch.from_numpy(b.discount).unsqueeze(1) * torch.min(q1_t, q2_t))
-            q1, q2 = agent.critic({k: obs[k] for k in fields}, action)
-            rows["td_error"].append((F.mse_loss(q1, target) + F.mse_loss(q2, target)).item())
+            loss, q1, obs = agent.critic_loss(b)  # the training's own loss, on data it was not fitted on
+            rows["td_error"].append(loss.item())
             rows["q"].append(q1.mean().item())
             agent.actor.train()
             a_train = agent.actor.normalized(obs["depth"], obs["state"])

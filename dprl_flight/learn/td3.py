@@ -176,8 +176,10 @@ class TD3:
             for group in opt.param_groups:
                 group["lr"] = lr
 
-    def update(self, batch: Batch) -> dict:
-        """One TD3 update from a buffer sample (numpy); returns scalar diagnostics."""
+    def critic_loss(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """TD3's critic loss on a buffer sample (numpy): MSE of both Q heads against r + (1 - terminated) * gamma^n *
+        min(Q1', Q2') at the target actor's smoothed next action. Returns the loss, Q1 and the observation tensors
+        (augmented as the loss saw them)."""
         t = self.cfg.train
         dev = self.device
         obs = to_tensors(batch.obs, dev)
@@ -192,7 +194,6 @@ class TD3:
         # gamma^n for n-step samples (the buffer says how many steps each one took); plain gamma for 1-step batches
         discount = (torch.from_numpy(batch.discount).to(dev).unsqueeze(1) if batch.discount is not None
                     else torch.full_like(reward, t.gamma))
-        actor_in = lambda o: (o["depth"], o["state"])
         critic_in = lambda o: {k: o[k] for k in self.critic_fields}
 
         with torch.no_grad(), self._autocast():
@@ -204,7 +205,12 @@ class TD3:
 
         with self._autocast():
             q1, q2 = self.critic(critic_in(obs), action)
-        critic_loss = F.mse_loss(q1.float(), target) + F.mse_loss(q2.float(), target)
+        return F.mse_loss(q1.float(), target) + F.mse_loss(q2.float(), target), q1, obs
+
+    def update(self, batch: Batch) -> dict:
+        """One TD3 update from a buffer sample (numpy); returns scalar diagnostics."""
+        t = self.cfg.train
+        critic_loss, q1, obs = self.critic_loss(batch)
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
@@ -212,7 +218,7 @@ class TD3:
         out = {"critic_loss": critic_loss.item(), "q": q1.detach().float().mean().item()}
 
         if self.updates % t.policy_delay == 0:
-            actor_loss = self.actor_step(actor_in(obs), critic_in(obs))
+            actor_loss = self.actor_step((obs["depth"], obs["state"]), {k: obs[k] for k in self.critic_fields})
             soft_update(self.actor_target, self.actor, t.tau)
             soft_update(self.critic_target, self.critic, t.tau)
             if self.actor_ema is not None:
