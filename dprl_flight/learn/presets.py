@@ -8,6 +8,10 @@ from __future__ import annotations
 _FAST = ["camera.width=50", "camera.height=40", "train.num_envs=8", "train.updates_per_step=2", "train.n_step=3",
          "train.total_steps=150000", "train.eval_interval=10000", "train.eval_episodes=100", "train.actor_ema=0.001",
          "train.eval_validation_worlds=10"]
+# Not in the paper: the view penalty (docs/conventions.md). On the fitted light model one `fast` seed in six never
+# learned, flying outside its camera's view; with the penalty 7 of 7 seeds learned (docs/results.md, issue 18). The
+# paper's own pair (`fast-dprl`, `fast-td3`) and `fast-paper` keep the paper's reward.
+_VIEW_PENALTY = ["reward.eta_v=1.0"]
 
 # OAK-D Pro W stereo (75 mm baseline, 0.08 px subpixel sigma, 1/8 px steps, 95 px search at its 1280 px capture),
 # expressed at the paper camera's 320 px capture (every disparity quantity scales with the focal length: / 4), so that
@@ -34,39 +38,41 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
                   "observation.state_layout=planar6"]),
     "fast": ("DPRL tuned for a 2-core CPU: compact privileged MLP critic, 50x40 depth (the paper's camera, half "
              "the pixels each way), 8 envs, 1 update per 4 transitions, 3-step returns, an averaged actor scored "
-             "beside the actor (export it with dprl-export onnx --averaged)",
-             ["train.privileged=compact", *_FAST]),
+             "beside the actor (export it with dprl-export onnx --averaged), and a view penalty in the reward "
+             "(reward.eta_v = 1: flying outside the camera's field of view costs up to 1 per step)",
+             ["train.privileged=compact", *_FAST, *_VIEW_PENALTY]),
     "fast-noisy": ("control for `fast`: the same compact critic on the actor's noisy inputs (no privileged "
                    "information), d_o from the noisy depth",
-                   ["train.privileged=noisy-compact", "reward.obstacle_distance_source=depth", *_FAST]),
+                   ["train.privileged=noisy-compact", "reward.obstacle_distance_source=depth", *_FAST,
+                    *_VIEW_PENALTY]),
+    "fast-paper": ("`fast` on the paper's reward (no view penalty): `fast` as it was until the view penalty became its "
+                   "default, for the figures trained before (docs/results.md)",
+                   ["train.privileged=compact", *_FAST]),
     "fast-dprl": ("the paper's DPRL in its own form at the `fast` budget: the critic's own CNN on the clean depth + "
                   "the clean state (privileged), otherwise exactly `fast` (50x40 depth, 8 envs, 3-step returns, "
-                  "averaged actor); the paper's comparison with `fast-td3`",
+                  "averaged actor) but on the paper's reward (no view penalty); the paper's comparison with `fast-td3`",
                   ["train.privileged=clean", *_FAST]),
     "fast-td3": ("the paper's TD3 baseline in its own form at the `fast` budget: the critic's own CNN on the actor's "
                  "noisy depth + noisy state, d_o from the noisy depth; otherwise exactly `fast-dprl`",
                  ["train.privileged=none", "reward.obstacle_distance_source=depth", *_FAST]),
-    "fast-mix": ("`fast` trained on a mix of layouts for worlds beyond the paper's generator (seed 0: the densest "
-                 "mixed worlds 67 -> 85 %, docs/results.md): of the 8 envs, 4 paper forests and 4 random-generator "
-                 "worlds of 100-130 obstacles, radii 1-4 m, heights 3-15 m; evaluated on the paper generator's "
-                 "held-out worlds as every run",
-                 ["train.privileged=compact", *_FAST,
+    "fast-mix": ("`fast` trained on a mix of layouts for worlds beyond the paper's generator (seed 0, on the paper's "
+                 "reward: the densest mixed worlds 67 -> 85 %, docs/results.md): of the 8 envs, 4 paper forests and "
+                 "4 random-generator worlds of 100-130 obstacles, radii 1-4 m, heights 3-15 m; evaluated on the paper "
+                 "generator's held-out worlds as every run",
+                 ["train.privileged=compact", *_FAST, *_VIEW_PENALTY,
                   'train.world_variants=["paper", "random; num_obstacles=100; radius=[1.0, 4.0]", "paper", '
                   '"random; num_obstacles=130", "paper", "random; height=[3.0, 15.0]; num_obstacles=100", "paper", '
                   '"random; num_obstacles=110; radius=[1.0, 4.0]; height=[3.0, 15.0]"]']),
-    "fast-view": ("`fast` with the view penalty in the reward (reward.eta_v = 1: flying outside the camera's field of "
-                  "view costs up to 1 per step), the candidate for `fast`'s default: the `fast` seed that never learned "
-                  "flew backwards in 30 % of its steps, and with the penalty the same seed reached 88 % held-out",
-                  ["train.privileged=compact", *_FAST, "reward.eta_v=1.0"]),
     "fast-dr": ("`fast` with depth-noise domain randomisation (per episode: noise level 0.5-2x, blur 1/3/5 px), for "
                 "actors meant for a real camera: they keep their SR on clean or unblurred depth",
-                ["train.privileged=compact", *_FAST, "noise.level_range=[0.5, 2.0]", "noise.blur_kernels=[1, 3, 5]"]),
+                ["train.privileged=compact", *_FAST, *_VIEW_PENALTY, "noise.level_range=[0.5, 2.0]",
+                 "noise.blur_kernels=[1, 3, 5]"]),
     "fast-real": ("`fast` for actors meant for a real drone (docs/dynamics.md): the light model's attitude model with a "
                   "body-fixed camera, and domain randomisation per episode of the dynamics (time constants 0.7-1.4x, "
                   "acceleration limits 0.7-1.2x, thrust margin 0.8-1.1x, link latency 0-50 ms), the camera mount "
                   "pitch (-5 to +5 deg), the depth noise (level 0.5-2x, blur 1/3/5 px) and the sensor model (half "
                   "of the episodes a stereo camera: OAK-D Pro W parameters on the paper camera's geometry)",
-                  ["train.privileged=compact", *_FAST, *_REAL]),
+                  ["train.privileged=compact", *_FAST, *_VIEW_PENALTY, *_REAL]),
     "smoke": ("a one-minute run for tests and the demo (compact critic, 2 000 steps)",
               ["train.privileged=compact", "train.num_envs=4", "train.updates_per_step=1", "train.total_steps=2000",
                "train.learning_starts=500", "train.batch_size=64", "train.eval_interval=2000",

@@ -47,7 +47,7 @@ def test_the_paper_2x2_and_the_action_ablation():
 
 
 def test_the_paper_pair_at_the_fast_budget_differs_only_in_what_the_cnn_critic_sees():
-    fast = load_config(None, [], base_overrides=preset_overrides("fast"))
+    paper_reward = load_config(None, [], base_overrides=preset_overrides("fast-paper"))
     dprl = load_config(None, [], base_overrides=preset_overrides("fast-dprl"))
     td3 = load_config(None, [], base_overrides=preset_overrides("fast-td3"))
     assert (dprl.train.privileged, td3.train.privileged) == ("clean", "none")
@@ -55,12 +55,18 @@ def test_the_paper_pair_at_the_fast_budget_differs_only_in_what_the_cnn_critic_s
     td3.train.privileged, td3.reward.obstacle_distance_source = "clean", "map"
     assert td3 == dprl
     dprl.train.privileged = "compact"
-    assert dprl == fast
+    assert dprl == paper_reward  # the paper's pair is on the paper's reward
 
 
-def test_fast_view_is_fast_with_the_view_penalty_only():
+def test_fast_is_fast_paper_with_the_view_penalty_only():
     fast = load_config(None, [], base_overrides=preset_overrides("fast"))
-    view = load_config(None, [], base_overrides=preset_overrides("fast-view"))
-    assert (fast.reward.eta_v, view.reward.eta_v) == (0.0, 1.0)
-    view.reward.eta_v = 0.0
-    assert view == fast
+    paper_reward = load_config(None, [], base_overrides=preset_overrides("fast-paper"))
+    assert (fast.reward.eta_v, paper_reward.reward.eta_v) == (1.0, 0.0)
+    assert paper_reward.reward == Config().reward  # the paper's reward
+    fast.reward.eta_v = 0.0
+    assert fast == paper_reward
+
+
+@pytest.mark.parametrize("name", ["fast-noisy", "fast-mix", "fast-dr", "fast-real"])
+def test_the_variants_of_fast_keep_its_view_penalty(name):
+    assert load_config(None, [], base_overrides=preset_overrides(name)).reward.eta_v == 1.0
