@@ -8,8 +8,8 @@ from __future__ import annotations
 _FAST = ["camera.width=50", "camera.height=40", "train.num_envs=8", "train.updates_per_step=2", "train.n_step=3",
          "train.total_steps=150000", "train.eval_interval=10000", "train.eval_episodes=100", "train.actor_ema=0.001",
          "train.eval_validation_worlds=10"]
-# Not in the paper: the view penalty (docs/conventions.md). On the fitted light model one `fast` seed in six never
-# learned, flying outside its camera's view; with the penalty 7 of 7 seeds learned (docs/results.md, issue 18). The
+# Not in the paper: the view penalty (docs/conventions.md). On the fitted light model one `fast` seed in seven never
+# learned, flying outside its camera's view; with the penalty 8 of 8 seeds learned (docs/results.md, issue 18). The
 # paper's own pair (`fast-dprl`, `fast-td3`) and `fast-paper` keep the paper's reward.
 _VIEW_PENALTY = ["reward.eta_v=1.0"]
 
