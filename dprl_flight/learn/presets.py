@@ -49,8 +49,8 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
                    "default, for the figures trained before (docs/results.md)",
                    ["train.privileged=compact", *_FAST]),
     "fast-dprl": ("the paper's DPRL in its own form at the `fast` budget: the critic's own CNN on the clean depth + "
-                  "the clean state (privileged), otherwise exactly `fast` (50x40 depth, 8 envs, 3-step returns, "
-                  "averaged actor) but on the paper's reward (no view penalty); the paper's comparison with `fast-td3`",
+                  "the clean state (privileged), otherwise exactly `fast-paper` (50x40 depth, 8 envs, 3-step returns, "
+                  "averaged actor, the paper's reward); the paper's comparison with `fast-td3`",
                   ["train.privileged=clean", *_FAST]),
     "fast-td3": ("the paper's TD3 baseline in its own form at the `fast` budget: the critic's own CNN on the actor's "
                  "noisy depth + noisy state, d_o from the noisy depth; otherwise exactly `fast-dprl`",
