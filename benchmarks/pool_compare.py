@@ -52,12 +52,12 @@ def pool(report: Path, methods: dict[str, list[str]]) -> dict:
     return out
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("report", type=Path, help="a dprl-eval compare --out folder")
     p.add_argument("methods", nargs="+", help="METHOD=NAME,NAME,... (policy names of the report, one per seed)")
     p.add_argument("--json", type=Path, help="also write the figures here")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     methods = {}
     for spec in args.methods:
         method, sep, names = spec.partition("=")
@@ -78,7 +78,8 @@ def main() -> None:
             print(line)
     if args.json:
         args.json.write_text(json.dumps(out, indent=1) + "\n")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
