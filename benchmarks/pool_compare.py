@@ -16,15 +16,17 @@ import json
 import sys
 from pathlib import Path
 
-from dprl_flight.eval.metrics import paired_difference
+from dprl_flight.eval.evaluate import EvalError, paired_sr_difference
 
+# the file-name tags dprl_flight/cli/eval.py's compare gives its two world sets
 SETS = {"train": "training world", "random": "random worlds"}
 
 
-def _successes(path: Path) -> dict[tuple[int, int], float]:
+def _episodes(path: Path, seed: int) -> list[dict]:
+    """A report's episodes, their world keyed by the seed too, so that seeds pool without pairing across them."""
     if not path.is_file():
         sys.exit(f"pool_compare: {path}: no such report (a policy name of the compare run?)")
-    return {(e["world"], e["k"]): float(e["end"] == "success") for e in json.loads(path.read_text())["episodes"]}
+    return [{**e, "world": (seed, e["world"])} for e in json.loads(path.read_text())["episodes"]]
 
 
 def pool(report: Path, methods: dict[str, list[str]]) -> dict:
@@ -34,19 +36,19 @@ def pool(report: Path, methods: dict[str, list[str]]) -> dict:
     first = next(iter(methods))
     out = {}
     for tag, label in SETS.items():
-        runs = {m: [_successes(report / f"{n}-{tag}.json") for n in names] for m, names in methods.items()}
+        runs = {m: [_episodes(report / f"{n}-{tag}.json", i) for i, n in enumerate(names)]
+                for m, names in methods.items()}
         rows = {}
         for m, per_seed in runs.items():
-            sr = [sum(s.values()) / len(s) for s in per_seed]
+            sr = [sum(e["end"] == "success" for e in eps) / len(eps) for eps in per_seed]
             row = {"sr_per_seed": sr, "sr_mean": sum(sr) / len(sr)}
             if m != first:
-                a, b = [], []
-                for ref, other in zip(runs[first], per_seed):
-                    common = sorted(set(ref) & set(other))
-                    a += [ref[k] for k in common]
-                    b += [other[k] for k in common]
-                d, lo, hi = paired_difference(a, b)
-                row[f"minus_{first}"] = {"pairs": len(a), "difference": d, "difference_95": [lo, hi]}
+                try:
+                    d = paired_sr_difference(sum(runs[first], []), sum(per_seed, []))
+                except EvalError as e:
+                    sys.exit(f"pool_compare: {label}: {m} against {first}: {e}")
+                row[f"minus_{first}"] = {"pairs": d["episodes"], "difference": d["difference"],
+                                         "difference_95": d["difference_95"]}
             rows[m] = row
         out[label] = rows
     return out

@@ -48,5 +48,9 @@ def test_bad_input_names_the_problem(tmp_path):
         pool_compare.main([str(tmp_path), "A=A0", "B=B0,B1"])
     with pytest.raises(SystemExit, match="B0-train.json: no such report"):
         pool_compare.main([str(tmp_path), "A=A0", "B=B0"])
+    for tag in ("train", "random"):  # other worlds than A0's: nothing to pair
+        (tmp_path / f"C0-{tag}.json").write_text(json.dumps({"episodes": [{"world": 1, "k": 0, "end": "success"}]}))
+    with pytest.raises(SystemExit, match="C against A: the two evaluations share no episode"):
+        pool_compare.main([str(tmp_path), "A=A0", "C=C0"])
     with pytest.raises(SystemExit, match="expected METHOD=NAME"):
         pool_compare.main([str(tmp_path), "A0"])
