@@ -55,6 +55,8 @@ LEARNERS = {
     # keeps the actor's tanh out of saturation, where it passes no gradient (benchmarks/seed_diagnosis.py)
     "preact-1e-3": ["train.actor_preact_penalty=0.001"],
     "preact-1e-2": ["train.actor_preact_penalty=0.01"],
+    # prioritised replay: the failing seeds have not found the goal's reward; PER replays its rare transitions more
+    "per": ["train.replay_alpha=0.6", "train.replay_beta=0.4"],
 }
 
 

@@ -384,6 +384,13 @@ class TrainConfig:
     """Replay buffer capacity (transitions)."""
     batch_size: int = 128
     """Minibatch size of each update."""
+    replay_alpha: float = 0.0
+    """Prioritised replay (Schaul et al. 2016, proportional): a transition is drawn with probability proportional to
+    (|TD error| + 1e-3)^replay_alpha, a new one at the largest priority so far, and the critic loss is weighted by
+    importance-sampling weights; 0: uniform replay (TD3). 0.6 is the paper's value."""
+    replay_beta: float = 0.4
+    """Exponent of the importance-sampling weights (N P(i))^-beta at the start of a run, annealed linearly to 1 at
+    `total_steps` (with replay_alpha > 0)."""
     gamma: float = 0.99
     """Discount factor."""
     n_step: int = 1
@@ -763,6 +770,8 @@ def _check_values(cfg: Config) -> None:
     need(t.learning_rate > 0 and t.updates_per_step > 0, "train.learning_rate/updates_per_step", "must be positive")
     need(min(t.exploration_noise, t.target_noise, t.target_noise_clip) >= 0, "train.*_noise", "must be >= 0")
     need(t.actor_preact_penalty >= 0, "train.actor_preact_penalty", "must be >= 0")
+    need(0 <= t.replay_alpha <= 1, "train.replay_alpha", "must be in [0, 1] (0: uniform replay)")
+    need(0 <= t.replay_beta <= 1, "train.replay_beta", "must be in [0, 1]")
     need(len(t.curriculum_levels) >= 1 and all(n >= 0 for n in t.curriculum_levels), "train.curriculum_levels",
          "need at least one level, counts >= 0")
     need(0 < t.curriculum_success <= 1, "train.curriculum_success", "must be in (0, 1]")

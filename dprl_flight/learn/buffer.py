@@ -15,6 +15,12 @@ observation (or a final one), so the stale pair ``j-1 -> j`` can never be drawn.
 observation's successor is the oldest slot itself: the next append writes its next observation there, clearing the
 oldest transition in the same call, while the pending slot becomes valid and points at it. ``L >= 2`` is required
 because with ``L = 1`` the next observation would overwrite its own predecessor.
+
+Priorities. ``sample`` draws uniformly unless given ``priority_beta``; then it draws proportionally to
+``priority`` (Schaul et al. 2016, proportional prioritised replay), which ``update_priorities`` sets from the
+learner's TD errors and which a transition gets at its largest value so far when it becomes sampleable. A cumulative
+sum over the slots per draw (~0.1 ms at 50 000 slots) costs far less than the update it feeds, so there is no sum
+tree. Priorities are not saved: a loaded buffer starts every transition at priority 1.
 """
 
 from __future__ import annotations
@@ -48,6 +54,8 @@ class Batch:
     """(N,) float32 gamma^steps to bootstrap with; None: train.gamma for every row (1-step batches)."""
     index: np.ndarray | None = None
     """(N,) the sampled slots."""
+    weight: np.ndarray | None = None
+    """(N,) float32 importance-sampling weights of a prioritised sample (max 1 in the batch); None: uniform."""
 
     def __len__(self) -> int:
         return len(self.reward)
@@ -72,6 +80,8 @@ class ReplayBuffer:
         self.reward = np.zeros(n, np.float32)
         self.terminated = np.zeros(n, bool)
         self.valid = np.zeros(n, bool)
+        self.priority = np.zeros(n, np.float64)                 # > 0 exactly where valid
+        self.max_priority = 1.0
         # Per stream: next ring position to write, slot of the current observation (-1: never began), episode ended.
         self.head = np.zeros(self.num_streams, np.int64)
         self.cur = np.full(self.num_streams, -1, np.int64)
@@ -110,6 +120,7 @@ class ReplayBuffer:
         self.cur[streams] = self._write(streams, next_obs)
         self.count += k - int(self.valid[slot].sum())           # a pending slot is never valid; stay exact anyway
         self.valid[slot] = True
+        self.priority[slot] = self.max_priority                 # new transitions are drawn soon (Schaul et al.)
         self.done[streams] = terminated.astype(bool) | truncated.astype(bool)
 
     def _write(self, streams: np.ndarray, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -119,6 +130,7 @@ class ReplayBuffer:
             self.obs[name][slot] = obs[name]
         self.count -= int(self.valid[slot].sum())
         self.valid[slot] = False                                 # a fresh observation has no action yet
+        self.priority[slot] = 0.0
         self.head[streams] = (self.head[streams] + 1) % self.ring
         return slot
 
@@ -155,11 +167,15 @@ class ReplayBuffer:
         base = (index // self.ring) * self.ring
         return base + (index - base + 1) % self.ring
 
-    def sample(self, batch_size: int, n_step: int = 1, gamma: float = 0.99) -> Batch:
+    def sample(self, batch_size: int, n_step: int = 1, gamma: float = 0.99,
+               priority_beta: float | None = None) -> Batch:
         """A uniform batch of transitions. With `n_step` > 1 each is the n-step return from the sampled slot:
         ``reward`` = sum of gamma^k r_k over up to n steps of the same episode (fewer when it ends first),
         ``next_obs`` the observation after the last of them, ``discount`` = gamma^steps to bootstrap from it, and
-        ``terminated`` whether the episode terminated within them (truncation still bootstraps)."""
+        ``terminated`` whether the episode terminated within them (truncation still bootstraps).
+
+        With `priority_beta` the batch is drawn with probability P(i) proportional to ``priority[i]`` instead, and
+        ``weight`` holds the importance-sampling weights (count * P(i))^-beta divided by the batch's largest."""
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if n_step < 1:
@@ -168,7 +184,17 @@ class ReplayBuffer:
             raise RuntimeError("replay buffer has no sampleable transition yet")
         n = self.valid.size
         frac = self.count / n
-        if frac < 0.05:
+        weight = None
+        if priority_beta is not None:
+            if not 0.0 <= priority_beta <= 1.0:
+                raise ValueError(f"priority_beta must be in [0, 1], got {priority_beta}")
+            cum = np.cumsum(self.priority)
+            # searchsorted "right" never lands on a zero-priority slot: those add nothing to the running sum
+            idx = np.minimum(np.searchsorted(cum, self.rng.uniform(0.0, cum[-1], batch_size), side="right"), n - 1)
+            prob = self.priority[idx] / cum[-1]
+            w = (self.count * prob) ** -priority_beta
+            weight = (w / w.max()).astype(np.float32)
+        elif frac < 0.05:
             # Nearly empty buffer: rejection would need ~batch/frac draws; draw among the valid slots directly
             # (still uniform over sampleable transitions).
             valid = np.flatnonzero(self.valid)
@@ -187,7 +213,17 @@ class ReplayBuffer:
         nxt = self.next_index(last)
         return Batch(obs={k: v[idx] for k, v in self.obs.items()}, next_obs={k: v[nxt] for k, v in self.obs.items()},
                      action=self.action[idx], reward=reward, terminated=terminated.astype(np.float32),
-                     discount=(gamma ** steps).astype(np.float32), index=idx)
+                     discount=(gamma ** steps).astype(np.float32), index=idx, weight=weight)
+
+    def update_priorities(self, index: np.ndarray, td_error: np.ndarray, alpha: float, eps: float = 1e-3) -> None:
+        """Sets the sampled slots' priorities to (|td_error| + eps)^alpha (the same slot twice: its last value).
+        Slots no longer sampleable keep priority 0."""
+        index = np.asarray(index, np.int64)
+        p = (np.abs(np.asarray(td_error, np.float64)) + eps) ** alpha
+        if p.shape != index.shape or not np.isfinite(p).all():
+            raise ValueError(f"td_error must be {index.shape} finite values, got {p.shape}")
+        self.priority[index] = np.where(self.valid[index], p, 0.0)
+        self.max_priority = max(self.max_priority, float(p.max(initial=0.0)))
 
     def sample_observations(self, count: int, rng: np.random.Generator, fields=None) -> dict[str, np.ndarray]:
         """Up to `count` distinct stored observations (of sampleable transitions), uniformly, with the caller's
@@ -277,4 +313,5 @@ class ReplayBuffer:
         except Exception as e:  # zip, npy, json, key and type errors all mean the same thing: not our buffer file
             raise ValueError(f"{path}: not a valid replay buffer file ({type(e).__name__}: {e})") from e
         buf.count = int(buf.valid.sum())
+        buf.priority[:] = buf.valid
         return buf

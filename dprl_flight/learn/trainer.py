@@ -392,7 +392,7 @@ class Trainer:
                     self.agent.set_learning_rate(self.agent.learning_rate_at(self.env_steps))
                     owed += got.transitions / t.num_envs * t.updates_per_step
                     while owed >= 1.0:
-                        self.agent.update(self.buffer.sample(t.batch_size, t.n_step, t.gamma))
+                        self._update()
                         owed -= 1.0
                 if bar is not None:
                     bar.update(got.transitions)
@@ -440,6 +440,19 @@ class Trainer:
             err.checkpoint = path
             raise err
         return summary
+
+    def _update(self) -> None:
+        """One TD3 update on a fresh sample; with prioritised replay (train.replay_alpha > 0) the sample is drawn by
+        priority, beta annealed from train.replay_beta to 1 over the run, and its TD errors become its priorities."""
+        t = self.cfg.train
+        if t.replay_alpha == 0:
+            self.agent.update(self.buffer.sample(t.batch_size, t.n_step, t.gamma))
+            return
+        done = min(self.env_steps / t.total_steps, 1.0)
+        batch = self.buffer.sample(t.batch_size, t.n_step, t.gamma,
+                                   priority_beta=t.replay_beta + done * (1.0 - t.replay_beta))
+        self.agent.update(batch)
+        self.buffer.update_priorities(batch.index, self.agent.td_error, t.replay_alpha)
 
     def _progress_row(self) -> None:
         """The `progress` hook: a progress.csv row (speeds since the last row, recent episodes, losses)."""

@@ -282,6 +282,64 @@ def test_sampling_is_uniform(capacity):
     assert np.all(np.abs(counts - 2000) < 300), counts
 
 
+def ten_transitions(capacity=40) -> ReplayBuffer:
+    buf = ReplayBuffer(capacity, 1, FIELDS, action_dim=A, seed=5)
+    buf.begin([0], make_obs([0], [0], [0]))
+    for t in range(1, 11):
+        buf.append([0], np.zeros((1, A), np.float32), [0], [False], [False], make_obs([t], [0], [t]))
+    return buf
+
+
+def test_prioritised_sampling_draws_in_proportion_and_its_weights_undo_it():
+    """Transition i (observation id i) gets priority i + 1: drawn with probability (i + 1) / 55, and with beta = 1
+    its weight (N P(i))^-1 over the batch's largest is 1 / (i + 1) (the batch holds transition 0, the least likely)."""
+    buf = ten_transitions()
+    buf.update_priorities(np.flatnonzero(buf.valid), np.arange(10.0) + 1, alpha=1.0, eps=0.0)
+    b = buf.sample(55_000, priority_beta=1.0)
+    ids = b.obs["state"][:, 0].astype(int)
+    counts = np.bincount(ids, minlength=10)
+    assert counts.size == 10
+    np.testing.assert_allclose(counts / 1000, np.arange(1, 11), atol=0.35)   # ~4.5 sigma at the largest count
+    np.testing.assert_allclose(b.weight, 1.0 / (ids + 1), rtol=1e-6)
+    np.testing.assert_array_equal(b.next_obs["state"][:, 0], ids + 1)        # still the right transitions
+    flat = buf.sample(100, priority_beta=0.0)
+    np.testing.assert_array_equal(flat.weight, np.ones(100, np.float32))
+    assert buf.sample(100).weight is None                                    # no beta: uniform, unweighted
+    # alpha flattens: 0 makes every priority (|td| + eps)^0 = 1, i.e. uniform again
+    buf.update_priorities(np.flatnonzero(buf.valid), np.arange(10.0) * 100, alpha=0.0)
+    counts = np.bincount(buf.sample(20_000, priority_beta=0.5).obs["state"][:, 0].astype(int), minlength=10)
+    assert np.all(np.abs(counts - 2000) < 300), counts
+
+
+def test_priorities_follow_validity_through_wraparound_and_new_transitions_get_the_largest():
+    buf = ReplayBuffer(30, 3, FIELDS, action_dim=A, seed=8)
+    drv = Driver(buf, seed=8, p_end=0.2)
+    rng = np.random.default_rng(8)
+    for _ in range(60):                                                      # several wraps of each 10-slot ring
+        drv.random_step()
+        if len(buf):
+            b = buf.sample(8, priority_beta=0.4)
+            assert buf.valid[b.index].all(), "a slot without a transition was drawn"
+            assert set(b.obs["state"][:, 0].astype(int)) <= set(drv.sampleable())
+            buf.update_priorities(b.index, rng.exponential(size=8), alpha=0.6)
+        np.testing.assert_array_equal(buf.priority > 0, buf.valid)
+    before = buf.valid.copy()
+    drv.step([0, 1, 2])
+    new = buf.valid & ~before
+    assert new.any() and np.all(buf.priority[new] == buf.max_priority)
+    assert buf.max_priority == pytest.approx(max(1.0, buf.priority.max()))
+
+
+def test_priority_errors_name_the_problem():
+    buf = ten_transitions()
+    with pytest.raises(ValueError, match="td_error"):
+        buf.update_priorities(np.array([0, 1]), np.array([1.0, np.nan]), alpha=0.6)
+    with pytest.raises(ValueError, match="td_error"):
+        buf.update_priorities(np.array([0, 1]), np.array([1.0]), alpha=0.6)
+    with pytest.raises(ValueError, match="priority_beta"):
+        buf.sample(4, priority_beta=1.5)
+
+
 def test_sample_observations_are_distinct_stored_ones_and_leave_training_sampling_alone():
     buf = ReplayBuffer(60, 3, FIELDS, action_dim=A, seed=4)
     drv = Driver(buf, seed=4)
@@ -392,6 +450,8 @@ def test_save_load_round_trip(tmp_path):
         for _ in range(10):
             dd.step([0, 1])
     np.testing.assert_array_equal(buf.sample(32).index, other.sample(32).index)
+    # priorities are not saved: every loaded transition starts at 1
+    np.testing.assert_array_equal(ReplayBuffer.load(path).priority, ReplayBuffer.load(path).valid.astype(float))
 
 
 def test_load_corrupt_or_mismatched(tmp_path):

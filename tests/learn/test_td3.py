@@ -181,6 +181,54 @@ def test_terminated_transitions_do_not_bootstrap(monkeypatch, discount):
     assert abs(out["critic_loss"] - wrong) > 1e5
 
 
+def test_importance_weights_scale_each_samples_squared_error_and_td_errors_are_the_larger_heads():
+    """With batch.weight the critic loss is mean(w (Q1 - y)^2) + mean(w (Q2 - y)^2), and agent.td_error (what a
+    prioritised buffer's priorities come from) is max(|Q1 - y|, |Q2 - y|) per sample; target Q' fixed at (C, C + 5)."""
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    agent = TD3(cfg)
+    C = 10.0
+    agent.critic_target.forward = lambda inputs, action: (torch.full((action.shape[0], 1), C),
+                                                          torch.full((action.shape[0], 1), C + 5.0))
+    seen = []
+    orig = agent.critic.forward
+
+    def record(inputs, action):
+        q1, q2 = orig(inputs, action)
+        seen.append((q1.detach().clone(), q2.detach().clone()))
+        return q1, q2
+
+    agent.critic.forward = record
+    reward = np.array([1.0, -2.0, 0.5, 3.0], np.float32)
+    batch = hand_batch(cfg, n=4, reward=reward, terminated=np.zeros(4, np.float32))
+    batch.weight = np.array([1.0, 0.5, 0.25, 0.0], np.float32)
+    out = agent.update(batch)
+    q1, q2 = (q.squeeze(1).numpy().astype(np.float64) for q in seen[0])
+    y = reward + cfg.train.gamma * C
+    w = batch.weight.astype(np.float64)
+    assert out["critic_loss"] == pytest.approx(np.mean(w * (q1 - y) ** 2) + np.mean(w * (q2 - y) ** 2), rel=1e-5)
+    np.testing.assert_allclose(agent.td_error, np.maximum(abs(q1 - y), abs(q2 - y)), rtol=1e-5)
+    # unweighted, the same batch gives the plain TD3 loss
+    batch.weight = None
+    agent.update(batch)
+    q1, q2 = (q.squeeze(1).numpy().astype(np.float64) for q in seen[1])
+    assert agent.last["critic_loss"] == pytest.approx(np.mean((q1 - y) ** 2) + np.mean((q2 - y) ** 2), rel=1e-5)
+
+
+def test_a_prioritised_run_trains_and_refreshes_the_priorities_it_sampled(tmp_path):
+    """train.replay_alpha > 0: the trainer draws by priority and writes the sample's TD errors back, so after a
+    short run the priorities are no longer all the new-transition value; replay_alpha out of range is refused."""
+    cfg = tiny_config("train.total_steps=600", "train.learning_starts=200", "train.eval_interval=600",
+                      "train.eval_episodes=4", "train.replay_alpha=0.6")
+    tr = Trainer(cfg, tmp_path / "run", progress=False)
+    tr.run()
+    p = tr.buffer.priority[tr.buffer.valid]
+    assert tr.agent.updates > 0 and np.isfinite(p).all() and (p > 0).all()
+    assert len(np.unique(p)) > 10, "no TD error was written back"
+    with pytest.raises(ConfigError, match="train.replay_alpha"):
+        tiny_config("train.replay_alpha=1.5")
+
+
 # --------------------------------------------------------------------------------------- target networks
 
 
