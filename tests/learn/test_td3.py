@@ -140,29 +140,31 @@ def test_update_routes_clean_inputs_to_the_critic_and_noisy_ones_to_the_actor(mo
 # --------------------------------------------------------------------------------- terminal vs truncated
 
 
+def agent_with_fixed_target(monkeypatch, C: float) -> tuple:
+    """(cfg, agent, seen): a tiny-task agent whose target critic answers (C, C + 5) for every sample, so the TD
+    target is known exactly, and whose online critic's (Q1, Q2) of each update are recorded in `seen`."""
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    agent = TD3(cfg)
+    monkeypatch.setattr(agent.critic_target, "forward", lambda inputs, action: (
+        torch.full((action.shape[0], 1), C), torch.full((action.shape[0], 1), C + 5.0)))
+    seen, orig = [], agent.critic.forward
+
+    def record(inputs, action):
+        q1, q2 = orig(inputs, action)
+        seen.append((q1.detach().clone(), q2.detach().clone()))
+        return q1, q2
+
+    monkeypatch.setattr(agent.critic, "forward", record)
+    return cfg, agent, seen
+
+
 @pytest.mark.parametrize("discount", [None, [0.99 ** 3, 0.99, 0.99 ** 2, 0.99 ** 3]])
 def test_terminated_transitions_do_not_bootstrap(monkeypatch, discount):
     """target = r + (1 - terminated) * gamma^n * min(Q1', Q2'): with Q' = (C, C + 5) the target is exact. Without a
     `discount` field the batch is 1-step (gamma); with one (n-step samples) each row bootstraps with its own."""
-    cfg = tiny_config()
-    torch.manual_seed(0)
-    agent = TD3(cfg)
     C = 1000.0
-
-    def fake_target(inputs, action):
-        n = action.shape[0]
-        return torch.full((n, 1), C), torch.full((n, 1), C + 5.0)
-
-    monkeypatch.setattr(agent.critic_target, "forward", fake_target)
-    seen_q = []
-    orig = agent.critic.forward
-
-    def record(inputs, action):
-        q1, q2 = orig(inputs, action)
-        seen_q.append((q1.detach().clone(), q2.detach().clone()))
-        return q1, q2
-
-    monkeypatch.setattr(agent.critic, "forward", record)
+    cfg, agent, seen_q = agent_with_fixed_target(monkeypatch, C)
     reward = np.array([1.0, -2.0, 0.5, 3.0], np.float32)
     terminated = np.array([1.0, 0.0, 1.0, 0.0], np.float32)  # truncation is terminated = 0 in the buffer
     batch = hand_batch(cfg, n=4, reward=reward, terminated=terminated)
@@ -181,24 +183,11 @@ def test_terminated_transitions_do_not_bootstrap(monkeypatch, discount):
     assert abs(out["critic_loss"] - wrong) > 1e5
 
 
-def test_importance_weights_scale_each_samples_squared_error_and_td_errors_are_the_larger_heads():
+def test_importance_weights_scale_each_samples_squared_error_and_td_errors_are_the_larger_heads(monkeypatch):
     """With batch.weight the critic loss is mean(w (Q1 - y)^2) + mean(w (Q2 - y)^2), and agent.td_error (what a
     prioritised buffer's priorities come from) is max(|Q1 - y|, |Q2 - y|) per sample; target Q' fixed at (C, C + 5)."""
-    cfg = tiny_config()
-    torch.manual_seed(0)
-    agent = TD3(cfg)
     C = 10.0
-    agent.critic_target.forward = lambda inputs, action: (torch.full((action.shape[0], 1), C),
-                                                          torch.full((action.shape[0], 1), C + 5.0))
-    seen = []
-    orig = agent.critic.forward
-
-    def record(inputs, action):
-        q1, q2 = orig(inputs, action)
-        seen.append((q1.detach().clone(), q2.detach().clone()))
-        return q1, q2
-
-    agent.critic.forward = record
+    cfg, agent, seen = agent_with_fixed_target(monkeypatch, C)
     reward = np.array([1.0, -2.0, 0.5, 3.0], np.float32)
     batch = hand_batch(cfg, n=4, reward=reward, terminated=np.zeros(4, np.float32))
     batch.weight = np.array([1.0, 0.5, 0.25, 0.0], np.float32)
