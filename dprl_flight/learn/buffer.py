@@ -19,8 +19,8 @@ because with ``L = 1`` the next observation would overwrite its own predecessor.
 Priorities. ``sample`` draws uniformly unless given ``priority_beta``; then it draws proportionally to
 ``priority`` (Schaul et al. 2016, proportional prioritised replay), which ``update_priorities`` sets from the
 learner's TD errors and which a transition gets at its largest value so far when it becomes sampleable. A cumulative
-sum over the slots per draw (0.2 ms at 50 000 slots, measured) costs far less than the update it feeds, so there is no sum
-tree. Priorities are not saved: a loaded buffer starts every transition at priority 1.
+sum over the slots per draw (0.2 ms at 50 000 slots, measured) costs far less than the update it feeds, so there is
+no sum tree. Priorities are not saved: a loaded buffer starts every transition at priority 1.
 """
 
 from __future__ import annotations
