@@ -180,8 +180,8 @@ class TD3:
     def critic_loss(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """TD3's critic loss on a buffer sample (numpy): MSE of both Q heads against r + (1 - terminated) * gamma^n *
         min(Q1', Q2') at the target actor's smoothed next action, each sample weighted by `batch.weight` when it
-        has one. Returns the loss, Q1 and the observation tensors (augmented as the loss saw them); leaves each
-        sample's TD error in `self.td_error` (numpy)."""
+        has one. Returns the loss, Q1 and the observation tensors (augmented as the loss saw them); a weighted batch
+        leaves each sample's TD error in `self.td_error` (numpy)."""
         t = self.cfg.train
         dev = self.device
         obs = to_tensors(batch.obs, dev)
@@ -208,11 +208,12 @@ class TD3:
         with self._autocast():
             q1, q2 = self.critic(critic_in(obs), action)
         q1, q2 = q1.float(), q2.float()
-        # each sample's TD error, the larger of the two heads' (as LAP does), for a prioritised buffer
-        self.td_error = torch.maximum((q1 - target).abs(), (q2 - target).abs()).detach().squeeze(1).cpu().numpy()
         if batch.weight is None:
             return F.mse_loss(q1, target) + F.mse_loss(q2, target), q1, obs
-        w = torch.from_numpy(batch.weight).to(dev).unsqueeze(1)  # importance sampling undoes the priorities' bias
+        # a prioritised sample: each sample's TD error, the larger of the two heads' (as LAP does), becomes its
+        # priority, and importance sampling undoes the priorities' bias
+        self.td_error = torch.maximum((q1 - target).abs(), (q2 - target).abs()).detach().squeeze(1).cpu().numpy()
+        w = torch.from_numpy(batch.weight).to(dev).unsqueeze(1)
         return (w * (q1 - target).pow(2)).mean() + (w * (q2 - target).pow(2)).mean(), q1, obs
 
     def update(self, batch: Batch) -> dict:
