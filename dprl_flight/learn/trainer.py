@@ -445,14 +445,12 @@ class Trainer:
         """One TD3 update on a fresh sample; with prioritised replay (train.replay_alpha > 0) the sample is drawn by
         priority, beta annealed from train.replay_beta to 1 over the run, and its TD errors become its priorities."""
         t = self.cfg.train
-        if t.replay_alpha == 0:
-            self.agent.update(self.buffer.sample(t.batch_size, t.n_step, t.gamma))
-            return
         done = min(self.env_steps / t.total_steps, 1.0)
-        batch = self.buffer.sample(t.batch_size, t.n_step, t.gamma,
-                                   priority_beta=t.replay_beta + done * (1.0 - t.replay_beta))
+        beta = None if t.replay_alpha == 0 else t.replay_beta + done * (1.0 - t.replay_beta)
+        batch = self.buffer.sample(t.batch_size, t.n_step, t.gamma, priority_beta=beta)
         self.agent.update(batch)
-        self.buffer.update_priorities(batch.index, self.agent.td_error, t.replay_alpha)
+        if beta is not None:
+            self.buffer.update_priorities(batch.index, self.agent.td_error, t.replay_alpha)
 
     def _progress_row(self) -> None:
         """The `progress` hook: a progress.csv row (speeds since the last row, recent episodes, losses)."""
