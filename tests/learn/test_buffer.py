@@ -271,23 +271,21 @@ def test_overwrite_invalidates_predecessor_by_hand():
 # ------------------------------------------------------------------------------------------------ sampling
 
 
-@pytest.mark.parametrize("capacity", [12, 2000])   # dense: rejection sampling; sparse: direct draw among valid
-def test_sampling_is_uniform(capacity):
-    buf = ReplayBuffer(capacity, 1, FIELDS, action_dim=A, seed=5)
-    buf.begin([0], make_obs([0], [0], [0]))
-    for t in range(1, 11):                                       # 10 transitions
-        buf.append([0], np.zeros((1, A), np.float32), [0], [False], [False], make_obs([t], [0], [t]))
-    counts = np.bincount(buf.sample(20000).obs["state"][:, 0].astype(int), minlength=10)
-    assert len(buf) == 10 and counts.size == 10
-    assert np.all(np.abs(counts - 2000) < 300), counts
-
-
 def ten_transitions(capacity=40) -> ReplayBuffer:
+    """One stream, one episode of 10 transitions (observation ids 0-10), nothing ended."""
     buf = ReplayBuffer(capacity, 1, FIELDS, action_dim=A, seed=5)
     buf.begin([0], make_obs([0], [0], [0]))
     for t in range(1, 11):
         buf.append([0], np.zeros((1, A), np.float32), [0], [False], [False], make_obs([t], [0], [t]))
     return buf
+
+
+@pytest.mark.parametrize("capacity", [12, 2000])   # dense: rejection sampling; sparse: direct draw among valid
+def test_sampling_is_uniform(capacity):
+    buf = ten_transitions(capacity)
+    counts = np.bincount(buf.sample(20000).obs["state"][:, 0].astype(int), minlength=10)
+    assert len(buf) == 10 and counts.size == 10
+    assert np.all(np.abs(counts - 2000) < 300), counts
 
 
 def test_prioritised_sampling_draws_in_proportion_and_its_weights_undo_it():
@@ -451,7 +449,8 @@ def test_save_load_round_trip(tmp_path):
             dd.step([0, 1])
     np.testing.assert_array_equal(buf.sample(32).index, other.sample(32).index)
     # priorities are not saved: every loaded transition starts at 1
-    np.testing.assert_array_equal(ReplayBuffer.load(path).priority, ReplayBuffer.load(path).valid.astype(float))
+    loaded = ReplayBuffer.load(path)
+    np.testing.assert_array_equal(loaded.priority, loaded.valid.astype(float))
 
 
 def test_load_corrupt_or_mismatched(tmp_path):
