@@ -535,6 +535,26 @@ class FlyConfig:
     """A reported speed above this (m/s) is implausible for a multirotor: brake and hold, do not feed the policy."""
     max_plausible_distance: float = 10_000.0
     """A reported position further than this (metres) from the local origin is implausible: brake and hold."""
+    floor: bool = True
+    """A floor under ALIGN and FLY at fly.min_height: no command may descend below it (the safety layer's `floor`
+    verdict removes the descending part). false: none (the ground rule still ends a flight that meets the ground)."""
+    min_height: float = 1.0
+    """The floor's height, metres above the take-off point."""
+    ceiling: bool = True
+    """A ceiling fly.ceiling_margin below the geofence's top: above it no command may climb (the `ceiling` verdict)."""
+    ceiling_margin: float = 1.0
+    """Metres below the geofence's top."""
+    floor_approach_s: float = 2.0
+    """Near the floor (or ceiling) the vertical speed towards it is limited to the distance left / this many seconds:
+    the autopilot's ~1 s velocity lag then brings the vehicle to rest near the floor, not through it."""
+    ground_height: float = 0.5
+    """The ground rule: in FLY, a vehicle lower than this (metres above the take-off point) ..."""
+    ground_speed: float = 0.3
+    """... and slower than this (m/s) ..."""
+    ground_time: float = 1.0
+    """... for this many seconds is on the ground (for an autopilot that reports neither a landed state nor a crash):
+    commanding ends, the vehicle is landed / disarmed, exit 3 CRASH. A landed state ON_GROUND (EXTENDED_SYS_STATE) or
+    a crash / "Hit ground" STATUSTEXT ends the flight the same way at once."""
 
 
 @dataclass
@@ -783,7 +803,11 @@ def _check_fly(f: FlyConfig) -> None:
                 "state_max_age", "heartbeat_timeout", "max_plausible_speed", "max_plausible_distance"):
         if not getattr(f, key) > 0:
             raise ConfigError(f"fly.{key}: must be positive, got {getattr(f, key)}")
-    for key in ("align_tolerance_deg", "min_goal_height", "goal_clearance", "depth_future_tolerance"):
+    for key in ("floor_approach_s", "ground_time"):
+        if not getattr(f, key) > 0:
+            raise ConfigError(f"fly.{key}: must be positive, got {getattr(f, key)}")
+    for key in ("align_tolerance_deg", "min_goal_height", "min_height", "ceiling_margin", "goal_clearance", "depth_future_tolerance",
+                "ground_height", "ground_speed"):
         if getattr(f, key) < 0:
             raise ConfigError(f"fly.{key}: must be >= 0, got {getattr(f, key)}")
     if f.takeoff_alt is not None and f.takeoff_alt <= 0:

@@ -54,15 +54,17 @@ class ExitCode(enum.IntEnum):
 
     OK = 0  # goal reached, or --max-time reached, and landed
     USAGE = 2  # bad flag, file, world, config or goal (refused before connecting: nothing armed)
-    CRASH = 3  # the vehicle reported a crash (or an emergency state)
+    CRASH = 3  # a crash: reported by the vehicle (text, emergency state), or on the ground / disarmed there in FLY
     LINK_LOST = 4  # autopilot heartbeat lost > fly.heartbeat_timeout: commanding stopped, the autopilot's failsafe acts
     FAILSAFE = 5  # the autopilot left the offboard mode on its own failsafe
     POLICY_REFUSED = 6  # the ONNX model's contract does not fit (shape, frame, version)
     OPERATOR = 7  # an operator changed the mode away from GUIDED/OFFBOARD: the bridge stopped commanding
-    SETUP_FAILED = 8  # no heartbeat / position / arming / take-off within the set-up timeout
+    SETUP_FAILED = 8  # before take-off completed: no heartbeat / position / arming / take-off within the set-up timeout
     GEOFENCE = 9  # left the geofence: braked and landed
     INTERRUPTED = 10  # SIGINT/SIGTERM: braked, landed, log closed
     INTERNAL_ERROR = 11  # an unexpected error in the bridge: braked and landed, the traceback in the log's /events
+    DISARMED = 12  # disarmed in the air by someone else (a GCS, the RC, the autopilot): the bridge stopped commanding
+    LAND_TIMEOUT = 13  # flew, then no touchdown (disarm) within fly.land_timeout after the land mode was commanded
 
 
 class Phase(enum.Enum):
@@ -177,6 +179,8 @@ class Bridge:
         self._last_hold = -np.inf
         self._input_errors: dict[str, int] = {}  # policy-input problems seen (message -> count), each logged once
         self._last_depth_faults = ""
+        self.ground_z = np.nan  # ENU height of the take-off point (the floor and the ground rule are relative to it)
+        self._low_since: float | None = None  # the ground rule: since when the vehicle is low and still
 
     # ----------------------------------------------------------------------------------------- reporting
 
@@ -283,9 +287,10 @@ class Bridge:
         code, reason = self._fly()
         self.fly_time = self.clock.monotonic() - self.fly_started
         if code in (ExitCode.OK, ExitCode.GEOFENCE, ExitCode.INTERRUPTED):
-            landed = self._land(reason)
-            if not landed and code == ExitCode.OK:
-                return ExitCode.SETUP_FAILED, reason + "; but no touchdown within the land timeout"
+            if not self._land(reason):
+                reason += f"; no touchdown within the land timeout ({self.fly.land_timeout:.0f} s)"
+                if code == ExitCode.OK:
+                    return ExitCode.LAND_TIMEOUT, reason
         return code, reason
 
     def _enter_fly(self, why: str = "") -> None:
@@ -323,8 +328,13 @@ class Bridge:
             link.heartbeat()
             st = link.state
             if st.t_position > 0 and st.t_attitude > 0 and st.pose() is not None:
+                self.ground_z = float(st.position[2])
+                if self.fly.floor:
+                    self.safety.limits.floor_z = self.ground_z + self.fly.min_height
                 self.event("position", f"local position valid: {np.round(st.position, 2).tolist()} ENU, "
-                                       f"yaw {st.yaw:.2f} rad")
+                                       f"yaw {st.yaw:.2f} rad; floor "
+                                       + (f"{self.safety.limits.floor_z:.2f} m" if self.fly.floor else "off")
+                                       + f", ceiling {self.safety.limits.ceiling_z:.2f} m")
                 return None
             if now - last_say >= 1.0:
                 waiting = [n for n, t in (("LOCAL_POSITION_NED", st.t_position), ("ATTITUDE", st.t_attitude)) if not t]
@@ -453,9 +463,10 @@ class Bridge:
             seen_text = len(st.statustext)
             for _, sev, text in new_texts:
                 self.event("statustext", f"autopilot: {text}", severity=sev)
-            if any("crash" in t.lower() for _, _, t in new_texts) or st.system_status == MAV.MAV_STATE_EMERGENCY:
-                return ExitCode.CRASH, "the vehicle reported a crash"
             hb_age = now - st.t_heartbeat
+            ground = self._ground_problem(st, new_texts, hb_age <= fly.heartbeat_timeout, now)
+            if ground is not None:
+                return self._stop_on_ground(*ground)
             if hb_age <= fly.heartbeat_timeout and st.mode != offboard:
                 failsafe = any("failsafe" in t.lower() for _, _, t in st.statustext[-5:])
                 self.event("mode", f"mode changed to {st.mode} (not by the bridge): stopped commanding")
@@ -532,6 +543,48 @@ class Bridge:
                          + (f" | {faults}" if faults else ""))
                 self._log_depth_faults()
                 last_status = now
+
+    def _ground_problem(self, st, new_texts, heartbeat_fresh: bool, now: float) -> tuple[ExitCode, str] | None:
+        """Why the vehicle must no longer be commanded although it should be flying (ALIGN, FLY), or None: a crash or
+        "Hit ground" text, the emergency state, disarmed (by whom the height tells), the landed state ON_GROUND, or
+        (for an autopilot that says nothing) low and still for fly.ground_time."""
+        fly = self.fly
+        hit = [t for _, _, t in new_texts if "crash" in t.lower() or "hit ground" in t.lower()]
+        if hit:
+            return ExitCode.CRASH, f"the vehicle reported a crash: {hit[0]!r}"
+        if st.system_status == MAV.MAV_STATE_EMERGENCY:
+            return ExitCode.CRASH, "the vehicle reported a crash (system status EMERGENCY)"
+        height = float(st.position[2] - self.ground_z)  # NaN without a position: no rule below fires on it
+        if heartbeat_fresh and not st.armed:
+            if height < fly.ground_height:
+                return ExitCode.CRASH, f"disarmed on the ground ({height:.2f} m above the take-off point)"
+            return ExitCode.DISARMED, f"disarmed in flight at {height:.1f} m (not by the bridge)"
+        # a landed state from before ALIGN may still say where the climb began
+        if st.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND and st.t_landed_state > self.fly_started:
+            return ExitCode.CRASH, f"the autopilot reports the vehicle on the ground ({height:.2f} m)"
+        speed = float(np.linalg.norm(st.velocity))
+        if height < fly.ground_height and speed < fly.ground_speed:
+            if self._low_since is None:
+                self._low_since = now
+            elif now - self._low_since >= fly.ground_time:
+                return ExitCode.CRASH, (f"on the ground: {height:.2f} m above the take-off point at {speed:.2f} m/s "
+                                        f"for {now - self._low_since:.1f} s")
+        else:
+            self._low_since = None
+        return None
+
+    def _stop_on_ground(self, code: ExitCode, reason: str) -> tuple[ExitCode, str]:
+        """No more setpoints: a grounded or disarmed vehicle is never commanded. Disarm (unforced: an autopilot
+        refuses it in the air), else the land mode, each asked once; the flight ends with `code` at once."""
+        link = self.link
+        self.event("ground", f"{reason}: stopped commanding", exit_code=int(code))
+        if link.state.armed:
+            link.command_ack(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0)
+            if not link.wait(lambda: not link.state.armed, 1.0):
+                link.set_mode(link.dialect.land_mode)
+                link.wait(lambda: link.state.mode == link.dialect.land_mode, 1.0)
+            self.event("ground", "disarmed" if not link.state.armed else f"still armed, mode {link.state.mode}")
+        return code, reason
 
     def _commanded_world(self, action, st) -> list[float]:
         """The world-frame (ENU) velocity a setpoint of `action` commands: the policy's heading-frame action turned by

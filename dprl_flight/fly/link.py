@@ -33,9 +33,11 @@ class VehicleState:
     custom_mode: int = -1
     mode: str = "?"
     system_status: int = 0
+    landed_state: int = 0  # EXTENDED_SYS_STATE.landed_state (MAV_LANDED_STATE_*; 0: undefined / never received)
     t_heartbeat: float = 0.0
     t_position: float = 0.0
     t_attitude: float = 0.0
+    t_landed_state: float = 0.0
     time_boot_ms: int | None = None  # the autopilot's time_boot_ms of the last LOCAL_POSITION_NED
     statustext: list = field(default_factory=list)  # (t, severity, text)
 
@@ -60,7 +62,8 @@ class MavLink:
     """One MAVLink connection to one autopilot: the first system and component that sends an autopilot HEARTBEAT
     (ArduPilot or PX4, a vehicle type), and on UDP the address it came from.
 
-    Only that component's HEARTBEAT, LOCAL_POSITION_NED, ATTITUDE, COMMAND_ACK and STATUSTEXT reach `state` and
+    Only that component's HEARTBEAT, LOCAL_POSITION_NED, ATTITUDE, EXTENDED_SYS_STATE, COMMAND_ACK and STATUSTEXT
+    reach `state` and
     `acks`; other systems' and components' messages are counted as `stats["foreign_ignored"]`, datagrams from other
     addresses as `stats["peers_ignored"]`. Each datagram is parsed on its own and a serial / TCP stream
     resynchronises (dprl_flight.fly.transport), so garbage costs at most the datagram or the bytes it occupies.
@@ -172,6 +175,9 @@ class MavLink:
             s.roll, s.pitch, s.yaw = (float(a) for a in frames.attitude_ned_to_enu([msg.roll, msg.pitch, msg.yaw]))
             s.yaw_rate = float(frames.yaw_rate_ned_to_enu(msg.yawspeed))
             s.t_attitude = now
+        elif kind == "EXTENDED_SYS_STATE":
+            s.landed_state = int(msg.landed_state)
+            s.t_landed_state = now
         elif kind == "COMMAND_ACK":
             self.acks[msg.command] = msg.result
         elif kind == "STATUSTEXT":
@@ -218,10 +224,12 @@ class MavLink:
         self.wait(lambda: command in self.acks, timeout)
         return self.acks.get(command)
 
-    def request_streams(self, rate_hz: float = 20.0) -> None:
-        """Ask for LOCAL_POSITION_NED and ATTITUDE at `rate_hz` (ArduPilot leaves streams off on a new link)."""
-        for msg_id in (MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, MAV.MAVLINK_MSG_ID_ATTITUDE):
-            self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz)
+    def request_streams(self, rate_hz: float = 20.0, landed_state_hz: float = 4.0) -> None:
+        """Ask for LOCAL_POSITION_NED and ATTITUDE at `rate_hz`, EXTENDED_SYS_STATE (the landed state, for the ground
+        rule) at `landed_state_hz` (ArduPilot leaves streams off on a new link)."""
+        for msg_id, hz in ((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate_hz), (MAV.MAVLINK_MSG_ID_ATTITUDE, rate_hz),
+                           (MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, landed_state_hz)):
+            self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
 
     def set_mode(self, name: str) -> None:
         self.command(MAV.MAV_CMD_DO_SET_MODE, *self.dialect.set_mode_params(name))

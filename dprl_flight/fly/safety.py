@@ -10,6 +10,9 @@ layer's clock) and the vehicle state, and returns what to send:
     depth older than depth_max_age, or
     vehicle state older than state_max_age -> BRAKE: zero velocity, hold
     NaN or inf in the action               -> BRAKE: zero velocity, hold
+    descending towards / below the floor   -> FLOOR: the action (clipped to the ranges) with its descent limited to
+                                              (height above the floor) / approach_s, none below the floor
+    climbing towards / above the ceiling   -> CEILING: likewise under the ceiling
     out of the action ranges               -> CLAMP: clipped to the ranges
     otherwise                              -> POLICY: the action as it is
 
@@ -33,6 +36,8 @@ class Verdict(enum.Enum):
     POLICY = "policy"
     CLAMP = "clamp"
     BRAKE = "brake"
+    FLOOR = "floor"
+    CEILING = "ceiling"
     LAND = "land"
     STOP = "stop"
 
@@ -47,13 +52,18 @@ class SafetyLimits:
     heartbeat_timeout: float = 5.0
     max_plausible_speed: float = 30.0
     max_plausible_distance: float = 10_000.0
+    floor_z: float = -np.inf  # ENU height under which nothing descends (the bridge sets it from the take-off point)
+    ceiling_z: float = np.inf  # ENU height above which nothing climbs
+    approach_s: float = 2.0  # vertical speed towards the floor / ceiling <= the distance left / approach_s
 
     @classmethod
     def from_config(cls, fly, action_low, action_high, fence) -> "SafetyLimits":
         """From a config.FlyConfig (the `fly` group)."""
-        return cls(np.asarray(action_low, float), np.asarray(action_high, float), np.asarray(fence, float),
+        fence = np.asarray(fence, float)
+        ceiling_z = fence[2, 1] - fly.ceiling_margin if fly.ceiling else np.inf
+        return cls(np.asarray(action_low, float), np.asarray(action_high, float), fence,
                    fly.depth_max_age, fly.state_max_age, fly.heartbeat_timeout, fly.max_plausible_speed,
-                   fly.max_plausible_distance)
+                   fly.max_plausible_distance, ceiling_z=ceiling_z, approach_s=fly.floor_approach_s)
 
 
 @dataclass
@@ -126,6 +136,17 @@ class SafetyLayer:
         if a.shape != (4,) or not np.all(np.isfinite(a)):
             return Decision(Verdict.BRAKE, zero, f"policy output not finite: {a.tolist()}")
         clipped = np.clip(a, lim.action_low, lim.action_high)
+        # index 2 is the vertical speed in both action frames (the heading frame is gravity-aligned)
+        z = float(p[2])
+        vz_min = -max(0.0, z - lim.floor_z) / lim.approach_s
+        vz_max = max(0.0, lim.ceiling_z - z) / lim.approach_s
+        if clipped[2] < vz_min or clipped[2] > vz_max:
+            limited = clipped.copy()
+            limited[2] = min(max(clipped[2], vz_min), vz_max)
+            verdict, (name, bound) = ((Verdict.FLOOR, ("floor", lim.floor_z)) if clipped[2] < vz_min else
+                                      (Verdict.CEILING, ("ceiling", lim.ceiling_z)))
+            return Decision(verdict, limited, f"vz {a[2]:.2f} m/s limited to {limited[2]:.2f} m/s at {z:.2f} m "
+                                              f"({name} {bound:.2f} m)")
         if not np.array_equal(clipped, a):
             return Decision(Verdict.CLAMP, clipped, f"clamped {np.round(a, 3).tolist()} to the action ranges")
         return Decision(Verdict.POLICY, a)

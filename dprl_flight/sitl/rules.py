@@ -82,6 +82,7 @@ class AutopilotRules:
 
     rtl_speed = 3.0
     ekf_ready_text: str | None = None
+    ground_hit_text: str | None = None  # STATUSTEXT on touching the ground from the air ({speed}: m/s down)
     disarm_text = "Disarming motors"
 
 
@@ -102,7 +103,8 @@ class ArduCopterRules(AutopilotRules):
       REQUEST_DATA_STREAM); LOCAL_POSITION_NED / GLOBAL_POSITION_INT / HOME_POSITION only once the EKF is ready.
     - SET_MODE messages are answered by a COMMAND_ACK whose command is 11 (the message id), as ArduPilot does.
     - LAND: 1 m/s above LAND_ALT_LOW, LAND_SPEED 0.5 m/s below; disarms on touchdown. DISARM_DELAY 10 s auto disarm
-      when landed and armed.
+      when landed and armed. Every touchdown from the air says "SIM Hit ground at X m/s", as ArduPilot's SITL
+      physics does; EXTENDED_SYS_STATE (landed state) when requested.
     """
 
     name = "ardupilot"
@@ -124,6 +126,7 @@ class ArduCopterRules(AutopilotRules):
     params = {"GUID_TIMEOUT": 3.0, "DISARM_DELAY": 10.0, "LAND_SPEED": 50.0, "LAND_SPEED_HIGH": 100.0,
               "LAND_ALT_LOW": 1000.0, "WPNAV_SPEED_UP": 100.0, "RTL_SPEED": 300.0}
     ekf_ready_text = "EKF3 IMU0 is using GPS"
+    ground_hit_text = "SIM Hit ground at {speed:.2f} m/s"  # ArduPilot's SITL physics (SIM_Aircraft)
 
     @property
     def takeoff_climb_rate(self) -> float:  # type: ignore[override]

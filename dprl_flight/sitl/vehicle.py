@@ -442,6 +442,8 @@ class SitlVehicle:
         self.model.step(cmd[None, :])
         if self.model.settle_on_ground(0, self.home[2]) and cmd[2] <= 0.0:
             self.model.stop(0)
+            if self.rules.ground_hit_text:  # what ArduPilot's own SITL physics says on every ground contact
+                self.statustext(MAV.MAV_SEVERITY_INFO, self.rules.ground_hit_text.format(speed=-float(v_before[2])))
             self._touchdown(on_land=self.control == "land")
         acc = (self.velocity - v_before) / dt
         alpha = min(1.0, dt / 0.1)

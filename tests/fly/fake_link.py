@@ -1,6 +1,7 @@
 """A scripted autopilot behind the MavLink interface, on a ManualClock: the bridge's state machine lock-step.
 
-The vehicle is kinematic (velocity follows the setpoint at once, yaw integrates the yaw rate), heartbeats arrive at
+The vehicle is kinematic (velocity follows the setpoint at once, yaw integrates the yaw rate; it stops on the ground,
+armed, and falls when disarmed in the air), reports no landed state, heartbeats arrive at
 1 Hz and LOCAL_POSITION_NED / ATTITUDE at 20 Hz of the manual clock. `tamper(state)` lets a test corrupt what the
 bridge receives; `heartbeat_gap` drops heartbeats in a time window. Arming, modes (ArduPilot dialect), NAV_TAKEOFF
 and NAV_LAND are honoured; every setpoint is recorded in `setpoints` with the vehicle's time and the mode it met.
@@ -51,9 +52,11 @@ class FakeLink:
                 self.climb_to = None
         if self.landing:
             self.vel = np.array([0.0, 0.0, -1.5])
+        if not self.armed and self.pos[2] > 0.0:
+            self.vel = np.array([0.0, 0.0, -5.0])  # disarmed in the air: it falls
         self.pos = self.pos + self.vel * dt
         self.yaw = float(frames.wrap_angle(self.yaw + self.yaw_rate * dt))
-        if self.pos[2] <= 0.0 and (self.landing or not self.armed):
+        if self.pos[2] <= 0.0:  # the ground: armed and commanded down, it stays there, armed (as ArduCopter in GUIDED)
             self.pos[2], self.vel[:] = 0.0, 0.0
             if self.landing:
                 self.armed, self.landing = False, False
@@ -108,7 +111,10 @@ class FakeLink:
     def command(self, command: int, *params: float) -> None:
         result = MAV.MAV_RESULT_ACCEPTED
         if command == MAV.MAV_CMD_COMPONENT_ARM_DISARM:
-            self.armed = bool(params[0])
+            if not params[0] and self.pos[2] > 0.1:
+                result = MAV.MAV_RESULT_DENIED  # an unforced disarm in the air, refused as both autopilots do
+            else:
+                self.armed = bool(params[0])
         elif command == MAV.MAV_CMD_NAV_TAKEOFF:
             if not self.armed or self.mode != "GUIDED":
                 result = MAV.MAV_RESULT_DENIED
@@ -159,3 +165,29 @@ class DepthWrapper:
 
     def close(self):
         self.inner.close()
+
+
+class ConstantPolicy:
+    """Wraps a PolicyRuntime: every attribute is the runtime's, but step() returns `ACTION` (world frame [vx, vy, vz,
+    yaw_rate], turned into the policy's own action frame) beside the runtime's real depth and state inputs."""
+
+    ACTION = np.zeros(4)
+
+    def __init__(self, inner):
+        self._inner = inner
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def step(self, depth_m, position, velocity, yaw, yaw_rate, goal):
+        _, depth_u8, state = self._inner.step(depth_m, position, velocity, yaw, yaw_rate, goal)
+        v = np.asarray(self.ACTION[:3], dtype=float)
+        if self._inner.action_frame == "heading":
+            v = frames.world_to_heading(v, yaw)
+        return np.array([*v, self.ACTION[3]], dtype=np.float32), depth_u8, state
+
+
+class DivePolicy(ConstantPolicy):
+    """Full descent, as the shipped policy commanded when it drove a real ArduCopter into the ground."""
+
+    ACTION = np.array([0.0, 0.0, -2.0, 0.0])

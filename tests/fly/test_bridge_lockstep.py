@@ -18,7 +18,7 @@ from dprl_flight.policy.runtime import PolicyRuntime
 from dprl_flight.sim.world import load_world
 
 from .conftest import WORLD
-from .fake_link import DepthWrapper, FakeLink
+from .fake_link import DepthWrapper, DivePolicy, FakeLink
 
 GOAL_ENU = np.array([0.0, 16.0, 5.0])  # north, 3 m clear of the nearest obstacle
 
@@ -226,3 +226,68 @@ def test_sim_depth_body_camera_without_an_attitude_gives_no_frame(actor_onnx):
     pose = (0.0, 0.0, 2.0, 1.0)
     assert body.latest(pose) is None
     np.testing.assert_array_equal(body.latest(pose, attitude=(0.0, 0.0)).depth_m, level.latest(pose).depth_m)
+
+
+# ------------------------------------------------------------------------------- the floor and the ground rule
+
+
+def _heights_in_fly(log):
+    fly_from = next(e["t_ns"] for e in log.events("phase") if e["phase"] == "FLY")
+    return np.array([s["position_enu"][2] for t, s in log.messages("/vehicle/state") if t >= fly_from])
+
+
+def test_the_floor_holds_a_diving_policy_above_the_ground(actor_onnx, tmp_path):
+    f = LockstepFlight(actor_onnx, tmp_path, fly=FlyConfig(max_time=8.0, takeoff_alt=3.0, setup_timeout=30.0,
+                                                           land_timeout=30.0), wrap_runtime=DivePolicy)
+    summary, log = f.run()
+    assert summary.exit_code is ExitCode.OK and "max-time" in summary.reason, f.out.getvalue()
+    heights = _heights_in_fly(log)
+    # from 3 m the descent is limited to (z - 1 m) / 2 s: it approaches the 1 m floor and never passes it
+    assert heights.min() >= 1.0 and heights[-1] < 1.2, heights
+    floors = _safety(log, "floor")
+    assert floors and summary.interventions["floor"] >= 60 and "floor 1.00 m" in floors[0]["text"]
+    # what the floor let through (the fake link logs ENU): at most (3 m - 1 m) / 2 s down, never the policy's 2 m/s
+    vz = [sp["vz"] for _, sp in log.messages("/mavlink/setpoint") if sp["source"] == "safety"]
+    assert vz and -1.01 <= min(vz) and max(vz) <= 0.0
+    assert not f.link.armed and f.link.mode == "LAND"
+
+
+def test_without_the_floor_the_ground_rule_ends_the_flight_with_a_crash(actor_onnx, tmp_path):
+    f = LockstepFlight(actor_onnx, tmp_path, fly=FlyConfig(max_time=30.0, takeoff_alt=3.0, setup_timeout=30.0,
+                                                           land_timeout=30.0, floor=False), wrap_runtime=DivePolicy)
+    touchdown = []
+
+    def note_touchdown(state):
+        if f.bridge.phase is Phase.FLY and state.position[2] <= 0.0 and not touchdown:
+            touchdown.append(f.clock.monotonic())
+
+    f.link.tamper = note_touchdown
+    summary, log = f.run()
+    assert summary.exit_code is ExitCode.CRASH and int(summary.exit_code) == 3, f.out.getvalue()
+    assert "on the ground" in summary.reason and touchdown
+    # the fake autopilot says nothing: the height-and-speed rule fires fly.ground_time after the touchdown ...
+    t_touch = touchdown[0]
+    t_last_sp = max(t for t, _, _ in f.link.setpoints)
+    assert t_touch + 0.9 <= t_last_sp <= t_touch + 1.3, (t_touch, t_last_sp)
+    # ... and nothing more is commanded: the vehicle is disarmed (unforced, on the ground), never put in LAND
+    assert not f.link.armed and f.link.mode == "GUIDED"
+    assert [e["phase"] for e in log.events("phase")][-1] == "FLY"
+    assert any(e["text"] == "disarmed" for e in log.events("ground"))
+
+
+def test_a_disarm_by_someone_else_in_flight_stops_commanding_with_its_own_exit_code(actor_onnx, tmp_path):
+    f = LockstepFlight(actor_onnx, tmp_path, fly=FlyConfig(max_time=30.0, takeoff_alt=5.0, setup_timeout=30.0,
+                                                           land_timeout=30.0))
+    disarmed = []
+
+    def gcs_disarm(state):
+        if f.bridge.phase is Phase.FLY and not disarmed and f.clock.monotonic() - f.bridge.policy_started > 2.0:
+            disarmed.append(f.clock.monotonic())
+            f.link.armed = False  # a GCS's forced disarm: the vehicle falls
+
+    f.link.tamper = gcs_disarm
+    summary, log = f.run()
+    assert summary.exit_code is ExitCode.DISARMED and int(summary.exit_code) == 12, f.out.getvalue()
+    assert "disarmed in flight at" in summary.reason
+    # the next heartbeat (1 Hz) tells it: no setpoint later than that
+    assert max(t for t, _, _ in f.link.setpoints) <= disarmed[0] + 1.1

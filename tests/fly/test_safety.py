@@ -110,3 +110,46 @@ def test_the_most_severe_rule_wins(layer):
 def test_a_bad_vehicle_state_brakes_before_anything_else_but_link_loss(layer, field, value, words):
     d = check(layer, **{field: np.array(value, dtype=float) if isinstance(value, tuple) else value})
     assert d.verdict is Verdict.BRAKE and np.array_equal(d.action, np.zeros(4)) and words in d.reason, d
+
+
+# ------------------------------------------------------------------------------------ floor and ceiling
+
+
+@pytest.fixture
+def floored():
+    """The layer with its floor at 1 m and its ceiling at 14 m (the fence's 15 m top less fly.ceiling_margin)."""
+    limits = SafetyLimits.from_config(FlyConfig(), -HIGH, HIGH, FENCE)
+    limits.floor_z = 1.0
+    return SafetyLayer(limits, ManualClock(100.0))
+
+
+def test_the_floor_limits_descent_to_the_height_left_over_the_approach_time(floored):
+    assert floored.limits.ceiling_z == 14.0 and floored.limits.approach_s == 2.0
+    # high above the floor a full descent passes; 2 m above it at most (2 m) / (2 s) = 1 m/s down
+    assert check(floored, action=(1.0, 0.0, -2.0, 0.0), pos=(0.0, 0.0, 6.0)).verdict is Verdict.POLICY
+    d = check(floored, action=(1.0, 0.5, -2.0, 0.1), pos=(0.0, 0.0, 3.0))
+    assert d.verdict is Verdict.FLOOR and "floor 1.00 m" in d.reason
+    assert np.allclose(d.action, [1.0, 0.5, -1.0, 0.1])  # only the vertical part changes
+    # at and below the floor: no descent at all; climbing is untouched
+    for z in (1.0, 0.4, -3.0):
+        d = check(floored, action=(0.0, 0.0, -0.3, 0.0), pos=(0.0, 0.0, z))
+        assert d.verdict is Verdict.FLOOR and d.action[2] == 0.0, z
+    assert check(floored, action=(0.0, 0.0, 1.5, 0.0), pos=(0.0, 0.0, 0.4)).verdict is Verdict.POLICY
+
+
+def test_the_floor_applies_to_the_clamped_action_and_outranks_the_clamp(floored):
+    d = check(floored, action=(5.0, 0.0, -9.0, 0.0), pos=(0.0, 0.0, 2.0))
+    assert d.verdict is Verdict.FLOOR and np.allclose(d.action, [3.0, 0.0, -0.5, 0.0])
+
+
+def test_the_ceiling_limits_climbing_under_the_fence_top(floored):
+    d = check(floored, action=(0.0, 0.0, 2.0, 0.0), pos=(0.0, 0.0, 13.0))
+    assert d.verdict is Verdict.CEILING and np.isclose(d.action[2], 0.5) and "ceiling 14.00 m" in d.reason
+    assert check(floored, action=(0.0, 0.0, -2.0, 0.0), pos=(0.0, 0.0, 14.5)).verdict is Verdict.POLICY
+
+
+def test_floor_and_ceiling_switched_off():
+    limits = SafetyLimits.from_config(FlyConfig(ceiling=False), -HIGH, HIGH, FENCE)  # floor_z stays -inf
+    layer = SafetyLayer(limits, ManualClock(100.0))
+    assert check(layer, action=(0.0, 0.0, -2.0, 0.0), pos=(0.0, 0.0, 0.3)).verdict is Verdict.POLICY
+    assert check(layer, action=(0.0, 0.0, 2.0, 0.0), pos=(0.0, 0.0, 14.9)).verdict is Verdict.POLICY
