@@ -18,9 +18,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python -m dprl_flight.cli.demo --out logs/demo
 
-# two workers: the real-time flights on one (tests/conftest.py groups them), the CPU-bound tests on the other
+# two workers: the real-time flights on one (tests/conftest.py groups them), the CPU-bound tests on the other;
+# -rs lists each skipped test with its reason (the real-autopilot tests say "not run: ..." without their binaries)
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -rs
 
 bench: $(STAMP)
 	$(BIN)/dprl-sim bench --envs 64 --steps 1000

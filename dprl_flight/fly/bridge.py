@@ -334,7 +334,8 @@ class Bridge:
                 self.event("position", f"local position valid: {np.round(st.position, 2).tolist()} ENU, "
                                        f"yaw {st.yaw:.2f} rad; floor "
                                        + (f"{self.safety.limits.floor_z:.2f} m" if self.fly.floor else "off")
-                                       + f", ceiling {self.safety.limits.ceiling_z:.2f} m")
+                                       + f", ceiling {self.safety.limits.ceiling_z:.2f} m",
+                           take_off_point=[float(c) for c in st.position])
                 return None
             if now - last_say >= 1.0:
                 waiting = [n for n, t in (("LOCAL_POSITION_NED", st.t_position), ("ATTITUDE", st.t_attitude)) if not t]
@@ -450,6 +451,7 @@ class Bridge:
         depth_frame = None
         offboard = link.dialect.offboard_mode
         seen_text = len(link.state.statustext)
+        last_verdict = None
         while True:
             if self.stop_signal:
                 self.event("signal", f"signal {self.stop_signal}: braking and landing")
@@ -498,8 +500,12 @@ class Bridge:
             t_ns = time.time_ns()
             if decision.verdict is not Verdict.POLICY:
                 self.interventions[decision.verdict.value] = self.interventions.get(decision.verdict.value, 0) + 1
-                if decision.verdict is not Verdict.CLAMP or self.interventions["clamp"] == 1:
+                # a clamp is logged once, a floor / ceiling once per stretch of ticks under it, the rest every time
+                if (decision.verdict is Verdict.CLAMP and self.interventions["clamp"] == 1
+                        or decision.verdict in (Verdict.FLOOR, Verdict.CEILING) and decision.verdict is not last_verdict
+                        or decision.verdict not in (Verdict.CLAMP, Verdict.FLOOR, Verdict.CEILING)):
                     self.event("safety", f"{decision.verdict.value}: {decision.reason}", verdict=decision.verdict.value)
+            last_verdict = decision.verdict
             if decision.verdict is Verdict.STOP:
                 return ExitCode.LINK_LOST, decision.reason
             fields = link.velocity_setpoint(decision.action, self.runtime.action_frame)

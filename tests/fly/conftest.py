@@ -125,10 +125,9 @@ def sitl(sitl_factory) -> SitlProcess:
 FORWARD_SPEED = 1.5  # m/s, the scripted policy's forward command
 
 
-@pytest.fixture(scope="session")
-def forward_onnx(actor_onnx, tmp_path_factory) -> Path:
-    """The random actor with its output replaced by a constant [FORWARD_SPEED, 0, 0, 0] (heading frame: straight
-    ahead, level, no yaw), contract and inputs unchanged: after ALIGN it flies to a goal in front of it."""
+def constant_action_onnx(actor_onnx: Path, action, out: Path) -> Path:
+    """The random actor with its output replaced by the constant `action` (the policy's own frame), contract and
+    inputs unchanged."""
     import onnx
     from onnx import TensorProto, helper
 
@@ -136,14 +135,28 @@ def forward_onnx(actor_onnx, tmp_path_factory) -> Path:
     g = model.graph
     (producer,) = [n for n in g.node if "action" in n.output]
     producer.output[list(producer.output).index("action")] = "action_policy"
-    g.initializer.append(helper.make_tensor("action_const", TensorProto.FLOAT, [1, 4], [FORWARD_SPEED, 0, 0, 0]))
+    g.initializer.append(helper.make_tensor("action_const", TensorProto.FLOAT, [1, 4], [float(a) for a in action]))
     g.initializer.append(helper.make_tensor("action_zero", TensorProto.FLOAT, [], [0.0]))
     g.node.append(helper.make_node("Mul", ["action_policy", "action_zero"], ["action_zeroed"]))
     g.node.append(helper.make_node("Add", ["action_zeroed", "action_const"], ["action"]))
     onnx.checker.check_model(model)
-    out = tmp_path_factory.mktemp("policy") / "forward.onnx"
     onnx.save(model, out)
     return out
+
+
+@pytest.fixture(scope="session")
+def forward_onnx(actor_onnx, tmp_path_factory) -> Path:
+    """[FORWARD_SPEED, 0, 0, 0] (heading frame: straight ahead, level, no yaw): after ALIGN it flies to a goal in
+    front of it."""
+    return constant_action_onnx(actor_onnx, [FORWARD_SPEED, 0, 0, 0],
+                                tmp_path_factory.mktemp("policy") / "forward.onnx")
+
+
+@pytest.fixture(scope="session")
+def dive_onnx(actor_onnx, tmp_path_factory) -> Path:
+    """[0, 0, -2, 0]: full descent, what the shipped policy commanded when it flew a real ArduCopter into the
+    ground."""
+    return constant_action_onnx(actor_onnx, [0, 0, -2, 0], tmp_path_factory.mktemp("policy") / "dive.onnx")
 
 
 @pytest.fixture(scope="session")

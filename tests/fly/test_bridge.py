@@ -35,7 +35,7 @@ from dprl_flight.policy.runtime import PolicyRuntime
 from dprl_flight.sim.world import load_world
 
 from .conftest import ROOT, WORLD, free_udp_port
-from .fake_link import DepthWrapper
+from .fake_link import DepthWrapper, DivePolicy
 
 GOAL_NEU = (16.0, 0.0, 5.0)  # --goal N E U: north, 3 m clear of the nearest obstacle (20 m north is inside one)
 GOAL_ENU = frames.ned_to_enu(np.array(GOAL_NEU) * [1, 1, -1])
@@ -50,7 +50,7 @@ class InProcessFlight:
     """One Bridge run, wired as dprl_flight/cli/fly.py wires it, with a log and captured output."""
 
     def __init__(self, sitl, actor: Path, tmp_path: Path, *, max_time: float = 3.0, takeoff_alt: float = 2.0,
-                 fence=None, wrap_runtime=None, wrap_depth=None, watchdog_s: float = 90.0):
+                 fence=None, wrap_runtime=None, wrap_depth=None, watchdog_s: float = 90.0, **fly_fields):
         self.sitl = sitl
         self.world = load_world(WORLD)
         self.runtime = PolicyRuntime(actor)
@@ -60,7 +60,7 @@ class InProcessFlight:
         self.log_path = tmp_path / f"flight-{sitl.port}.mcap"
         self.out = io.StringIO()
         fly = FlyConfig(max_time=max_time, takeoff_alt=takeoff_alt, setup_timeout=30.0, land_timeout=30.0,
-                        geofence=() if fence is None else tuple(np.asarray(fence, dtype=float).ravel()))
+                        geofence=() if fence is None else tuple(np.asarray(fence, dtype=float).ravel()), **fly_fields)
         self.opts = FlyOptions(mavlink=sitl.mavlink, policy=actor, goal_enu=GOAL_ENU, world=self.world, fly=fly,
                                log_path=self.log_path, accept_radius=self.runtime.cfg.episode.accept_radius,
                                out=self.out)
@@ -369,6 +369,45 @@ def test_operator_mode_change_stops_commanding(sitl, actor_onnx, tmp_path):
     assert len(late_sp) <= 1 and len(late_out) <= 1, (late_sp, late_out)  # one tick of slack
     assert "LAND" not in [e["phase"] for e in log.events("phase")]
     assert f.bridge.link.state.mode == "LOITER" and f.bridge.link.state.armed  # the operator has it now
+
+
+# ----------------------------------------------------------------------------------- 6b. ground and disarm
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_a_dive_without_the_floor_ends_on_the_ground_with_a_crash(sitl_factory, actor_onnx, tmp_path, autopilot):
+    s = sitl_factory(autopilot, speedup=1.0, max_time=90.0)
+    f = InProcessFlight(s, actor_onnx, tmp_path, max_time=30.0, wrap_runtime=DivePolicy, floor=False)
+    summary, log = f.run()
+    assert summary.exit_code is ExitCode.CRASH and int(summary.exit_code) == 3, f.text()
+    # ArduPilot's SITL says "SIM Hit ground"; PX4 says nothing, its landed state is ON_GROUND
+    assert ("Hit ground" if autopilot == "ardupilot" else "on the ground") in summary.reason, summary.reason
+    (stop, *_) = log.events("ground")
+    assert not [t for t, _ in _setpoints(log) if t > stop["t_ns"]]  # nothing commanded after the verdict
+    assert not [t for t, m in log.messages("/mavlink/out") if m["type"] == SETPOINT and t > stop["t_ns"]]
+    assert summary.fly_time_s < 8.0  # 2 m at 2 m/s down, then at once (not --max-time's 30 s)
+    assert not f.bridge.link.state.armed and "disarmed" in [e["text"] for e in log.events("ground")]
+
+
+def test_a_forced_disarm_in_flight_stops_commanding_with_its_own_exit_code(sitl, actor_onnx, tmp_path):
+    f = InProcessFlight(sitl, actor_onnx, tmp_path, max_time=60.0, takeoff_alt=5.0)
+    sent = []
+
+    def gcs_disarm(f):
+        assert f.wait_phase(Phase.FLY, 60), "never reached FLY"
+        time.sleep(1.0)
+        link = f.bridge.link  # the operator's command over the vehicle's one link (as in the mode-change test)
+        link.conn.mav.command_long_send(link.target_system, 1, MAV.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 21196,
+                                        0, 0, 0, 0, 0)
+        sent.append(time.time_ns())
+
+    summary, log = f.run(gcs_disarm)
+    assert sent, f.text()
+    assert summary.exit_code is ExitCode.DISARMED and int(summary.exit_code) == 12, f.text()
+    assert "disarmed in flight at" in summary.reason
+    (stop, *_) = log.events("ground")
+    assert len([t for t, _ in _setpoints(log) if t > stop["t_ns"]]) == 0
+    assert stop["t_ns"] - sent[0] < 1.6e9  # the next heartbeat (1 Hz, at 2x speed) tells it
 
 
 # --------------------------------------------------------------------------------------------- 7. SIGTERM
