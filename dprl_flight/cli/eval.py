@@ -6,6 +6,7 @@
               [--episodes N] [--seed S] --out DIR
     dprl-eval logs DIR [--out OUT]          the same metrics over a folder of flight logs (real, SITL, evaluation)
     dprl-eval POLICY --worlds ... --out DIR --live [HOST:]PORT [--live-episode [W:]K] [--live-rate R]
+    dprl-eval POLICY --worlds ... --out DIR --through bridge [--autopilot ardupilot|px4] [--jobs N]
 
 POLICY: an exported actor (.onnx, run by the same onnxruntime policy runtime as dprl-fly), a dprl-train checkpoint
 (.pt; --averaged for its averaged actor), or a name: `pretrained` (the shipped model, models/pretrained.onnx),
@@ -31,6 +32,12 @@ episode, "world<w>-ep<k>", coloured flying / reached / crashed / out of area / t
 is held to --live-rate x real time (default 1) while that episode flies, then runs at full speed; --live-rate 0
 never waits. The results are those of a run without --live. See dprl_flight/eval/live.py and docs/foxglove.md.
 
+--through bridge flies every episode a second time through the deployment path: dprl-fly's Bridge (take-off, ALIGN,
+safety layer, policy runtime, depth at the reported pose, MAVLink both ways) against the dprl-sitl vehicle of
+--autopilot, in-process and lock-step (no sockets, no real time; dprl_flight/eval/bridge_eval.py), same world and goal
+as the batch episode. DIR/<name>-bridge.json and .md: both SRs, their paired difference with its 95 % interval, the
+episodes where they disagree (with --log-mcap, each bridge flight's log in DIR/<name>-bridge-episodes/).
+
 Exit status: 0 done, 2 a user mistake (bad policy, world set, override, flag, a taken --live port), printed as one
 line.
 """
@@ -51,6 +58,7 @@ EXAMPLES = """examples:
   dprl-eval compare DPRL=pretrained TD3=runs/td3/checkpoint.pt planner=planner --out eval/table3
   dprl-eval pretrained --worlds paper:3024 --episodes 3 --out eval/logged --log-mcap && dprl-eval logs eval/logged
   dprl-eval pretrained --worlds paper:3024-3025 --episodes 4 --out eval/live --live 8765    # ws://127.0.0.1:8765
+  dprl-eval pretrained --worlds sim/worlds/paper_train.json --episodes 100 --out eval/parity --through bridge
 """
 
 
@@ -66,6 +74,12 @@ def _eval_parser() -> argparse.ArgumentParser:
                    help="--live: the episode served in full, episode K of world W (default 0:0, the first)")
     p.add_argument("--live-rate", type=float, default=1.0, metavar="R",
                    help="--live: x real time while that episode flies (default 1; 0: no waiting)")
+    p.add_argument("--through", choices=("bridge",),
+                   help="also fly every episode through the deployment path (dprl-fly's bridge against the dprl-sitl "
+                        "vehicle, lock-step in-process) and report both SRs paired (an .onnx policy or pretrained)")
+    p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
+                   help="--through bridge: the vehicle's autopilot dialect (default ardupilot)")
+    p.add_argument("--jobs", type=int, default=2, help="--through bridge: episodes flown side by side (default 2)")
     return p
 
 
@@ -125,6 +139,9 @@ def _line(name: str, m: dict) -> str:
 def run_eval(args) -> int:
     from dprl_flight.eval.evaluate import EvalError, evaluate, load_policy, load_world_set, write_report
 
+    if args.through == "bridge":
+        _bridge_policy_file(args.policy)  # refused before the batch evaluation runs
+
     if args.live is None:
         if args.live_episode != "0:0" or args.live_rate != 1.0:
             raise EvalError("--live-episode and --live-rate go with --live")
@@ -161,6 +178,8 @@ def run_eval(args) -> int:
     write_report(args.out, policy.name, policy, m, episodes, worlds, _meta(args, args.worlds, worlds),
                  figure=not args.no_figure)
     print(_line(policy.name, m))
+    if args.through == "bridge":
+        _through_bridge(args, policy, m, episodes, worlds)
     if args.log_mcap:
         from dprl_flight.eval.evaluate import write_episode_logs
 
@@ -168,6 +187,67 @@ def run_eval(args) -> int:
         print(f"wrote {len(paths)} flight logs to {paths[0].parent}")
     print(f"wrote {args.out}/{policy.name}.{{json,md{'' if args.no_figure else ',png'}}}")
     return 0
+
+
+def _bridge_policy_file(spec: str) -> Path:
+    from dprl_flight.eval.evaluate import EvalError
+    from dprl_flight.policy.runtime import policy_path
+
+    if spec == "pretrained":
+        return policy_path(spec)
+    if spec.endswith(".onnx") and Path(spec).is_file():
+        return Path(spec)
+    raise EvalError(f"--through bridge: {spec!r} is not an exported actor; the bridge flies .onnx files (dprl-export "
+                    "onnx RUN --out actor.onnx) or pretrained")
+
+
+def _through_bridge(args, policy, batch_metrics: dict, episodes: list, worlds) -> None:
+    """Every batch episode again through the bridge; DIR/<name>-bridge.{json,md} with the paired report."""
+    import time
+
+    from tqdm import tqdm
+
+    from dprl_flight.eval.bridge_eval import paired_report, run_bridge_episodes
+
+    path = _bridge_policy_file(args.policy)
+    if args.jobs < 1:
+        from dprl_flight.eval.evaluate import EvalError
+
+        raise EvalError(f"--jobs must be at least 1, got {args.jobs}")
+    log_dir = args.out / f"{policy.name}-bridge-episodes" if args.log_mcap else None
+    if log_dir is not None:
+        log_dir.mkdir(parents=True, exist_ok=True)
+    bar = tqdm(total=len(episodes), desc="through the bridge", unit="episode", disable=None)
+    t0 = time.perf_counter()
+    rows = run_bridge_episodes(path, worlds, episodes, autopilot=args.autopilot,
+                               backend=policy.cfg.dynamics.backend, seed=args.seed, jobs=args.jobs, log_dir=log_dir,
+                               progress=lambda done, total: bar.update(done - bar.n))
+    bar.close()
+    report = paired_report(episodes, rows)
+    report.update(autopilot=args.autopilot, dynamics=policy.cfg.dynamics.backend, jobs=args.jobs,
+                  batch_wall_s=batch_metrics["wall_s"], bridge_wall_s=round(time.perf_counter() - t0, 1),
+                  policy=str(path), meta=_meta(args, args.worlds, worlds), episodes=rows)
+    out = args.out / f"{policy.name}-bridge.json"
+    out.write_text(json.dumps(report, indent=1, default=float))
+    d = report["bridge_minus_batch"]
+    lo, hi = d["difference_95"]
+    lines = [f"# {policy.name} through the bridge ({args.autopilot}, {report['dynamics']} dynamics)", "",
+             "| path | SR | episodes | wall-clock |", "|---|---|---|---|",
+             f"| batch simulator | {100 * report['batch']['sr']:.1f} % | {report['batch']['episodes']} | "
+             f"{report['batch_wall_s']} s |",
+             f"| deployment path (bridge + dprl-sitl, lock-step) | {100 * report['bridge']['sr']:.1f} % | "
+             f"{report['bridge']['episodes']} | {report['bridge_wall_s']} s ({args.jobs} jobs) |", "",
+             f"Bridge - batch: {100 * d['difference']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}] over "
+             f"{d['episodes']} paired episodes. Bridge ends: {report['bridge_ends']}.", "",
+             "| world | k | batch | bridge | bridge's reason |", "|---|---|---|---|---|",
+             *[f"| {e['world']} | {e['k']} | {e['batch']} | {e['bridge']} | {e['reason']} |"
+               for e in report["disagreements"]]]
+    (args.out / f"{policy.name}-bridge.md").write_text("\n".join(lines) + "\n")
+    print(f"{policy.name} through the bridge ({args.autopilot}): SR {100 * report['bridge']['sr']:.1f} % vs batch "
+          f"{100 * report['batch']['sr']:.1f} %, difference {100 * d['difference']:+.1f} points [{100 * lo:+.1f}, "
+          f"{100 * hi:+.1f}], {len(report['disagreements'])} episodes disagree; {report['bridge_wall_s']} s "
+          f"(batch {report['batch_wall_s']} s)")
+    print(f"wrote {out} and {out.with_suffix('.md')}")
 
 
 def run_compare(args) -> int:

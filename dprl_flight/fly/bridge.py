@@ -172,7 +172,8 @@ class Bridge:
         self.commanded_mode: str | None = None
         self.t0 = self.clock.monotonic()
         self.path_length = 0.0
-        self.ticks = 0
+        self.ticks = 0  # setpoints sent in ALIGN and FLY
+        self.policy_ticks = 0  # ... of them in FLY (the policy's decisions, or the safety layer's in their place)
         self.fly_started = None  # ALIGN + FLY
         self.policy_started = None  # FLY
         self.fly_time = 0.0
@@ -510,6 +511,7 @@ class Bridge:
                 return ExitCode.LINK_LOST, decision.reason
             fields = link.velocity_setpoint(decision.action, self.runtime.action_frame)
             self.ticks += 1
+            self.policy_ticks += self.phase is Phase.FLY
             if self.log is not None:
                 source = ("safety" if decision.verdict not in (Verdict.POLICY, Verdict.CLAMP) else
                           "align" if aligning else "policy")

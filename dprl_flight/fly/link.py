@@ -76,12 +76,16 @@ class MavLink:
     sleep = staticmethod(time.sleep)
     stats_log_period = 1.0  # at most one "link" event per this many seconds (of `clock`), when counters changed
 
-    def __init__(self, url: str, log=None, clock=time.monotonic, sleep=time.sleep):
-        endpoint = parse_endpoint(url)  # ValueError naming --mavlink, before anything is opened
-        try:
-            self.conn = open_transport(endpoint.url, BRIDGE_SYSID, BRIDGE_COMPID)
-        except Exception as exc:  # OSError (bind, resolve, connect), serial.SerialException
-            raise ValueError(f"--mavlink {url!r}: cannot open ({exc})") from None
+    def __init__(self, url: str, log=None, clock=time.monotonic, sleep=time.sleep, transport=None):
+        """`transport`: an open one (fly.transport.memory_pair's, for lock-step runs) instead of opening `url`."""
+        if transport is not None:
+            self.conn = transport
+        else:
+            endpoint = parse_endpoint(url)  # ValueError naming --mavlink, before anything is opened
+            try:
+                self.conn = open_transport(endpoint.url, BRIDGE_SYSID, BRIDGE_COMPID)
+            except Exception as exc:  # OSError (bind, resolve, connect), serial.SerialException
+                raise ValueError(f"--mavlink {url!r}: cannot open ({exc})") from None
         self.url = url
         self.log = log
         self.clock = clock

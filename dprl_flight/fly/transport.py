@@ -469,6 +469,44 @@ class TcpTransport(StreamTransport):
                 s.close()
 
 
+class MemoryTransport(Transport):
+    """One end of an in-process datagram link (`memory_pair`): what it writes is the other end's next datagram, parsed
+    there on its own like a UDP datagram. For lock-step runs of the bridge against an in-process vehicle: the same
+    MAVLink encoding and parsing both ways, no socket and no real time."""
+
+    datagrams = True
+    ADDR = ("memory", 0)
+
+    def __init__(self, source_system: int, source_component: int):
+        super().__init__(Endpoint("memory", "memory"), source_system, source_component)
+        self.inbox: list[bytes] = []
+        self.other: MemoryTransport | None = None
+
+    def receive(self, limit: int = 256) -> list[Packet]:
+        taken, self.inbox = self.inbox[:limit], self.inbox[limit:]
+        out = []
+        for data in taken:
+            msgs, dropped = self.framer.datagram(data)
+            if dropped:
+                self.datagrams_dropped += 1
+            out.append(Packet(msgs, self.ADDR, dropped > 0))
+        return out
+
+    def write(self, buf: bytes) -> None:
+        if self.other is not None:
+            self.other.inbox.append(bytes(buf))
+
+    def close(self) -> None:
+        self.other = None
+
+
+def memory_pair(a: tuple[int, int], b: tuple[int, int]) -> tuple[MemoryTransport, MemoryTransport]:
+    """Two connected in-process transports with (system, component) ids `a` and `b`."""
+    ta, tb = MemoryTransport(*a), MemoryTransport(*b)
+    ta.other, tb.other = tb, ta
+    return ta, tb
+
+
 def open_transport(url: str, source_system: int, source_component: int, flag: str = "--mavlink") -> Transport:
     """Validate `url` (ValueError naming `flag`) and open it (OSError, or serial.SerialException, on failure)."""
     endpoint = parse_endpoint(url, flag)
