@@ -86,3 +86,22 @@ def attitude_enu_to_ned(att):
     """The simulator's [roll, pitch, yaw] (ENU yaw) -> MAVLink's [roll, pitch, yaw] (NED yaw)."""
     att = np.asarray(att, dtype=np.float64)
     return np.stack([att[..., 0], att[..., 1], yaw_enu_to_ned(att[..., 2])], axis=-1)
+
+
+# Geodetic <-> local: a flat earth tangent at a reference point (WGS-84 equatorial radius), good to centimetres
+# over the few hundred metres a flight covers; MAVLink's latitudes / longitudes are degrees.
+EARTH_RADIUS = 6378137.0
+
+
+def geodetic_to_ned(lat, lon, ref_lat, ref_lon):
+    """(north, east) metres of (lat, lon) degrees from the reference point (ref_lat, ref_lon)."""
+    north = np.radians(np.asarray(lat, dtype=np.float64) - ref_lat) * EARTH_RADIUS
+    east = np.radians(np.asarray(lon, dtype=np.float64) - ref_lon) * EARTH_RADIUS * np.cos(np.radians(ref_lat))
+    return north, east
+
+
+def ned_to_geodetic(north, east, ref_lat, ref_lon):
+    """(lat, lon) degrees of the point (north, east) metres from the reference point; geodetic_to_ned's inverse."""
+    lat = ref_lat + np.degrees(np.asarray(north, dtype=np.float64) / EARTH_RADIUS)
+    lon = ref_lon + np.degrees(np.asarray(east, dtype=np.float64) / (EARTH_RADIUS * np.cos(np.radians(ref_lat))))
+    return lat, lon

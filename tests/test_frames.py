@@ -155,3 +155,16 @@ def test_body_ned_consistent_with_local_ned():
     c, s = np.cos(psi), np.sin(psi)
     ned_b = np.stack([c * b[:, 0] - s * b[:, 1], s * b[:, 0] + c * b[:, 1], b[:, 2]], axis=1)
     np.testing.assert_allclose(ned_a, ned_b, atol=1e-12)
+
+
+def test_geodetic_ned_explicit_and_both_ways():
+    ref_lat, ref_lon = -35.363261, 149.165230  # ArduPilot's SITL home
+    # one arc-second of latitude is ~30.9 m everywhere; of longitude, that times cos(latitude)
+    n, e = frames.geodetic_to_ned(ref_lat + 1 / 3600, ref_lon + 1 / 3600, ref_lat, ref_lon)
+    assert n == pytest.approx(30.92, abs=0.01) and e == pytest.approx(30.92 * np.cos(np.radians(ref_lat)), abs=0.01)
+    rng = np.random.default_rng(3)
+    north, east = rng.uniform(-500, 500, (2, 50))
+    lat, lon = frames.ned_to_geodetic(north, east, ref_lat, ref_lon)
+    back = frames.geodetic_to_ned(lat, lon, ref_lat, ref_lon)
+    np.testing.assert_allclose(back, (north, east), atol=1e-6)
+    assert frames.geodetic_to_ned(ref_lat, ref_lon, ref_lat, ref_lon) == (0.0, 0.0)

@@ -13,7 +13,6 @@ from dprl_flight.fly.dialects import MAV
 
 # The local NED origin (= the world origin); PX4 SITL's default location.
 HOME_LAT, HOME_LON = 47.397742, 8.545594
-EARTH_RADIUS = 6378137.0
 GRAVITY = 9.80665
 
 
@@ -96,6 +95,5 @@ def build(v, mid: int, mav=None):
 
 def latlon(ned) -> tuple[float, float]:
     """Flat-earth latitude / longitude (degrees) of a local NED point; the origin is (HOME_LAT, HOME_LON)."""
-    lat = HOME_LAT + math.degrees(float(ned[0]) / EARTH_RADIUS)
-    lon = HOME_LON + math.degrees(float(ned[1]) / (EARTH_RADIUS * math.cos(math.radians(HOME_LAT))))
-    return lat, lon
+    lat, lon = frames.ned_to_geodetic(float(ned[0]), float(ned[1]), HOME_LAT, HOME_LON)
+    return float(lat), float(lon)
