@@ -18,12 +18,16 @@ EPILOG = """examples:
            --world sim/worlds/paper_train.json --log flight.mcap
   dprl-fly --mavlink udpout:127.0.0.1:14550 --policy actor.onnx --goal 40 -51 5 \\
            --world sim/worlds/paper_train.json --live 8765      # Foxglove: Open connection -> ws://127.0.0.1:8765
+  dprl-fly --mavlink udpout:127.0.0.1:14550 --policy actor.onnx --mission --world sim/worlds/paper_train.json
   dprl-fly --mavlink /dev/ttyACM0,921600 --policy actor.onnx --goal 30 0 5 --depth udp:127.0.0.1:5600 \\
            --config deploy/fly.toml --set fly.heartbeat_timeout=3
 
 --goal is in local metres, North East Up, relative to the autopilot's local origin (the world file's origin); it
 must be finite, inside the geofence, at least fly.min_goal_height high and clear of the world's obstacles, or
-dprl-fly refuses it (exit 2) before connecting.
+dprl-fly refuses it (exit 2) before connecting. --goal-gps LAT LON ALT (degrees, metres above home) and --mission
+(the autopilot's uploaded mission: each NAV_WAYPOINT in turn, with ALIGN before each, ending as its last item says,
+LAND or RTL) are converted through the autopilot's HOME_POSITION once it is heard, and refused (exit 2) before
+arming when home is unknown or a goal fails the same checks.
 --mavlink: udpin:HOST:PORT, udpout:HOST:PORT, udp:HOST:PORT (listen), tcp:HOST:PORT, tcpin:HOST:PORT, or a serial
 DEVICE[,BAUD] (e.g. /dev/ttyACM0,921600). Each UDP datagram is parsed on its own, a serial stream resynchronises;
 only the autopilot component of the first autopilot heartbeat is listened to (and, on UDP, its address).
@@ -50,7 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mavlink", required=True, help="autopilot connection (pymavlink string)")
     p.add_argument("--policy", required=True, type=policy_path,
                    help="actor.onnx from dprl-export onnx, or `pretrained` (the shipped model, models/README.md)")
-    p.add_argument("--goal", required=True, type=float, nargs=3, metavar=("N", "E", "U"), help="goal, local metres")
+    goal = p.add_mutually_exclusive_group(required=True)
+    goal.add_argument("--goal", type=float, nargs=3, metavar=("N", "E", "U"), help="goal, local metres")
+    goal.add_argument("--goal-gps", type=float, nargs=3, metavar=("LAT", "LON", "ALT"),
+                      help="goal as latitude, longitude (degrees) and metres above home")
+    goal.add_argument("--mission", action="store_true",
+                      help="fly the mission uploaded to the autopilot (e.g. by QGroundControl), waypoint by waypoint")
     p.add_argument("--world", type=Path, help="world file: obstacles for --depth sim and the log, geofence bounds")
     p.add_argument("--depth", default="sim", help="depth source: sim | replay:FILE.mcap | udp:HOST:PORT (default sim)")
     p.add_argument("--noisy-depth", action="store_true", help="with --depth sim: add the training noise (actors "
@@ -120,8 +129,11 @@ def main(argv=None) -> int:
             parse_live_address(args.live)  # a bad address before the policy loads (a taken port: below)
     except ValueError as exc:  # LiveServerError included
         return fail(ExitCode.USAGE, str(exc))
-    goal_enu = ned_to_enu(np.array(args.goal) * [1, 1, -1])
-    problem = goal_problem(goal_enu, fly, world)
+    goal_enu = ned_to_enu(np.array(args.goal) * [1, 1, -1]) if args.goal is not None else None
+    problem = goal_problem(goal_enu, fly, world) if goal_enu is not None else None
+    if args.goal_gps is not None and not (abs(args.goal_gps[0]) <= 90 and abs(args.goal_gps[1]) <= 180
+                                          and np.all(np.isfinite(args.goal_gps))):
+        problem = f"--goal-gps {' '.join(f'{v:g}' for v in args.goal_gps)}: not a latitude, longitude and altitude"
     if problem is not None:  # before anything connects: nothing arms
         return fail(ExitCode.USAGE, problem)
     try:
@@ -137,7 +149,8 @@ def main(argv=None) -> int:
         return fail(ExitCode.USAGE, str(exc))
     opts = FlyOptions(mavlink=args.mavlink, policy=args.policy, goal_enu=goal_enu, world=world, fly=fly,
                       depth=args.depth, noisy_depth=args.noisy_depth, log_path=args.log,
-                      accept_radius=runtime.cfg.episode.accept_radius)
+                      accept_radius=runtime.cfg.episode.accept_radius,
+                      goal_gps=tuple(args.goal_gps) if args.goal_gps is not None else None, mission=args.mission)
     live = None
     if args.live is not None:  # before the log file is created and before the link opens: nothing armed
         from dprl_flight.flightlog.live import LiveServer

@@ -65,8 +65,9 @@ def outcome(summary, vehicle) -> str:
 
 def fly_episode(policy: Path, world, goal_enu, *, autopilot: str = "ardupilot", backend: str = "light",
                 noisy_depth: bool = True, seed: int = 0, log_path: Path | None = None,
-                fly: FlyConfig | None = None) -> dict:
-    """One lock-step flight of `policy` (an ONNX file) in `world` to `goal_enu` (ENU); a row for the report."""
+                fly: FlyConfig | None = None, goal_gps=None, mission: bool = False, prepare=None) -> dict:
+    """One lock-step flight of `policy` (an ONNX file) in `world` to `goal_enu` (ENU; None: `goal_gps` or
+    `mission`, as dprl-fly's); a row for the report. `prepare(vehicle)` runs before the flight (a mission upload)."""
     from dprl_flight.flightlog.writer import FlightLogWriter
     from dprl_flight.fly.bridge import Bridge, FlyOptions, policy_metadata
     from dprl_flight.fly.depth import make_depth_source
@@ -82,6 +83,8 @@ def fly_episode(policy: Path, world, goal_enu, *, autopilot: str = "ardupilot", 
     bridge_end, vehicle_end = memory_pair((BRIDGE_SYSID, BRIDGE_COMPID), (1, 1))
     vehicle = SitlVehicle(vehicle_cfg, world, autopilot, None, connection=vehicle_end, ekf_delay=1.0,
                           out=lambda _line: None)
+    if prepare is not None:
+        prepare(vehicle)
     clock = VehicleClock(vehicle)
     episode_s = cfg.episode.max_steps * cfg.dynamics.dt
     fly = fly or FlyConfig(max_time=episode_s, setup_timeout=30.0, land_timeout=30.0)
@@ -90,9 +93,10 @@ def fly_episode(policy: Path, world, goal_enu, *, autopilot: str = "ardupilot", 
            if log_path is not None else None)
     if log is not None:
         log.obstacles(0, world)
-    opts = FlyOptions(mavlink="memory", policy=policy, goal_enu=np.asarray(goal_enu, float), world=world, fly=fly,
+    goal_enu = None if goal_enu is None else np.asarray(goal_enu, float)
+    opts = FlyOptions(mavlink="memory", policy=policy, goal_enu=goal_enu, world=world, fly=fly,
                       noisy_depth=noisy_depth, log_path=log_path, accept_radius=cfg.episode.accept_radius,
-                      out=io.StringIO())
+                      out=io.StringIO(), goal_gps=goal_gps, mission=mission)
     link = MavLink("memory", log, clock=clock.monotonic, sleep=clock.sleep, transport=bridge_end)
     bridge = Bridge(opts, runtime, depth, log, link=link, clock=clock)
     try:
@@ -104,13 +108,16 @@ def fly_episode(policy: Path, world, goal_enu, *, autopilot: str = "ardupilot", 
     return {"end": outcome(summary, vehicle), "exit_code": int(summary.exit_code), "reason": summary.reason,
             "steps": bridge.policy_ticks, "ticks": summary.ticks,
             "path_length": summary.path_length_m, "interventions": summary.interventions,
-            "final_goal_distance": summary.final_goal_distance_m, "sim_s": round(vehicle.time, 1),
-            "wall_s": round(time.perf_counter() - t0, 2), "log": str(log_path) if log_path else None}
+            "final_goal_distance": summary.final_goal_distance_m,
+            "final_position": [round(float(c), 3) for c in vehicle.position], "sim_s": round(vehicle.time, 1),
+            "wall_s": round(time.perf_counter() - t0, 2), "log": str(log_path) if log_path else None,
+            "output": opts.out.getvalue()}
 
 
 def _fly_job(job: dict) -> dict:
     world = job.pop("world_obj")
     row = fly_episode(world=world, **job)
+    row.pop("output")  # the bridge's printed lines: in the flight log's /events already
     return row
 
 

@@ -81,7 +81,7 @@ class Phase(enum.Enum):
 class FlyOptions:
     mavlink: str
     policy: Path
-    goal_enu: np.ndarray  # (3,) local metres, world frame (ENU, z up)
+    goal_enu: np.ndarray | None  # (3,) local metres, world frame (ENU, z up); None: goal_gps or mission
     world: object | None = None  # World: geofence from its bounds, obstacles for --depth sim and the log
     fly: FlyConfig = field(default_factory=FlyConfig)  # rates, timeouts, safety limits, geofence
     depth: str = "sim"
@@ -89,6 +89,8 @@ class FlyOptions:
     log_path: Path | None = None
     accept_radius: float = 2.0  # the policy's episode.accept_radius
     out: object = sys.stdout
+    goal_gps: tuple[float, float, float] | None = None  # (lat deg, lon deg, metres above home): --goal-gps
+    mission: bool = False  # fly the mission uploaded to the autopilot: --mission
 
 
 def flight_fence(fly: FlyConfig, world=None) -> np.ndarray:
@@ -153,9 +155,13 @@ class Bridge:
         self.o, self.runtime, self.depth_source, self.log = opts, runtime, depth_source, log
         self.fly = opts.fly
         self.clock = clock or SystemClock()
-        problem = goal_problem(opts.goal_enu, opts.fly, opts.world)
-        if problem is not None:  # before the link is opened: nothing is sent, nothing arms
-            raise ValueError(problem)
+        if sum((opts.goal_enu is not None, opts.goal_gps is not None, opts.mission)) != 1:
+            raise ValueError("give one of --goal, --goal-gps and --mission")
+        if opts.goal_enu is not None:
+            problem = goal_problem(opts.goal_enu, opts.fly, opts.world)
+            if problem is not None:  # before the link is opened: nothing is sent, nothing arms
+                raise ValueError(problem)
+        self.route = None  # dprl_flight.fly.goals.Route: the goals in turn (resolved once the autopilot is heard)
         fence = flight_fence(opts.fly, opts.world)
         # the ground is not a fence: take-off and landing happen below the flight area's lower bound
         fence[2, 0] = -np.inf
@@ -175,6 +181,7 @@ class Bridge:
         self.ticks = 0  # setpoints sent in ALIGN and FLY
         self.policy_ticks = 0  # ... of them in FLY (the policy's decisions, or the safety layer's in their place)
         self.fly_started = None  # ALIGN + FLY
+        self.align_started = None  # this leg's ALIGN
         self.policy_started = None  # FLY
         self.fly_time = 0.0
         self._last_hold = -np.inf
@@ -226,7 +233,8 @@ class Bridge:
             for s, h in old.items():
                 signal.signal(s, h)
         st = self.link.state
-        goal_dist = float(np.linalg.norm(st.position - self.o.goal_enu)) if np.all(np.isfinite(st.position)) else np.nan
+        goal_dist = (float(np.linalg.norm(st.position - self.o.goal_enu))
+                     if self.o.goal_enu is not None and np.all(np.isfinite(st.position)) else np.nan)
         summary = FlightSummary(code, reason, self.fly_time,
                                 self.ticks, self.path_length, goal_dist, dict(self.interventions),
                                 self.link.dialect.name if self.link.dialect else "?",
@@ -257,8 +265,9 @@ class Bridge:
         autopilot expects a setpoint stream (PX4 fails safe 1 s after the last one)."""
         self.depth_source.warm_up()
         h, w = self.runtime.cfg.camera.height, self.runtime.cfg.camera.width
+        goal = self.o.goal_enu if self.o.goal_enu is not None else np.array([10.0, 0.0, 5.0])
         depth_u8, state = self.runtime.observe(np.full((h, w), np.inf, np.float32), np.zeros(3), np.zeros(3), 0.0, 0.0,
-                                               self.o.goal_enu)
+                                               goal)
         self.runtime.act(depth_u8, state)
 
     def _run(self) -> tuple[ExitCode, str]:
@@ -276,17 +285,37 @@ class Bridge:
                                 f"{'armed' if link.state.armed else 'disarmed'})")
 
         self.enter(Phase.WAIT_POSITION, "requesting LOCAL_POSITION_NED and ATTITUDE at 20 Hz")
-        failed = self._wait_position() or self._takeoff()
+        failed = self._wait_position() or self._resolve_route() or self._takeoff()
         if failed is not None:
             return failed
-        if fly.align and self.runtime.cfg.episode.start_yaw == "goal":
-            self.fly_started = self.clock.monotonic()
-            self.enter(Phase.ALIGN, f"yawing to face the goal (within {fly.align_tolerance_deg:.0f} deg): the policy "
-                                    "was trained from that start")
-        else:
-            self._enter_fly()
-        code, reason = self._fly()
+        legs = self.route.legs
+        for n, leg in enumerate(legs):
+            self.o.goal_enu = leg.goal_enu
+            if leg.seq is not None:
+                self.link.mission_progress(leg.seq, reached=False)
+            if len(legs) > 1:
+                self.event("mission", f"leg {n + 1} of {len(legs)}: {leg.label} (item {leg.seq}) at "
+                                      f"{np.round(leg.goal_enu, 1).tolist()} ENU", seq=leg.seq)
+            if fly.align and self.runtime.cfg.episode.start_yaw == "goal":
+                self.align_started = self.clock.monotonic()
+                if self.fly_started is None:
+                    self.fly_started = self.align_started
+                self.enter(Phase.ALIGN, f"yawing to face the goal (within {fly.align_tolerance_deg:.0f} deg): the "
+                                        "policy was trained from that start")
+            else:
+                self._enter_fly()
+            code, reason = self._fly()
+            reached = code is ExitCode.OK and reason.startswith("goal reached")
+            if reached and leg.seq is not None:
+                self.link.mission_progress(leg.seq, reached=True)
+            if not reached or n == len(legs) - 1:
+                break
+            self.event("mission", f"item {leg.seq} reached ({reason})", seq=leg.seq)
         self.fly_time = self.clock.monotonic() - self.fly_started
+        if code is ExitCode.OK and self.route.end == "rtl":
+            if not self._return_home(reason):
+                return ExitCode.LAND_TIMEOUT, reason + "; no touchdown after RTL within its timeout"
+            return code, reason + "; returned home"
         if code in (ExitCode.OK, ExitCode.GEOFENCE, ExitCode.INTERRUPTED):
             if not self._land(reason):
                 reason += f"; no touchdown within the land timeout ({self.fly.land_timeout:.0f} s)"
@@ -307,12 +336,50 @@ class Bridge:
         fly = self.fly
         to_goal = self.o.goal_enu[:2] - st.position[:2]
         error = float(frames.wrap_angle(np.arctan2(to_goal[1], to_goal[0]) - st.yaw))
-        took = self.clock.monotonic() - self.fly_started
+        took = self.clock.monotonic() - self.align_started
         if abs(error) <= np.radians(fly.align_tolerance_deg) or took >= fly.align_timeout:
             self._enter_fly(f"heading error {np.degrees(error):.0f} deg after {took:.1f} s")
             return None
         rate_max = float(self.safety.limits.action_high[3])
         return np.array([0.0, 0.0, 0.0, np.clip(1.5 * error, -rate_max, rate_max)])
+
+    def _resolve_route(self) -> tuple[ExitCode, str] | None:
+        """The goals to fly: --goal as given; --goal-gps and --mission through the autopilot's home position (and
+        its mission). Each goal passes goal_problem; a problem is ExitCode.USAGE, before anything arms."""
+        from dprl_flight.fly.goals import Leg, Route, gps_to_local, mission_route
+
+        o, link = self.o, self.link
+        if o.goal_enu is not None:
+            self.route = Route([Leg(np.asarray(o.goal_enu, float))])
+            return None
+        flag = "--mission" if o.mission else "--goal-gps " + " ".join(f"{v:g}" for v in o.goal_gps)
+        link.state.home = None
+        for _ in range(3):  # HOME_POSITION on request (ArduPilot and PX4 both answer MAV_CMD_REQUEST_MESSAGE)
+            link.request_message(MAV.MAVLINK_MSG_ID_HOME_POSITION)
+            if link.wait(lambda: link.state.home is not None, 2.0):
+                break
+        home = link.state.home
+        if home is None:
+            return ExitCode.USAGE, f"{flag}: the autopilot's home position is unknown (no HOME_POSITION in 6 s)"
+        self.event("home", f"home {home[0]:.7f} {home[1]:.7f} at {home[2]:.1f} m AMSL, local "
+                           f"{np.round(home[3], 2).tolist()} ENU")
+        try:
+            if o.mission:
+                self.route = mission_route(link.download_mission(), home)
+            else:
+                self.route = Route([Leg(gps_to_local(*o.goal_gps, home), label="GPS goal")])
+        except ValueError as exc:
+            return ExitCode.USAGE, f"{flag}: {exc}"
+        for text in self.route.skipped:
+            self.event("mission", f"skipped {text}")
+        for leg in self.route.legs:
+            problem = goal_problem(leg.goal_enu, self.fly, o.world)
+            if problem is not None:
+                where = f"mission item {leg.seq}" if leg.seq is not None else flag
+                return ExitCode.USAGE, f"{where} -> ENU {np.round(leg.goal_enu, 2).tolist()}: {problem}"
+        self.event("route", f"{len(self.route.legs)} goal(s), then {self.route.end.upper()}: "
+                            + "; ".join(f"{np.round(leg.goal_enu, 1).tolist()}" for leg in self.route.legs))
+        return None
 
     def _wait_position(self) -> tuple[ExitCode, str] | None:
         link, clock = self.link, self.clock
@@ -601,6 +668,20 @@ class Bridge:
         if self.runtime.action_frame == "heading":
             v = frames.heading_to_world(v, st.yaw)
         return [float(c) for c in v]
+
+    def _return_home(self, why: str) -> bool:
+        """The dialect's return-to-launch mode (a mission ending in RTL); wait for the disarm at home."""
+        link = self.link
+        self.enter(Phase.LAND, f"{why}; returning to launch ({link.dialect.rtl_mode})")
+        self._hold()
+        with self.streaming(link.dialect.needs_setpoint_stream):
+            if not self.set_mode(link.dialect.rtl_mode):
+                link.command(MAV.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+        home = link.state.home[3] if link.state.home is not None else np.zeros(3)
+        timeout = self.fly.land_timeout + float(np.linalg.norm(link.state.position[:2] - home[:2]))  # 1 m/s or more
+        landed = link.wait(lambda: not link.state.armed, timeout)
+        self.event("landing", "home, landed and disarmed" if landed else f"no touchdown within {timeout:.0f} s of RTL")
+        return landed
 
     def _land(self, why: str) -> bool:
         link = self.link

@@ -58,6 +58,7 @@ class Dialect:
     offboard_mode: str  # the mode in which the autopilot follows external velocity setpoints
     land_mode: str
     hold_mode: str
+    rtl_mode: str
 
     def set_mode_params(self, name: str) -> tuple[float, ...]:
         """MAV_CMD_DO_SET_MODE's params for mode `name` (param1 = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, then the
@@ -95,6 +96,7 @@ class ArduPilotDialect(Dialect):
     offboard_mode = "GUIDED"
     land_mode = "LAND"
     hold_mode = "BRAKE"
+    rtl_mode = "RTL"
     guided_timeout_s = 3.0  # GUID_TIMEOUT
 
     def take_off(self, pilot, alt: float) -> str | None:
@@ -120,6 +122,7 @@ class PX4Dialect(Dialect):
     offboard_mode = "OFFBOARD"
     land_mode = "AUTO.LAND"
     hold_mode = "AUTO.LOITER"
+    rtl_mode = "AUTO.RTL"
     offboard_min_rate_hz = 2.0  # setpoints must stream faster than this before OFFBOARD is accepted
     offboard_loss_s = 1.0  # COM_OF_LOSS_T
     needs_setpoint_stream = True

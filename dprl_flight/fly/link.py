@@ -39,6 +39,7 @@ class VehicleState:
     t_attitude: float = 0.0
     t_landed_state: float = 0.0
     time_boot_ms: int | None = None  # the autopilot's time_boot_ms of the last LOCAL_POSITION_NED
+    home: tuple | None = None  # HOME_POSITION: (lat deg, lon deg, alt m AMSL, local position ENU (3,)); None: unknown
     statustext: list = field(default_factory=list)  # (t, severity, text)
 
     @property
@@ -95,6 +96,7 @@ class MavLink:
         self.dialect: Dialect | None = None
         self.state = VehicleState()
         self.acks: dict[int, int] = {}  # command id -> last MAV_RESULT
+        self.mission_inbox: list = []  # MISSION_* messages from the autopilot, for download_mission
         self.foreign_ignored = 0
         self.peers_ignored = 0
         self.last_heartbeat_sent = -float("inf")
@@ -179,6 +181,11 @@ class MavLink:
             s.roll, s.pitch, s.yaw = (float(a) for a in frames.attitude_ned_to_enu([msg.roll, msg.pitch, msg.yaw]))
             s.yaw_rate = float(frames.yaw_rate_ned_to_enu(msg.yawspeed))
             s.t_attitude = now
+        elif kind == "HOME_POSITION":
+            s.home = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0,
+                      frames.ned_to_enu([msg.x, msg.y, msg.z]))
+        elif kind.startswith("MISSION_"):
+            self.mission_inbox.append(msg)
         elif kind == "EXTENDED_SYS_STATE":
             s.landed_state = int(msg.landed_state)
             s.t_landed_state = now
@@ -234,6 +241,42 @@ class MavLink:
         for msg_id, hz in ((MAV.MAVLINK_MSG_ID_LOCAL_POSITION_NED, rate_hz), (MAV.MAVLINK_MSG_ID_ATTITUDE, rate_hz),
                            (MAV.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, landed_state_hz)):
             self.command(MAV.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+
+    def request_message(self, msg_id: int) -> None:
+        """MAV_CMD_REQUEST_MESSAGE: ask for one message now (HOME_POSITION, ...)."""
+        self.command(MAV.MAV_CMD_REQUEST_MESSAGE, msg_id)
+
+    def download_mission(self, timeout: float = 10.0, retries: int = 3) -> list:
+        """The autopilot's mission (MISSION_REQUEST_LIST, then MISSION_REQUEST_INT for each item; each request is
+        repeated up to `retries` times); its MISSION_ITEM_INT messages in order. ValueError when it does not answer."""
+        def answer(kind: str, seq: int | None = None):
+            for m in self.mission_inbox:
+                if m.get_type() == kind and (seq is None or m.seq == seq):
+                    return m
+            return None
+
+        def ask(send, kind: str, seq: int | None = None):
+            for _ in range(retries):
+                self.mission_inbox.clear()
+                send()
+                if self.wait(lambda: answer(kind, seq) is not None, timeout / retries):
+                    return answer(kind, seq)
+            what = "MISSION_REQUEST_LIST" if seq is None else f"the request for item {seq}"
+            raise ValueError(f"the autopilot did not answer {what} of the mission download within {timeout:.0f} s")
+
+        target = dict(target_system=self.target_system, target_component=self.target_component)
+        count = ask(lambda: self._send("MISSION_REQUEST_LIST", **target, mission_type=0), "MISSION_COUNT").count
+        items = [ask(lambda i=i: self._send("MISSION_REQUEST_INT", **target, seq=i, mission_type=0),
+                     "MISSION_ITEM_INT", i) for i in range(count)]
+        self._send("MISSION_ACK", **target, type=MAV.MAV_MISSION_ACCEPTED, mission_type=0)
+        return items
+
+    def mission_progress(self, seq: int, reached: bool) -> None:
+        """MISSION_CURRENT (the waypoint now flown to) or MISSION_ITEM_REACHED, for a GCS on the same network."""
+        if reached:
+            self._send("MISSION_ITEM_REACHED", seq=seq)
+        else:
+            self._send("MISSION_CURRENT", seq=seq)
 
     def set_mode(self, name: str) -> None:
         self.command(MAV.MAV_CMD_DO_SET_MODE, *self.dialect.set_mode_params(name))

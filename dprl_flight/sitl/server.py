@@ -80,6 +80,7 @@ class MavlinkServer:
             from dprl_flight.fly.transport import open_transport
 
             self.conn = open_transport(connection_string, self.sysid, 1)
+        self._upload: dict | None = None  # a mission upload in progress: its count and the items so far
         self._link_reported: dict | None = None
         self._link_reported_at = -math.inf
         if self.conn is not None:
@@ -182,6 +183,8 @@ class MavlinkServer:
             for mid in group:
                 self._set_interval(mid, 1.0 / msg.req_message_rate if msg.start_stop and msg.req_message_rate > 0
                                    else None)
+        elif kind.startswith("MISSION_"):
+            self._handle_mission(msg)
         elif kind == "PARAM_REQUEST_LIST":
             for i, name in enumerate(v.rules.params):
                 self._send_param(name, i)
@@ -198,6 +201,53 @@ class MavlinkServer:
                 v.rules.params[name] = float(msg.param_value)
                 self.log(f"param {name} = {msg.param_value:g}")
                 self._send_param(name, list(v.rules.params).index(name))
+
+    def _handle_mission(self, msg) -> None:
+        """The mission protocol (missions only, mission_type 0), as a GCS such as QGroundControl speaks it: upload
+        (MISSION_COUNT, then each MISSION_ITEM_INT asked for with MISSION_REQUEST_INT, MISSION_ACK accepted),
+        download (MISSION_REQUEST_LIST -> MISSION_COUNT, MISSION_REQUEST_INT / MISSION_REQUEST -> MISSION_ITEM_INT),
+        MISSION_CLEAR_ALL. The vehicle keeps the items as uploaded (ArduPilot's item 0 is home); it does not fly them."""
+        v, kind = self.vehicle, msg.get_type()
+        if getattr(msg, "mission_type", 0) != MAV.MAV_MISSION_TYPE_MISSION:
+            self._send(self.mav.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
+                                                   MAV.MAV_MISSION_UNSUPPORTED, msg.mission_type))
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if kind == "MISSION_COUNT":
+            self._upload = {"count": int(msg.count), "items": []}
+            if msg.count == 0:
+                self._finish_upload(src)
+            else:
+                self._send(self.mav.mission_request_int_encode(*src, 0, 0))
+        elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM") and getattr(self, "_upload", None) is not None:
+            items = self._upload["items"]
+            if msg.seq == len(items):
+                scale = 1 if kind == "MISSION_ITEM_INT" else 1e7  # MISSION_ITEM: float degrees
+                items.append({"seq": int(msg.seq), "frame": int(msg.frame), "command": int(msg.command),
+                              "params": [msg.param1, msg.param2, msg.param3, msg.param4],
+                              "x": int(round(msg.x * scale)), "y": int(round(msg.y * scale)), "z": float(msg.z)})
+            if len(items) == self._upload["count"]:
+                self._finish_upload(src)
+            else:
+                self._send(self.mav.mission_request_int_encode(*src, len(items), 0))
+        elif kind == "MISSION_REQUEST_LIST":
+            self._send(self.mav.mission_count_encode(*src, len(v.mission), 0))
+        elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            if 0 <= msg.seq < len(v.mission):
+                it = v.mission[msg.seq]
+                self._send(self.mav.mission_item_int_encode(*src, it["seq"], it["frame"], it["command"], 0, 1,
+                                                            *it["params"], it["x"], it["y"], it["z"], 0))
+        elif kind == "MISSION_CLEAR_ALL":
+            v.mission = []
+            self._send(self.mav.mission_ack_encode(*src, MAV.MAV_MISSION_ACCEPTED, 0))
+        elif kind == "MISSION_SET_CURRENT":
+            self._send(self.mav.mission_current_encode(int(msg.seq)))
+
+    def _finish_upload(self, src) -> None:
+        self.vehicle.mission = self._upload["items"]
+        self._upload = None
+        self.log(f"mission of {len(self.vehicle.mission)} items uploaded")
+        self._send(self.mav.mission_ack_encode(*src, MAV.MAV_MISSION_ACCEPTED, 0))
 
     def _handle_command(self, command, p1, p2, p3, p4, p5, p6, p7) -> int:
         v = self.vehicle

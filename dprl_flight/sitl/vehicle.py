@@ -148,6 +148,7 @@ class SitlVehicle:
         self.acc_filtered = np.zeros(3)
         self._ignored_setpoints = 0
         self._next_status_line = 1.0
+        self.mission: list[dict] = []  # the uploaded mission's items (the server's mission protocol keeps it)
         self.live = None  # a dprl_flight.sitl.live.LiveFeed (dprl-sitl --live): told of every step and state change
         self.server: MavlinkServer = MavlinkServer(self, connection_string, connection=connection)  # attaches itself
         self.log(f"{self.rules.name} SITL sysid {self.sysid} on {connection_string or '<no link>'}; "
