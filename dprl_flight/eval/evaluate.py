@@ -257,11 +257,11 @@ def evaluate(policy: Policy, bind, worlds: list[World], episodes_per_world: int,
     if bind is not None:
         bind(batch_layout(worlds, episodes_per_world)[0])  # a planner on the map needs each drone's world
     t0 = time.perf_counter()
-    if live is None:
-        episodes = run_episodes(policy, policy.cfg, worlds, episodes_per_world, seed, record=record)
-    else:
-        with live.watching():
-            episodes = run_episodes(policy, policy.cfg, worlds, episodes_per_world, seed, record=record)
+    try:
+        episodes = run_episodes(policy, policy.cfg, worlds, episodes_per_world, seed, record=record, observer=live)
+    finally:
+        if live is not None:
+            live.close()
     m = metrics(episodes, policy)
     if policy.stats is not None:
         m["planner"] = policy.stats()

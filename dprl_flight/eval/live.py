@@ -20,14 +20,13 @@ ended the rest of the batch runs at full speed, its drones still shown on /eval/
 updates a second). `rate=0` never waits. Log times are the simulated time of the batch from the wall clock at its
 start (t = start + step * dt), so all channels share one clock, and at rate 1 it is the wall clock.
 
-How it watches: `watching()` (a context manager) has `run_episodes` build an environment whose `step` reports to
-this object before and after it runs; it reads the simulator's state only, so the episodes, their order and their
-metrics are those of a run without it (tests/eval/test_eval_live.py checks this).
+How it watches: it is `run_episodes`' observer (dprl_flight.eval.metrics), told of the reset and of every step
+before and after it runs; it reads the simulator's state only, so the episodes, their order and their metrics are
+those of a run without it (tests/eval/test_eval_live.py checks this). `close()` ends its log.
 """
 
 from __future__ import annotations
 
-import contextlib
 import threading
 import time
 
@@ -82,34 +81,7 @@ class LiveEvaluation:
         self._lock = threading.Lock()
         self._scene_channel = False
 
-    # ---------------------------------------------------------------------------------------------- hooks
-
-    @contextlib.contextmanager
-    def watching(self):
-        """While active, the environments run_episodes builds report each step to this object."""
-        from dprl_flight.eval import metrics
-
-        base = metrics.NavVectorEnv
-        live = self
-
-        class WatchedEnv(base):
-            def reset(self, *args, **kwargs):
-                out = super().reset(*args, **kwargs)
-                live.started(self)
-                return out
-
-            def step(self, actions):
-                live.before_step(self, actions)
-                out = super().step(actions)
-                live.after_step(self, out)
-                return out
-
-        metrics.NavVectorEnv = WatchedEnv
-        try:
-            yield self
-        finally:
-            metrics.NavVectorEnv = base
-            self.close()
+    # ------------------------------------------------------- the observer hooks run_episodes calls
 
     def _now_ns(self) -> int:
         return self._t0_ns + self.step * self.dt_ns

@@ -49,7 +49,7 @@ def batch_layout(worlds: list[World], episodes_per_world: int, batch: int = 20) 
 
 
 def run_episodes(policy: Callable, cfg: Config, worlds: list[World], episodes_per_world: int, seed: int,
-                 batch: int = 20, record: bool = False) -> list[dict]:
+                 batch: int = 20, record: bool = False, observer=None) -> list[dict]:
     """All episodes in one batch; per episode: world, k, end, steps, return, closest obstacle distance, goal,
     trajectory (T, 3) and speeds (T-1,), path length, mean / max speed; sorted by (world, k). `record`: also
     `ticks`, per policy decision the pose it was made at, the clean depth (metres), the actor's uint8 depth and
@@ -57,11 +57,16 @@ def run_episodes(policy: Callable, cfg: Config, worlds: list[World], episodes_pe
 
     Each world gets `copies` drones (so that the batch has about `batch` drones: one world's 100 episodes run 20 at a
     time), each flying its share of the world's episodes in a row; episode k of a world is always flown by the same
-    copy in the same place of its sequence, so the same worlds, counts and seed give every policy the same goals."""
+    copy in the same place of its sequence, so the same worlds, counts and seed give every policy the same goals.
+
+    `observer` (e.g. dprl_flight.eval.live.LiveEvaluation) is told of the batch as it runs: `started(env)` after the
+    reset, `before_step(env, actions)` and `after_step(env, step_output)` around every step. It only reads."""
     drones, copies = batch_layout(worlds, episodes_per_world, batch)
     share = -(-episodes_per_world // copies)  # episodes per copy (the last copies may fly fewer)
     env = NavVectorEnv(dataclasses.replace(cfg, seed=seed), worlds=drones)
     obs, info = env.reset()
+    if observer is not None:
+        observer.started(env)
     n = len(drones)
     wanted = np.array([min(share, episodes_per_world - (i % copies) * share) for i in range(n)])
     done_count = np.zeros(n, dtype=np.int64)
@@ -80,7 +85,12 @@ def run_episodes(policy: Callable, cfg: Config, worlds: list[World], episodes_pe
                                  "depth_m": env.camera.depth[i].copy(), "depth_u8": obs["depth"][i:i + 1].copy(),
                                  "state": obs["state"][i:i + 1].copy(),
                                  "action": np.asarray(actions[i], dtype=np.float32).copy()})
-        obs, _, term, trunc, info = env.step(actions)
+        if observer is not None:
+            observer.before_step(env, actions)
+        out = env.step(actions)
+        if observer is not None:
+            observer.after_step(env, out)
+        obs, _, term, trunc, info = out
         now = info.get("final_privileged", info["privileged"])  # before the autoreset of those that finished
         closest = np.minimum(closest, now["obstacle_distance"])
         for i in range(n):
