@@ -18,9 +18,12 @@ _VIEW_PENALTY = ["reward.eta_v=1.0"]
 # the image the policy sees keeps the paper camera's geometry; docs/depth_sensors.md
 STEREO_ON_PAPER_CAMERA = ["camera.stereo_baseline=0.075", "camera.disparity_sigma=0.02", "camera.disparity_step=0.03125",
                           "camera.max_disparity=23.75"]
-_REAL = ["dynamics.attitude_model=true", "camera.mount=body", "dynamics.time_constant_scale=[0.7, 1.4]",
-         "dynamics.acceleration_scale=[0.7, 1.2]", "dynamics.thrust_margin_scale=[0.8, 1.1]",
-         "dynamics.latency_range=[0.0, 0.05]", "camera.mount_pitch_range_deg=[-5.0, 5.0]",
+# the dynamics ranges hold the F450 (scale 1) and ArduCopter GUIDED's closed loop as measured on its SITL (time
+# constants 2.25-2.5x, dead time 3x, horizontal acceleration 0.58x, climb 0.31x: docs/results/deployment/
+# light_fit_to_autopilots.json)
+_REAL = ["dynamics.attitude_model=true", "camera.mount=body", "dynamics.time_constant_scale=[0.7, 2.6]",
+         "dynamics.acceleration_scale=[0.5, 1.2]", "dynamics.thrust_margin_scale=[0.3, 1.1]",
+         "dynamics.latency_range=[0.0, 0.1]", "camera.mount_pitch_range_deg=[-5.0, 5.0]",
          "noise.level_range=[0.5, 2.0]", "noise.blur_kernels=[1, 3, 5]", "noise.stereo_fraction=0.5",
          *STEREO_ON_PAPER_CAMERA]
 
@@ -68,8 +71,9 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
                 ["train.privileged=compact", *_FAST, *_VIEW_PENALTY, "noise.level_range=[0.5, 2.0]",
                  "noise.blur_kernels=[1, 3, 5]"]),
     "fast-real": ("`fast` for actors meant for a real drone (docs/dynamics.md): the light model's attitude model with a "
-                  "body-fixed camera, and domain randomisation per episode of the dynamics (time constants 0.7-1.4x, "
-                  "acceleration limits 0.7-1.2x, thrust margin 0.8-1.1x, link latency 0-50 ms), the camera mount "
+                  "body-fixed camera, and domain randomisation per episode of the dynamics (time constants 0.7-2.6x, "
+                  "acceleration limits 0.5-1.2x, thrust margin 0.3-1.1x, link latency 0-100 ms: the F450 and "
+                  "ArduCopter's measured closed loop), the camera mount "
                   "pitch (-5 to +5 deg), the depth noise (level 0.5-2x, blur 1/3/5 px) and the sensor model (half "
                   "of the episodes a stereo camera: OAK-D Pro W parameters on the paper camera's geometry)",
                   ["train.privileged=compact", *_FAST, *_VIEW_PENALTY, *_REAL]),
