@@ -219,8 +219,8 @@ def _through_bridge(args, policy, batch_metrics: dict, episodes: list, worlds) -
         log_dir.mkdir(parents=True, exist_ok=True)
     bar = tqdm(total=len(episodes), desc="through the bridge", unit="episode", disable=None)
     t0 = time.perf_counter()
-    rows = run_bridge_episodes(path, worlds, episodes, autopilot=args.autopilot,
-                               backend=policy.cfg.dynamics.backend, seed=args.seed, jobs=args.jobs, log_dir=log_dir,
+    rows = run_bridge_episodes(path, worlds, episodes, autopilot=args.autopilot, dynamics=policy.cfg.dynamics,
+                               seed=args.seed, jobs=args.jobs, log_dir=log_dir,
                                progress=lambda done, total: bar.update(done - bar.n))
     bar.close()
     report = paired_report(episodes, rows)

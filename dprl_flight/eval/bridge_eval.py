@@ -63,11 +63,12 @@ def outcome(summary, vehicle) -> str:
     return f"bridge:{code.name}"
 
 
-def fly_episode(policy: Path, world, goal_enu, *, autopilot: str = "ardupilot", backend: str = "light",
+def fly_episode(policy: Path, world, goal_enu, *, autopilot: str = "ardupilot", dynamics=None,
                 noisy_depth: bool = True, seed: int = 0, log_path: Path | None = None,
                 fly: FlyConfig | None = None, goal_gps=None, mission: bool = False, prepare=None) -> dict:
     """One lock-step flight of `policy` (an ONNX file) in `world` to `goal_enu` (ENU; None: `goal_gps` or
-    `mission`, as dprl-fly's); a row for the report. `prepare(vehicle)` runs before the flight (a mission upload)."""
+    `mission`, as dprl-fly's); a row for the report. `dynamics`: the vehicle's DynamicsConfig (default: the policy's
+    own); `prepare(vehicle)` runs before the flight (a mission upload)."""
     from dprl_flight.flightlog.writer import FlightLogWriter
     from dprl_flight.fly.bridge import Bridge, FlyOptions, policy_metadata
     from dprl_flight.fly.depth import make_depth_source
@@ -79,7 +80,7 @@ def fly_episode(policy: Path, world, goal_enu, *, autopilot: str = "ardupilot", 
     t0 = time.perf_counter()
     runtime = PolicyRuntime(policy)
     cfg = runtime.cfg
-    vehicle_cfg = dataclasses.replace(cfg, dynamics=dataclasses.replace(cfg.dynamics, backend=backend))
+    vehicle_cfg = cfg if dynamics is None else dataclasses.replace(cfg, dynamics=dynamics)
     bridge_end, vehicle_end = memory_pair((BRIDGE_SYSID, BRIDGE_COMPID), (1, 1))
     vehicle = SitlVehicle(vehicle_cfg, world, autopilot, None, connection=vehicle_end, ekf_delay=1.0,
                           out=lambda _line: None)
@@ -114,6 +115,13 @@ def fly_episode(policy: Path, world, goal_enu, *, autopilot: str = "ardupilot", 
             "output": opts.out.getvalue()}
 
 
+def _one_thread() -> None:
+    """A worker of the episode pool: one numba thread (the renderer and noise), so the workers share the cores."""
+    import numba
+
+    numba.set_num_threads(1)
+
+
 def _fly_job(job: dict) -> dict:
     world = job.pop("world_obj")
     row = fly_episode(world=world, **job)
@@ -122,9 +130,10 @@ def _fly_job(job: dict) -> dict:
 
 
 def run_bridge_episodes(policy: Path, worlds: list, batch_episodes: list[dict], *, autopilot: str = "ardupilot",
-                        backend: str = "light", noisy_depth: bool = True, seed: int = 0, jobs: int = 1,
+                        dynamics=None, noisy_depth: bool = True, seed: int = 0, jobs: int = 1,
                         log_dir: Path | None = None, progress=None) -> list[dict]:
-    """The batch episodes (world, k, goal) flown through the bridge; rows with world, k and the bridge's outcome.
+    """The batch episodes (world, k, goal) flown through the bridge, the vehicle on `dynamics` (the batch's, so that
+    both fly the same model); rows with world, k and the bridge's outcome.
     `jobs` processes fly episodes side by side; `progress(done, total)` is called as they finish."""
     if autopilot not in AUTOPILOTS:
         raise ValueError(f"--autopilot: {autopilot!r} is not one of {', '.join(AUTOPILOTS)}")
@@ -133,7 +142,7 @@ def run_bridge_episodes(policy: Path, worlds: list, batch_episodes: list[dict], 
         w, k = e["world"], e["k"]
         log_path = (log_dir / f"w{w:02d}-k{k:03d}.mcap") if log_dir is not None else None
         todo.append(dict(policy=Path(policy), world_obj=worlds[w], goal_enu=e["goal"], autopilot=autopilot,
-                         backend=backend, noisy_depth=noisy_depth, seed=seed * 100_003 + w * 1009 + k,
+                         dynamics=dynamics, noisy_depth=noisy_depth, seed=seed * 100_003 + w * 1009 + k,
                          log_path=log_path))
     rows: list[dict] = []
     if jobs <= 1:
@@ -144,7 +153,8 @@ def run_bridge_episodes(policy: Path, worlds: list, batch_episodes: list[dict], 
     else:
         import multiprocessing
 
-        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        spawn = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(jobs, mp_context=spawn, initializer=_one_thread) as pool:
             for i, row in enumerate(pool.map(_fly_job, todo)):
                 rows.append(row)
                 if progress:
