@@ -242,6 +242,62 @@ def test_arducopter_gcs_mode_change_ends_the_flight(arducopter, forward_onnx, em
     wait_disarmed_arducopter(arducopter, instance_tcp)
 
 
+def upload_mission(gcs, target: int, items: list[tuple], timeout: float = 20.0) -> None:
+    """The mission protocol as a GCS speaks it: MISSION_COUNT, then each MISSION_ITEM_INT the vehicle asks for, until
+    its MISSION_ACK. `items`: (command, frame, lat deg, lon deg, alt m)."""
+    gcs.mav.mission_count_send(target, 1, len(items), 0)
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        msg = gcs.recv_match(type=["MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK"], blocking=True, timeout=1)
+        if msg is None:
+            continue
+        if msg.get_type() == "MISSION_ACK":
+            assert msg.type == MAV.MAV_MISSION_ACCEPTED, msg
+            return
+        command, frame, lat, lon, alt = items[msg.seq]
+        gcs.mav.mission_item_int_send(target, 1, msg.seq, frame, command, 0, 1, 0, 0, 0, 0, int(round(lat * 1e7)),
+                                      int(round(lon * 1e7)), alt, 0)
+    pytest.fail("the mission upload got no MISSION_ACK")
+
+
+def test_arducopter_flies_an_uploaded_three_waypoint_mission(arducopter, forward_onnx, empty_world, tmp_path):
+    from dprl_flight import frames
+
+    gcs = mavutil.mavlink_connection(f"tcp:127.0.0.1:{arducopter_gcs_port(AP_INSTANCE)}", source_system=250,
+                                     source_component=190)
+    try:
+        here = None
+        end = time.monotonic() + 90.0
+        while here is None and time.monotonic() < end:
+            gcs.mav.heartbeat_send(MAV.MAV_TYPE_GCS, MAV.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            request_position_stream(gcs)
+            here = gcs.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=1.0)
+            if here is not None and here.lat == 0 and here.lon == 0:
+                here = None  # before its EKF has an origin ArduCopter reports 0, 0
+        assert here is not None, "no GLOBAL_POSITION_INT with a position from ArduCopter"
+        lat0, lon0 = here.lat / 1e7, here.lon / 1e7
+        rel = MAV.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+        wps = [frames.ned_to_geodetic(n, e, lat0, lon0) for n, e in ((8.0, 0.0), (8.0, 8.0), (0.0, 8.0))]
+        items = [(MAV.MAV_CMD_NAV_WAYPOINT, MAV.MAV_FRAME_GLOBAL, lat0, lon0, 0.0)]  # item 0: home (kept by ArduPilot)
+        items += [(MAV.MAV_CMD_NAV_WAYPOINT, rel, float(la), float(lo), 5.0) for la, lo in wps]
+        items += [(MAV.MAV_CMD_NAV_LAND, rel, 0.0, 0.0, 0.0)]
+        upload_mission(gcs, here.get_srcSystem(), items)
+    finally:
+        gcs.close()
+    log_path = tmp_path / "ap-mission.mcap"
+    args = [sys.executable, "-m", "dprl_flight.cli.fly", "--mavlink", arducopter.mavlink, "--policy",
+            str(forward_onnx), "--mission", "--world", str(empty_world), "--log", str(log_path), "--max-time", "30",
+            "--set", "fly.setup_timeout=120", "--set", "fly.align_tolerance_deg=3"]
+    r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    text = r.stdout + r.stderr + "\n--- firmware ---\n" + arducopter.output()
+    assert r.returncode == 0, text[-6000:]
+    log = read_flight_log(log_path)
+    reached = [e["seq"] for e in log.events("mission") if "reached" in e["text"]]
+    assert reached == [1, 2], text[-4000:]  # items 1 and 2 on the way, item 3 ends the route ("goal reached")
+    assert phases(log).count("FLY") == 3 and phases(log)[-1] == "LAND"
+    assert "goal reached" in log.events("end")[0]["reason"]
+
+
 def test_arducopter_ground_rule_ends_a_dive_without_the_floor(arducopter, dive_onnx, empty_world, tmp_path):
     code, text, log = fly(arducopter, dive_onnx, empty_world, tmp_path / "ap-ground.mcap", "--max-time", "30",
                           "--set", "fly.floor=false", goal=FAR_OFFSET,
