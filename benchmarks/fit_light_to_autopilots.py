@@ -10,7 +10,7 @@ Bridge with a scripted "policy" that commands each step for 4 s from a hover at 
 setpoints in BODY_NED as a heading-frame policy sends them. The response is read at the bridge's 10 Hz ticks (what
 a policy sees): STEP_<name>.json per autopilot. `fit` grid-searches the light model's lags, limits and dead time to
 each autopilot's traces (as the JSBSim fit does), writes light_fit_to_autopilots.{json,png} with the F450's fit
-beside them, and the ranges of the time-constant scale and latency that cover all three.
+beside them, and the least domain-randomisation ranges that hold the F450 and every autopilot the model fits.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fit_light_to_jsbsim import SECONDS, STEPS, axis_of, fit  # noqa: E402
+from fit_light_to_jsbsim import SECONDS, STEPS, fit, fit_translation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 HOLD_S = 5.0  # hover between steps
@@ -138,16 +138,8 @@ def fit_one(ref: dict) -> dict:
     horizontal = [n for n in names if n.startswith(("vx", "vy"))]
     vertical = [n for n in names if n.startswith("vz")]
     yaw = [n for n in names if n.startswith("yaw")]
-    best = None
-    for lat in np.arange(0.0, 0.51, 0.025):
-        h, rh = fit(base, ref, horizontal, dict(tau_v=np.arange(0.05, 1.51, 0.05), a_xy=np.arange(1.0, 8.01, 0.25)),
-                    fixed=dict(delay_v=lat))
-        v, rv = fit(base, ref, vertical, dict(tau_z=np.arange(0.05, 1.51, 0.05), a_up=np.arange(0.5, 6.01, 0.25)),
-                    fixed=dict(delay_v=lat))
-        total = rh**2 * len(horizontal) + rv**2 * len(vertical)
-        if best is None or total < best[0]:
-            best = (total, h, rh, v, rv)
-    _, h, rh, v, rv = best
+    h, rh, v, rv = fit_translation(base, ref, horizontal, vertical, np.arange(0.0, 0.51, 0.025),
+                                   np.arange(0.05, 1.51, 0.05), np.arange(1.0, 8.01, 0.25), np.arange(0.5, 6.01, 0.25))
     y, ry = fit(base, ref, yaw, dict(tau_r=np.arange(0.01, 1.01, 0.02), yaw_acc=np.arange(0.25, 6.01, 0.25)),
                 fixed=dict(delay_v=h["delay_v"]))
     return {"fitted": dict(velocity_time_constant=round(h["tau_v"], 3), vertical_time_constant=round(v["tau_z"], 3),
@@ -181,12 +173,21 @@ def fit_all(folder: Path, out: Path) -> None:
         r["time_constant_ratio_to_default"] = {k: round(r["fitted"][k] / getattr(default, k), 2) for k in keys}
         result["autopilots"][name] = r
         print(name, json.dumps(r))
-    ratios = [v for r in result["autopilots"].values() for v in r["time_constant_ratio_to_default"].values()]
-    delays = [r["fitted"]["velocity_delay"] - default.velocity_delay for r in result["autopilots"].values()]
-    result["cover"] = {"time_constant_scale": [round(min(1.0, min(ratios)) * 0.9, 2), round(max(ratios) * 1.1, 2)],
-                       "latency_range": [0.0, round(max(0.05, max(delays)), 3)],
-                       "note": "ranges of fast-real's domain randomisation that hold the F450 (the defaults, scale 1, "
-                               "latency 0) and every fitted autopilot, with 10 % to spare"}
+    # the domain-randomisation ranges that hold the F450 (every scale 1) and each autopilot the light model fits
+    # (horizontal RMS under 0.1 m/s): one time-constant scale (it scales the dead time too), the latency that tops
+    # the dead time up, the horizontal and the climb acceleration scales
+    held = {k: r for k, r in result["autopilots"].items() if r["fit_rms"]["horizontal velocity (m/s)"] < 0.1}
+    scale = {k: max(r["time_constant_ratio_to_default"].values()) for k, r in held.items()}
+    latency = {k: max(0.0, r["fitted"]["velocity_delay"] - scale[k] * default.velocity_delay) for k, r in held.items()}
+    acc = [r["fitted"]["max_acceleration"] / default.max_acceleration for r in held.values()]
+    climb = [r["fitted"]["max_vertical_acceleration"] / default.max_vertical_acceleration for r in held.values()]
+    result["cover"] = {"held": sorted(held), "not_held": sorted(set(result["autopilots"]) - set(held)),
+                       "time_constant_scale": [1.0, round(max(scale.values(), default=1.0), 2)],
+                       "latency_range": [0.0, round(max(latency.values(), default=0.0), 3)],
+                       "acceleration_scale": [round(min(acc + [1.0]), 2), 1.0],
+                       "thrust_margin_scale": [round(min(climb + [1.0]), 2), 1.0],
+                       "note": "the least ranges holding the F450 (every scale 1) and each autopilot in `held`; "
+                               "fast-real's (learn/presets.py) add a margin"}
     # figure: the vx +2, vz +1 and yaw-rate +0.3 steps of each autopilot, with its fit and the default (F450) model
     fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
     t = np.arange(1, int(round(SECONDS / 0.1)) + 1) * 0.1

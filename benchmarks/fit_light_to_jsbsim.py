@@ -89,6 +89,19 @@ def fit(cfg, ref, names, axes, fixed=None, column=None):
     return {k: float(v[best]) for k, v in grid.items() if k != "a_down"}, float(np.sqrt(err[best] / count))
 
 
+def fit_translation(base, ref, horizontal, vertical, delays, tau, a_xy, a_up):
+    """The horizontal (tau_v, a_xy) and vertical (tau_z, a_up) fits with one velocity dead time for both (the same
+    autopilot loop), the dead time searched over `delays`: (h, rms_h, v, rms_v) of the best total."""
+    best = None
+    for lat in delays:
+        h, rh = fit(base, ref, horizontal, dict(tau_v=tau, a_xy=a_xy), fixed=dict(delay_v=lat))
+        v, rv = fit(base, ref, vertical, dict(tau_z=tau, a_up=a_up), fixed=dict(delay_v=lat))
+        total = rh**2 * len(horizontal) + rv**2 * len(vertical)
+        if best is None or total < best[0]:
+            best = (total, h, rh, v, rv)
+    return best[1:]
+
+
 def main():
     f450 = DynamicsConfig(backend="jsbsim", action_frame="world")
     ref = {}
@@ -101,17 +114,8 @@ def main():
     horizontal = [n for n in STEPS if n.startswith(("vx", "vy"))]
     vertical = [n for n in STEPS if n.startswith("vz")]
     yaw = [n for n in STEPS if n.startswith("yaw")]
-    # the velocity dead time: one value for all translational axes (the same autopilot loop)
-    best = None
-    for lat in np.arange(0.0, 0.201, 0.01):
-        h, rh = fit(base, ref, horizontal, dict(tau_v=np.arange(0.05, 0.61, 0.025), a_xy=np.arange(2.0, 10.01, 0.25)),
-                    fixed=dict(delay_v=lat))
-        v, rv = fit(base, ref, vertical, dict(tau_z=np.arange(0.05, 0.61, 0.025), a_up=np.arange(1.0, 8.01, 0.25)),
-                    fixed=dict(delay_v=lat))
-        total = rh**2 * len(horizontal) + rv**2 * len(vertical)
-        if best is None or total < best[0]:
-            best = (total, h, rh, v, rv)
-    _, h, rh, v, rv = best
+    h, rh, v, rv = fit_translation(base, ref, horizontal, vertical, np.arange(0.0, 0.201, 0.01),
+                                   np.arange(0.05, 0.61, 0.025), np.arange(2.0, 10.01, 0.25), np.arange(1.0, 8.01, 0.25))
     y, ry = fit(base, ref, yaw, dict(tau_r=np.arange(0.01, 0.31, 0.01), yaw_acc=np.arange(0.5, 10.01, 0.25)),
                 fixed=dict(delay_v=h["delay_v"]))
     tilted = dataclasses.replace(base, attitude_model=True)
