@@ -27,6 +27,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 WORLD = ROOT / "sim" / "worlds" / "paper_train.json"
+CRASH_DISTANCE = 1.0  # reward.crash_distance: what the simulators count as hitting an obstacle
 EXIT_NAMES = {0: "ok (goal or max-time)", 3: "crash", 4: "link lost", 5: "failsafe", 6: "policy refused",
               7: "operator", 8: "set-up failed", 9: "geofence", 10: "interrupted", 11: "internal error",
               12: "disarmed", 13: "land timeout"}
@@ -108,9 +109,12 @@ def fly_once(policy: Path, goal_enu, autopilot: str, out: Path, max_time: float,
     end = m.get("end") or [math.nan] * 3
     goal_dist = math.dist(end[:2], goal_enu[:2]) if end else math.nan
     summary = [line for line in (fly.stdout + fly.stderr).splitlines() if line.strip()][-1:]
+    # real firmware knows nothing of the world's obstacles: a pass closer than the crash distance is a collision
+    collided = m.get("min_obstacle_distance_m", math.inf) < CRASH_DISTANCE
     return {"autopilot": autopilot, "goal_enu": [round(v, 2) for v in goal_enu], "exit": fly.returncode,
-            "outcome": EXIT_NAMES.get(fly.returncode, str(fly.returncode)),
-            "reached_goal": fly.returncode == 0 and goal_dist <= 3.0, "end_distance_to_goal_m": round(goal_dist, 2),
+            "outcome": "collision" if collided else EXIT_NAMES.get(fly.returncode, str(fly.returncode)),
+            "reached_goal": fly.returncode == 0 and goal_dist <= 3.0 and not collided,
+            "end_distance_to_goal_m": round(goal_dist, 2),
             "path_length_m": round(m.get("path_length_m", math.nan), 1),
             "policy_flight_s": round(m.get("duration_s", math.nan), 1), "wall_s": round(wall, 1),
             "min_obstacle_distance_m": round(m.get("min_obstacle_distance_m", math.nan), 2),
