@@ -550,7 +550,8 @@ class FlyConfig:
     ground_height: float = 0.5
     """The ground rule: in FLY, a vehicle lower than this (metres above the take-off point) ..."""
     ground_speed: float = 0.3
-    """... and slower than this (m/s) ..."""
+    """... with a vertical speed under this (m/s; the horizontal one is not asked: a vehicle can slide on the
+    ground) ..."""
     ground_time: float = 1.0
     """... for this many seconds is on the ground (for an autopilot that reports neither a landed state nor a crash):
     commanding ends, the vehicle is landed / disarmed, exit 3 CRASH. A landed state ON_GROUND (EXTENDED_SYS_STATE) or

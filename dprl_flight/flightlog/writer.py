@@ -256,15 +256,17 @@ _JSON_SCHEMAS: dict[str, dict] = {
         "type": "object",
         "properties": {
             "kind": {"type": "string",
-                     "description": "phase, autopilot, position, mode, arming, takeoff, safety, input, statustext, "
-                                    "signal, link, landing, error, end (dprl-fly); mode, arming, crash, state, "
-                                    "statustext (dprl-sitl)"},
+                     "description": "phase, autopilot, position, home, route, mission, mode, arming, takeoff, "
+                                    "safety, ground, input, statustext, signal, link, landing, error, end (dprl-fly); "
+                                    "mode, arming, crash, state, statustext (dprl-sitl)"},
             "text": {"type": "string"},
             "phase": {"type": "string", "description": "the bridge's phase when it happened"},
             "verdict": {"type": "string", "description": "safety: the safety layer's verdict"},
             "severity": {"type": "integer", "description": "statustext: MAV_SEVERITY (0 emergency .. 7 debug)"},
             "reason": {"type": "string", "description": "end: why the flight ended"},
-            "exit_code": {"type": "integer", "description": "end: dprl-fly's exit code"},
+            "exit_code": {"type": "integer", "description": "end, ground: dprl-fly's exit code"},
+            "take_off_point": _vec3("position: m ENU, the local position when it became valid (the floor's base)"),
+            "seq": {"type": "integer", "description": "mission: the mission item's sequence number"},
             "traceback": {"type": "string", "description": "error: the Python traceback"},
             "bytes_dropped": {"type": "integer", "description": "link: bytes the MAVLink parser dropped"},
             "frames_dropped": {"type": "integer", "description": "link: frames with a bad CRC / header / id"},

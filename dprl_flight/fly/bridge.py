@@ -622,7 +622,7 @@ class Bridge:
     def _ground_problem(self, st, new_texts, heartbeat_fresh: bool, now: float) -> tuple[ExitCode, str] | None:
         """Why the vehicle must no longer be commanded although it should be flying (ALIGN, FLY), or None: a crash or
         "Hit ground" text, the emergency state, disarmed (by whom the height tells), the landed state ON_GROUND, or
-        (for an autopilot that says nothing) low and still for fly.ground_time."""
+        (for an autopilot that says nothing) low and vertically still for fly.ground_time."""
         fly = self.fly
         hit = [t for _, _, t in new_texts if "crash" in t.lower() or "hit ground" in t.lower()]
         if hit:
@@ -637,13 +637,14 @@ class Bridge:
         # a landed state from before ALIGN may still say where the climb began
         if st.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND and st.t_landed_state > self.fly_started:
             return ExitCode.CRASH, f"the autopilot reports the vehicle on the ground ({height:.2f} m)"
-        speed = float(np.linalg.norm(st.velocity))
-        if height < fly.ground_height and speed < fly.ground_speed:
+        # vertically still, not still: PX4's SIH slides on the ground at ~0.5 m/s after a hard touchdown
+        climb = abs(float(st.velocity[2]))
+        if height < fly.ground_height and climb < fly.ground_speed:
             if self._low_since is None:
                 self._low_since = now
             elif now - self._low_since >= fly.ground_time:
-                return ExitCode.CRASH, (f"on the ground: {height:.2f} m above the take-off point at {speed:.2f} m/s "
-                                        f"for {now - self._low_since:.1f} s")
+                return ExitCode.CRASH, (f"on the ground: {height:.2f} m above the take-off point, vertical speed "
+                                        f"{climb:.2f} m/s for {now - self._low_since:.1f} s")
         else:
             self._low_since = None
         return None
