@@ -1,13 +1,15 @@
 """dprl-fly against real autopilot firmware: ArduCopter SITL (its own EKF3, GUIDED, land detector and SITL physics) and
 PX4 SITL with its SIH quadrotor, on loopback in real time.
 
-Each autopilot: the whole sequence to a goal in an empty world; the floor holding against a policy that commands full
-descent; the ground rule ending a flight whose floor was switched off with exit 3 soon after the touchdown and nothing
-commanded after it; a GCS's mode change ending a flight with exit 7. The binaries come from DPRL_ARDUPILOT_SITL and
-DPRL_PX4_SITL (tests/fly/real_autopilot.py); without them every test here is reported as skipped, "not run".
+Each autopilot: the whole sequence to a goal in an empty world (ArduCopter: through a 3-waypoint mission a GCS
+uploaded, flown with --mission); the floor holding against a policy that commands full descent; a GCS's mode change
+ending a flight with exit 7; the ground rule ending a flight whose floor was switched off with exit 3 within 3 s of
+the touchdown, nothing commanded after it. The binaries come from DPRL_ARDUPILOT_SITL and DPRL_PX4_SITL
+(tests/fly/real_autopilot.py); without them every test here is reported as skipped, "not run".
 
-One ArduCopter instance serves the module's ArduCopter tests (its EKF takes ~40 s to use GPS); PX4 boots in seconds
-and gets a fresh process per test. The ground-rule flight goes last for each.
+One ArduCopter instance serves the module's ArduCopter tests (its EKF takes ~40 s to use GPS), each flight starting
+where the last landed; PX4 boots in seconds and gets a fresh process per test. Flights are at 3 m (short climbs and
+landings); the ground-rule flight goes last for each.
 """
 
 from __future__ import annotations
@@ -29,9 +31,10 @@ from dprl_flight.sitl.firmware import ARDUPILOT_ENV, PX4_ENV, PX4_GCS_URL, arduc
 
 from .real_autopilot import firmware, start_arducopter, start_px4
 
-# Goals as (north, east) offsets from where the vehicle stands, at 5 m: the shared ArduCopter starts each flight
+# Goals as (north, east) offsets from where the vehicle stands, at ALT: the shared ArduCopter starts each flight
 # where the last one landed. 12 m north for the flights that are to reach it, 30 m east for those that are not.
 GOAL_OFFSET, FAR_OFFSET = (12.0, 0.0), (0.0, 30.0)
+ALT = 3.0  # take-off and goal height: low, so that the climbs and landings are short
 AP_INSTANCE = 7  # ArduCopter's -I: its ports shift by 10 per instance, clear of a developer's own instance 0
 
 
@@ -59,12 +62,12 @@ def px4(tmp_path):
 def fly(firmware_proc, policy, world, log_path, *extra, goal=GOAL_OFFSET, start=(0.0, 0.0), timeout=240.0,
         during=None):
     """dprl-fly (the console script's module) to `goal` (north, east metres from `start`, the vehicle's position) at
-    5 m, facing it within 3 deg (a constant policy flies straight on); `during(proc)` runs in a thread.
+    ALT, facing it within 3 deg (a constant policy flies straight on); `during(proc)` runs in a thread.
     (returncode, output, FlightLog)."""
     north, east = start[0] + goal[0], start[1] + goal[1]
     args = [sys.executable, "-m", "dprl_flight.cli.fly", "--mavlink", firmware_proc.mavlink, "--policy", str(policy),
-            "--goal", f"{north:.2f}", f"{east:.2f}", "5", "--world", str(world), "--log", str(log_path),
-            "--set", "fly.setup_timeout=120", "--set", "fly.align_tolerance_deg=3", *extra]
+            "--goal", f"{north:.2f}", f"{east:.2f}", str(ALT), "--takeoff-alt", str(ALT), "--world", str(world),
+            "--log", str(log_path), "--set", "fly.setup_timeout=120", "--set", "fly.align_tolerance_deg=3", *extra]
     proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     helper = threading.Thread(target=during, args=(proc,), daemon=True) if during else None
     if helper:
@@ -158,7 +161,7 @@ def arducopter_position(timeout: float = 90.0) -> tuple[float, float]:
 
 class GcsModeChange:
     """A GCS on a second MAVLink link that, once the bridge is in FLY (seen as the vehicle's setpoint-driven flight:
-    `delay` seconds after the vehicle first climbs above 4 m), switches the mode to `mode`."""
+    `delay` seconds after the vehicle first climbs above ALT - 1 m), switches the mode to `mode`."""
 
     def __init__(self, url: str, mode_params: tuple[float, ...], custom_mode: int, delay: float = 4.0):
         self.url, self.mode_params, self.custom_mode, self.delay = url, mode_params, custom_mode, delay
@@ -185,7 +188,7 @@ class GcsModeChange:
                 if msg is None:
                     continue
                 height = msg.relative_alt / 1000 if msg.get_type() == "GLOBAL_POSITION_INT" else -msg.z
-                if height > 4.0 and high_since is None:
+                if height > ALT - 1.0 and high_since is None:
                     high_since = time.monotonic()
                 if high_since is not None and time.monotonic() - high_since >= self.delay:
                     self._set_mode(gcs, msg.get_srcSystem())
@@ -220,28 +223,6 @@ def check_operator(code, text, log, gcs: GcsModeChange):
 # ------------------------------------------------------------------------------------------------ ArduCopter
 
 
-def test_arducopter_full_sequence_to_a_goal(arducopter, forward_onnx, empty_world, tmp_path):
-    code, text, log = fly(arducopter, forward_onnx, empty_world, tmp_path / "ap-seq.mcap", "--max-time", "40",
-                          start=arducopter_position())
-    check_sequence(code, text, log)
-
-
-def test_arducopter_floor_holds_against_full_descent(arducopter, dive_onnx, empty_world, tmp_path):
-    code, text, log = fly(arducopter, dive_onnx, empty_world, tmp_path / "ap-floor.mcap", "--max-time", "15",
-                          goal=FAR_OFFSET, start=arducopter_position())
-    check_floor(code, text, log, min_height=0.6)
-
-
-def test_arducopter_gcs_mode_change_ends_the_flight(arducopter, forward_onnx, empty_world, tmp_path):
-    instance_tcp = arducopter_gcs_port(AP_INSTANCE)
-    gcs = GcsModeChange(f"tcp:127.0.0.1:{instance_tcp}",
-                        (MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ARDUCOPTER_MODES["LAND"]), ARDUCOPTER_MODES["LAND"])
-    code, text, log = fly(arducopter, forward_onnx, empty_world, tmp_path / "ap-gcs.mcap", "--max-time", "60",
-                          during=gcs, goal=FAR_OFFSET, start=arducopter_position())
-    check_operator(code, text, log, gcs)
-    wait_disarmed_arducopter(arducopter, instance_tcp)
-
-
 def upload_mission(gcs, target: int, items: list[tuple], timeout: float = 20.0) -> None:
     """The mission protocol as a GCS speaks it: MISSION_COUNT, then each MISSION_ITEM_INT the vehicle asks for, until
     its MISSION_ACK. `items`: (command, frame, lat deg, lon deg, alt m)."""
@@ -260,7 +241,10 @@ def upload_mission(gcs, target: int, items: list[tuple], timeout: float = 20.0) 
     pytest.fail("the mission upload got no MISSION_ACK")
 
 
-def test_arducopter_flies_an_uploaded_three_waypoint_mission(arducopter, forward_onnx, empty_world, tmp_path):
+def test_arducopter_full_sequence_through_an_uploaded_three_waypoint_mission(arducopter, forward_onnx, empty_world,
+                                                                           tmp_path):
+    """The whole sequence (connect, EKF wait, GUIDED, arm, take-off, ALIGN and FLY per waypoint, land, disarm) on a
+    mission a GCS uploaded: the first flight of the shared instance, from the origin."""
     from dprl_flight import frames
 
     gcs = mavutil.mavlink_connection(f"tcp:127.0.0.1:{arducopter_gcs_port(AP_INSTANCE)}", source_system=250,
@@ -279,7 +263,7 @@ def test_arducopter_flies_an_uploaded_three_waypoint_mission(arducopter, forward
         rel = MAV.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
         wps = [frames.ned_to_geodetic(n, e, lat0, lon0) for n, e in ((8.0, 0.0), (8.0, 8.0), (0.0, 8.0))]
         items = [(MAV.MAV_CMD_NAV_WAYPOINT, MAV.MAV_FRAME_GLOBAL, lat0, lon0, 0.0)]  # item 0: home (kept by ArduPilot)
-        items += [(MAV.MAV_CMD_NAV_WAYPOINT, rel, float(la), float(lo), 5.0) for la, lo in wps]
+        items += [(MAV.MAV_CMD_NAV_WAYPOINT, rel, float(la), float(lo), ALT) for la, lo in wps]
         items += [(MAV.MAV_CMD_NAV_LAND, rel, 0.0, 0.0, 0.0)]
         upload_mission(gcs, here.get_srcSystem(), items)
     finally:
@@ -287,15 +271,32 @@ def test_arducopter_flies_an_uploaded_three_waypoint_mission(arducopter, forward
     log_path = tmp_path / "ap-mission.mcap"
     args = [sys.executable, "-m", "dprl_flight.cli.fly", "--mavlink", arducopter.mavlink, "--policy",
             str(forward_onnx), "--mission", "--world", str(empty_world), "--log", str(log_path), "--max-time", "30",
-            "--set", "fly.setup_timeout=120", "--set", "fly.align_tolerance_deg=3"]
+            "--takeoff-alt", str(ALT), "--set", "fly.setup_timeout=120", "--set", "fly.align_tolerance_deg=3"]
     r = subprocess.run(args, cwd=ROOT, capture_output=True, text=True, timeout=300)
     text = r.stdout + r.stderr + "\n--- firmware ---\n" + arducopter.output()
     assert r.returncode == 0, text[-6000:]
     log = read_flight_log(log_path)
     reached = [e["seq"] for e in log.events("mission") if "reached" in e["text"]]
     assert reached == [1, 2], text[-4000:]  # items 1 and 2 on the way, item 3 ends the route ("goal reached")
-    assert phases(log).count("FLY") == 3 and phases(log)[-1] == "LAND"
+    assert phases(log) == ["CONNECT", "WAIT_POSITION", "TAKEOFF"] + ["ALIGN", "FLY"] * 3 + ["LAND"], text[-4000:]
     assert "goal reached" in log.events("end")[0]["reason"]
+    assert any(e["kind"] == "landing" and "landed and disarmed" in e["text"] for e in log.events()), text[-4000:]
+
+
+def test_arducopter_floor_holds_against_full_descent(arducopter, dive_onnx, empty_world, tmp_path):
+    code, text, log = fly(arducopter, dive_onnx, empty_world, tmp_path / "ap-floor.mcap", "--max-time", "10",
+                          goal=FAR_OFFSET, start=arducopter_position())
+    check_floor(code, text, log, min_height=0.6)
+
+
+def test_arducopter_gcs_mode_change_ends_the_flight(arducopter, forward_onnx, empty_world, tmp_path):
+    instance_tcp = arducopter_gcs_port(AP_INSTANCE)
+    gcs = GcsModeChange(f"tcp:127.0.0.1:{instance_tcp}",
+                        (MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, ARDUCOPTER_MODES["LAND"]), ARDUCOPTER_MODES["LAND"])
+    code, text, log = fly(arducopter, forward_onnx, empty_world, tmp_path / "ap-gcs.mcap", "--max-time", "60",
+                          during=gcs, goal=FAR_OFFSET, start=arducopter_position())
+    check_operator(code, text, log, gcs)
+    wait_disarmed_arducopter(arducopter, instance_tcp)
 
 
 def test_arducopter_ground_rule_ends_a_dive_without_the_floor(arducopter, dive_onnx, empty_world, tmp_path):
@@ -330,7 +331,7 @@ def test_px4_full_sequence_to_a_goal(px4, forward_onnx, empty_world, tmp_path):
 
 
 def test_px4_floor_holds_against_full_descent(px4, dive_onnx, empty_world, tmp_path):
-    code, text, log = fly(px4, dive_onnx, empty_world, tmp_path / "px4-floor.mcap", "--max-time", "15",
+    code, text, log = fly(px4, dive_onnx, empty_world, tmp_path / "px4-floor.mcap", "--max-time", "10",
                           goal=FAR_OFFSET)
     check_floor(code, text, log, min_height=0.6)
 
