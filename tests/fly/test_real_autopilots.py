@@ -8,8 +8,8 @@ the touchdown, nothing commanded after it. The binaries come from DPRL_ARDUPILOT
 (tests/fly/real_autopilot.py); without them every test here is reported as skipped, "not run".
 
 One ArduCopter instance serves the module's ArduCopter tests (its EKF takes ~40 s to use GPS), each flight starting
-where the last landed; PX4 boots in seconds and gets a fresh process per test. Flights are at 3 m (short climbs and
-landings); the ground-rule flight goes last for each.
+where the last landed; PX4 boots in seconds and gets a fresh process per test. ArduCopter flies at 3 m (short climbs
+and landings), PX4 at 5 m (its SIH sags ~1 m at 3 m); the ground-rule flight goes last for each.
 """
 
 from __future__ import annotations
@@ -34,7 +34,8 @@ from .real_autopilot import firmware, start_arducopter, start_px4
 # Goals as (north, east) offsets from where the vehicle stands, at ALT: the shared ArduCopter starts each flight
 # where the last one landed. 12 m north for the flights that are to reach it, 30 m east for those that are not.
 GOAL_OFFSET, FAR_OFFSET = (12.0, 0.0), (0.0, 30.0)
-ALT = 3.0  # take-off and goal height: low, so that the climbs and landings are short
+ALT = 3.0  # ArduCopter's take-off and goal height: low, so that the climbs and landings are short
+PX4_ALT, PX4_GOAL = 5.0, (8.0, 0.0)  # PX4's SIH sags ~1 m at 3 m and its heading drifts under zero yaw rate
 AP_INSTANCE = 7  # ArduCopter's -I: its ports shift by 10 per instance, clear of a developer's own instance 0
 
 
@@ -59,14 +60,14 @@ def px4(tmp_path):
         p.stop()
 
 
-def fly(firmware_proc, policy, world, log_path, *extra, goal=GOAL_OFFSET, start=(0.0, 0.0), timeout=240.0,
-        during=None):
+def fly(firmware_proc, policy, world, log_path, *extra, goal=GOAL_OFFSET, start=(0.0, 0.0), alt=ALT,
+        timeout=240.0, during=None):
     """dprl-fly (the console script's module) to `goal` (north, east metres from `start`, the vehicle's position) at
-    ALT, facing it within 3 deg (a constant policy flies straight on); `during(proc)` runs in a thread.
+    `alt`, facing it within 3 deg (a constant policy flies straight on); `during(proc)` runs in a thread.
     (returncode, output, FlightLog)."""
     north, east = start[0] + goal[0], start[1] + goal[1]
     args = [sys.executable, "-m", "dprl_flight.cli.fly", "--mavlink", firmware_proc.mavlink, "--policy", str(policy),
-            "--goal", f"{north:.2f}", f"{east:.2f}", str(ALT), "--takeoff-alt", str(ALT), "--world", str(world),
+            "--goal", f"{north:.2f}", f"{east:.2f}", str(alt), "--takeoff-alt", str(alt), "--world", str(world),
             "--log", str(log_path), "--set", "fly.setup_timeout=120", "--set", "fly.align_tolerance_deg=3", *extra]
     proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     helper = threading.Thread(target=during, args=(proc,), daemon=True) if during else None
@@ -161,10 +162,12 @@ def arducopter_position(timeout: float = 90.0) -> tuple[float, float]:
 
 class GcsModeChange:
     """A GCS on a second MAVLink link that, once the bridge is in FLY (seen as the vehicle's setpoint-driven flight:
-    `delay` seconds after the vehicle first climbs above ALT - 1 m), switches the mode to `mode`."""
+    `delay` seconds after the vehicle first climbs above `above` metres), switches the mode to `mode`."""
 
-    def __init__(self, url: str, mode_params: tuple[float, ...], custom_mode: int, delay: float = 4.0):
+    def __init__(self, url: str, mode_params: tuple[float, ...], custom_mode: int, delay: float = 4.0,
+                 above: float = ALT - 1.0):
         self.url, self.mode_params, self.custom_mode, self.delay = url, mode_params, custom_mode, delay
+        self.above = above
         self.sent_at: float | None = None
         self.error: str | None = None
 
@@ -188,7 +191,7 @@ class GcsModeChange:
                 if msg is None:
                     continue
                 height = msg.relative_alt / 1000 if msg.get_type() == "GLOBAL_POSITION_INT" else -msg.z
-                if height > ALT - 1.0 and high_since is None:
+                if height > self.above and high_since is None:
                     high_since = time.monotonic()
                 if high_since is not None and time.monotonic() - high_since >= self.delay:
                     self._set_mode(gcs, msg.get_srcSystem())
@@ -326,25 +329,27 @@ def wait_disarmed_arducopter(arducopter, tcp_port: int, timeout: float = 60.0) -
 
 
 def test_px4_full_sequence_to_a_goal(px4, forward_onnx, empty_world, tmp_path):
-    code, text, log = fly(px4, forward_onnx, empty_world, tmp_path / "px4-seq.mcap", "--max-time", "40")
+    code, text, log = fly(px4, forward_onnx, empty_world, tmp_path / "px4-seq.mcap", "--max-time", "40",
+                          goal=PX4_GOAL, alt=PX4_ALT)
     check_sequence(code, text, log)
 
 
 def test_px4_floor_holds_against_full_descent(px4, dive_onnx, empty_world, tmp_path):
     code, text, log = fly(px4, dive_onnx, empty_world, tmp_path / "px4-floor.mcap", "--max-time", "10",
-                          goal=FAR_OFFSET)
+                          goal=FAR_OFFSET, alt=PX4_ALT)
     check_floor(code, text, log, min_height=0.6)
 
 
 def test_px4_gcs_mode_change_ends_the_flight(px4, forward_onnx, empty_world, tmp_path):
     # PX4's GCS link: AUTO.LOITER (main 4, sub 3)
-    gcs = GcsModeChange(PX4_GCS_URL, (MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3), PX4_MODES["AUTO.LOITER"])
+    gcs = GcsModeChange(PX4_GCS_URL, (MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3), PX4_MODES["AUTO.LOITER"],
+                        above=PX4_ALT - 1.0)
     code, text, log = fly(px4, forward_onnx, empty_world, tmp_path / "px4-gcs.mcap", "--max-time", "60",
-                          during=gcs, goal=FAR_OFFSET)
+                          during=gcs, goal=FAR_OFFSET, alt=PX4_ALT)
     check_operator(code, text, log, gcs)
 
 
 def test_px4_ground_rule_ends_a_dive_without_the_floor(px4, dive_onnx, empty_world, tmp_path):
     code, text, log = fly(px4, dive_onnx, empty_world, tmp_path / "px4-ground.mcap", "--max-time", "30",
-                          "--set", "fly.floor=false", goal=FAR_OFFSET)
+                          "--set", "fly.floor=false", goal=FAR_OFFSET, alt=PX4_ALT)
     check_ground_rule(code, text, log)
