@@ -27,8 +27,6 @@ import numpy as np
 from dprl_flight.config import FlyConfig
 from dprl_flight.fly.clock import ManualClock
 
-AUTOPILOTS = ("ardupilot", "px4")
-
 
 class VehicleClock(ManualClock):
     """The bridge's clock in a lock-step run: time passes only when the bridge sleeps, and as it passes the vehicle
@@ -123,8 +121,7 @@ def _one_thread() -> None:
 
 
 def _fly_job(job: dict) -> dict:
-    world = job.pop("world_obj")
-    row = fly_episode(world=world, **job)
+    row = fly_episode(**job)
     row.pop("output")  # the bridge's printed lines: in the flight log's /events already
     return row
 
@@ -135,13 +132,15 @@ def run_bridge_episodes(policy: Path, worlds: list, batch_episodes: list[dict], 
     """The batch episodes (world, k, goal) flown through the bridge, the vehicle on `dynamics` (the batch's, so that
     both fly the same model); rows with world, k and the bridge's outcome.
     `jobs` processes fly episodes side by side; `progress(done, total)` is called as they finish."""
-    if autopilot not in AUTOPILOTS:
-        raise ValueError(f"--autopilot: {autopilot!r} is not one of {', '.join(AUTOPILOTS)}")
+    from dprl_flight.sitl.rules import RULES
+
+    if autopilot not in RULES:
+        raise ValueError(f"--autopilot: {autopilot!r} is not one of {', '.join(RULES)}")
     todo = []
     for e in batch_episodes:
         w, k = e["world"], e["k"]
         log_path = (log_dir / f"w{w:02d}-k{k:03d}.mcap") if log_dir is not None else None
-        todo.append(dict(policy=Path(policy), world_obj=worlds[w], goal_enu=e["goal"], autopilot=autopilot,
+        todo.append(dict(policy=Path(policy), world=worlds[w], goal_enu=e["goal"], autopilot=autopilot,
                          dynamics=dynamics, noisy_depth=noisy_depth, seed=seed * 100_003 + w * 1009 + k,
                          log_path=log_path))
     rows: list[dict] = []

@@ -675,9 +675,7 @@ class Bridge:
         link = self.link
         self.enter(Phase.LAND, f"{why}; returning to launch ({link.dialect.rtl_mode})")
         self._hold()
-        with self.streaming(link.dialect.needs_setpoint_stream):
-            if not self.set_mode(link.dialect.rtl_mode):
-                link.command(MAV.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+        link.dialect.return_to_launch(self)
         home = link.state.home[3] if link.state.home is not None else np.zeros(3)
         timeout = self.fly.land_timeout + float(np.linalg.norm(link.state.position[:2] - home[:2]))  # 1 m/s or more
         landed = link.wait(lambda: not link.state.armed, timeout)

@@ -84,9 +84,16 @@ class Dialect:
 
     def land(self, pilot) -> None:
         """Switch to the land mode (MAV_CMD_NAV_LAND if the mode is refused)."""
-        with pilot.streaming(self.needs_setpoint_stream):  # until the land mode takes over
-            if not pilot.set_mode(self.land_mode):
-                pilot.link.command(MAV.MAV_CMD_NAV_LAND)
+        self._switch(pilot, self.land_mode, MAV.MAV_CMD_NAV_LAND)
+
+    def return_to_launch(self, pilot) -> None:
+        """Switch to the return-to-launch mode (MAV_CMD_NAV_RETURN_TO_LAUNCH if the mode is refused)."""
+        self._switch(pilot, self.rtl_mode, MAV.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+
+    def _switch(self, pilot, mode: str, command: int) -> None:
+        with pilot.streaming(self.needs_setpoint_stream):  # until the mode takes over
+            if not pilot.set_mode(mode):
+                pilot.link.command(command)
 
 
 class ArduPilotDialect(Dialect):
