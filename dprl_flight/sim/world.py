@@ -6,6 +6,8 @@ A world file is one JSON object (docs/conventions.md, "World files")::
      "bounds": {"x": [lo, hi], "y": [lo, hi], "z": [lo, hi]},
      "start": [x, y, z], "goal": [x, y, z] or null, "name": "optional"}
 
+Every number is finite and at most MAX_COORDINATE (1e6 m) in magnitude (radius and height: positive and at most
+that): a world is a flight area, and the bound keeps the geometry's squares and sums far from float overflow.
 Every error is a WorldError whose message names the source (file path or "<memory>") and the entry.
 """
 
@@ -21,6 +23,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from dprl_flight import jsontext
 from dprl_flight.config import WorldConfig
 
 __all__ = [
@@ -35,6 +38,7 @@ __all__ = [
     "generate_world",
     "generate_worlds",
     "GENERATORS",
+    "MAX_COORDINATE",
 ]
 
 GENERATORS = ("paper", "random")
@@ -46,6 +50,9 @@ _CYL_FIELDS = ("x", "y", "radius", "height")
 _BATCH = 128
 _MAX_TRIES_PER_CYLINDER = 80 * _BATCH
 _MAX_GOAL_TRIES = 1000
+MAX_COORDINATE = 1e6
+"""The largest magnitude (m) of any coordinate, bound, radius or height in a world: 1000 km is far beyond any flight
+area, and squares of it (the distance computations) stay ~1e12, where 1e308 overflowed to inf with a warning."""
 
 
 class WorldError(ValueError):
@@ -131,10 +138,21 @@ def _number(value: Any, source: str, entry: str) -> float:
     # bool is an int subclass in Python; `true` as a coordinate is always a mistake.
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise _fail(source, entry, f"expected a number, got {value!r}")
-    out = float(value)
+    try:
+        out = float(value)
+    except OverflowError:  # a JSON integer with hundreds of digits
+        out = math.inf
     if not math.isfinite(out):
-        raise _fail(source, entry, f"expected a finite number, got {value!r}")
+        raise _fail(source, entry, f"expected a finite number, got {_short(value)}")
+    if abs(out) > MAX_COORDINATE:
+        raise _fail(source, entry, f"{out:g} m is beyond the limit of {MAX_COORDINATE:g} m in magnitude")
     return out
+
+
+def _short(value: Any) -> str:
+    # an integer of thousands of digits would make the one-line error thousands of characters long
+    text = repr(value)
+    return text if len(text) <= 40 else f"{text[:20]}...({len(text)} characters)"
 
 
 def _vector(value: Any, n: int, source: str, entry: str, what: str) -> list[float]:
@@ -197,7 +215,8 @@ def world_from_dict(data: dict, source: str = "<memory>") -> World:
 
 
 def validate_world(world: World, source: str = "<memory>") -> World:
-    """Check shapes, finiteness and geometry; return `world` unchanged or raise WorldError."""
+    """Check shapes, finiteness, magnitudes (MAX_COORDINATE) and geometry; return `world` unchanged or raise
+    WorldError."""
     cyl = np.asarray(world.cylinders)
     if cyl.ndim != 2 or cyl.shape[1] != 4:
         raise _fail(source, "cylinders", f"expected shape (K, 4), got {cyl.shape}")
@@ -206,6 +225,11 @@ def validate_world(world: World, source: str = "<memory>") -> World:
         if bad.size:
             i = int(bad[0])
             raise _fail(source, f"cylinders[{i}]", f"{field} must be finite, got {cyl[i, j]!r}")
+        bad = np.flatnonzero(np.abs(cyl[:, j]) > MAX_COORDINATE)
+        if bad.size:
+            i = int(bad[0])
+            raise _fail(source, f"cylinders[{i}]", f"{field} {float(cyl[i, j]):g} m is beyond the limit of "
+                                                   f"{MAX_COORDINATE:g} m in magnitude")
     for j, field in ((2, "radius"), (3, "height")):
         bad = np.flatnonzero(cyl[:, j] <= 0)
         if bad.size:
@@ -219,6 +243,9 @@ def validate_world(world: World, source: str = "<memory>") -> World:
         lo, hi = float(b[k, 0]), float(b[k, 1])
         if not (math.isfinite(lo) and math.isfinite(hi)):
             raise _fail(source, f"bounds.{axis}", f"must be finite, got [{lo!r}, {hi!r}]")
+        if max(abs(lo), abs(hi)) > MAX_COORDINATE:
+            raise _fail(source, f"bounds.{axis}", f"[{lo:g}, {hi:g}] m is beyond the limit of {MAX_COORDINATE:g} m "
+                                                  "in magnitude")
         if lo >= hi:
             raise _fail(source, f"bounds.{axis}", f"need lo < hi, got [{lo!r}, {hi!r}]")
 
@@ -230,6 +257,8 @@ def validate_world(world: World, source: str = "<memory>") -> World:
         p = np.asarray(point)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise _fail(source, entry, f"expected 3 finite numbers [x, y, z], got {p.tolist()!r}")
+        if np.any(np.abs(p) > MAX_COORDINATE):
+            raise _fail(source, entry, f"{p.tolist()} m is beyond the limit of {MAX_COORDINATE:g} m in magnitude")
         if not world.contains(p)[0]:
             raise _fail(source, entry, f"{p.tolist()} lies outside the bounds {b.tolist()}")
         dist, idx = world.nearest_obstacle(p)
@@ -284,8 +313,8 @@ def load_world(path: str | os.PathLike) -> World:
     except (OSError, UnicodeDecodeError) as exc:
         raise WorldError(f"{path}: cannot read ({exc})") from None
     try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
+        data = jsontext.loads(text)  # a file nested 100 000 deep is a decode error, not a RecursionError
+    except ValueError as exc:  # JSONDecodeError, and an integer beyond Python's 4300-digit conversion limit
         raise WorldError(f"{path}: not valid JSON: {exc}") from None
     world = world_from_dict(data, source=str(path))
     if not world.name:

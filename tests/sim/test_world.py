@@ -6,6 +6,7 @@ import copy
 import json
 import math
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 
 from dprl_flight.config import WorldConfig
 from dprl_flight.sim.world import (
+    MAX_COORDINATE,
     World,
     WorldError,
     generate_world,
@@ -138,6 +140,15 @@ BAD = [
     (_set(["goal"], [0.0, 5.0, 3.0]), "goal: [0.0, 5.0, 3.0] lies inside cylinders[2]"),
     (_set(["boxes"], []), "boxes: unknown key"),
     (_set(["name"], 3), "name"),
+    # magnitudes beyond MAX_COORDINATE (1e308 passed once, with a numpy overflow warning) and non-finite values
+    (_set(["cylinders", 1, 0], 1e308), "cylinders[1].x: 1e+308 m is beyond the limit of 1e+06 m"),
+    (_set(["cylinders", 0, 2], 2e6), "cylinders[0].radius: 2e+06 m is beyond the limit"),
+    (_set(["cylinders", 2, 3], 1e7), "cylinders[2].height: 1e+07 m is beyond the limit"),
+    (_set(["cylinders", 0, 1], 10**400), "cylinders[0].y: expected a finite number, got 1000000000000000000"),
+    (_set(["bounds", "x"], [-1e308, 1e308]), "bounds.x[0]: -1e+308 m is beyond the limit"),
+    (_set(["bounds", "z"], [0.0, float("nan")]), "bounds.z[1]: expected a finite number"),
+    (_set(["start"], [0.0, 1e300, 2.0]), "start[1]: 1e+300 m is beyond the limit"),
+    (_set(["goal"], [0.0, float("-inf"), 2.0]), "goal[1]: expected a finite number, got -inf"),
 ]
 
 
@@ -146,7 +157,8 @@ def test_bad_world_file_names_path_and_entry(tmp_path, mutate, entry):
     data = small_dict()
     mutate(data)
     path = write(tmp_path, data)
-    with pytest.raises(WorldError) as info:
+    with pytest.raises(WorldError) as info, warnings.catch_warnings():
+        warnings.simplefilter("error")  # refused by validation, not after an overflow warning
         load_world(path)
     msg = str(info.value)
     assert msg.startswith(f"{path}: ") and entry in msg, msg
@@ -159,6 +171,32 @@ def test_not_json_or_not_object(tmp_path, text):
     path = write(tmp_path, text)
     with pytest.raises(WorldError, match=str(path).replace("\\", "\\\\")):
         load_world(path)
+
+
+@pytest.mark.parametrize("text, problem", [
+    ("[" * 100_000 + "]" * 100_000, "nested too deeply"),  # was a RecursionError traceback in five tools
+    ('{"cylinders": [[' + "1" * 5000 + ", 0, 1, 1]]}", "not valid JSON"),  # beyond int()'s 4300 digits
+])
+def test_hostile_json_is_a_world_error(tmp_path, text, problem):
+    path = write(tmp_path, text)
+    with pytest.raises(WorldError, match=problem) as info:
+        load_world(path)
+    assert str(info.value).startswith(f"{path}: not valid JSON: ") and len(str(info.value)) < 300
+
+
+def test_validate_world_bounds_magnitudes_of_a_world_built_in_memory():
+    world = world_from_dict(small_dict())
+    world.cylinders[2, 1] = -3e6
+    with pytest.raises(WorldError, match=r"src: cylinders\[2\]: y -3e\+06 m is beyond the limit of 1e\+06 m"):
+        validate_world(world, source="src")
+    world = world_from_dict(small_dict())
+    world.bounds[1] = [-1e308, 1e308]
+    with pytest.raises(WorldError, match=r"src: bounds.y: \[-1e\+308, 1e\+308\] m is beyond the limit"):
+        validate_world(world, source="src")
+    assert MAX_COORDINATE == 1e6
+    edge = small_dict()
+    edge["bounds"]["x"] = [-MAX_COORDINATE, MAX_COORDINATE]  # the limit itself is allowed
+    world_from_dict(edge)
 
 
 def test_missing_file(tmp_path):
