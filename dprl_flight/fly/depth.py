@@ -16,6 +16,10 @@ rejected), `close()`.
   frame stamped further ahead of the receiver's clock than `future_tolerance` is rejected here (a camera clock
   that runs ahead would otherwise defeat that rule), and every frame's age is also measured from its arrival.
   Rejected datagrams are counted by reason (`rejected`, `stats_line()`), shown in dprl-fly's status line and log.
+
+Every source keeps the newest capture (`NewestCapture`, by the frame's capture stamp): a frame captured before the
+one it holds is refused ("out of order") whenever it arrives, so that a late datagram or a reordered recording never
+puts an older view of the world in front of the policy; the refusals are counted with the source's other rejects.
 """
 
 from __future__ import annotations
@@ -48,6 +52,47 @@ class DepthFrame:
             self.t_arrival = self.t
 
 
+OUT_OF_ORDER = "out of order"  # captured before the frame the source holds
+REPEATED_STAMP = "repeated stamp"  # the held frame's capture stamp again, arrived later (a duplicated datagram)
+
+
+class NewestCapture:
+    """The frame a depth source delivers: the newest capture offered so far, whatever order frames arrive in.
+
+    One rule for every source (the UDP camera, a flight log's replay, the simulator, and the camera sources to come):
+    `offer` each frame as it comes in; `frame` is the one to deliver. A frame captured before the held one is refused;
+    of two with the same capture stamp the earlier arrival stays (a repeat must not make the frame look younger, as
+    the safety layer ages a frame by the later of its stamp and its arrival), while a frame of the very same capture
+    and arrival instants replaces it (a source that captured again within one tick of its clock)."""
+
+    def __init__(self) -> None:
+        self.frame: DepthFrame | None = None
+
+    def offer(self, frame: DepthFrame) -> str | None:
+        """None when `frame` is now the one to deliver, else why it is refused (OUT_OF_ORDER, REPEATED_STAMP)."""
+        held = self.frame
+        if held is not None:
+            if frame.t < held.t:
+                return OUT_OF_ORDER
+            if frame.t == held.t and frame.t_arrival > held.t_arrival:
+                return REPEATED_STAMP
+        self.frame = frame
+        return None
+
+
+def count_reject(rejected: dict[str, int], reason: str) -> None:
+    rejected[reason] = rejected.get(reason, 0) + 1
+
+
+def rejects_line(rejected: dict[str, int], unit: str) -> str:
+    """"" or e.g. "depth: 3 datagrams rejected (future stamp 2, wrong size 1)" (`unit`: "datagram", "frame")."""
+    total = sum(rejected.values())
+    if not total:
+        return ""
+    reasons = ", ".join(f"{k} {v}" for k, v in sorted(rejected.items()))
+    return f"depth: {total} {unit}{'s' * (total != 1)} rejected ({reasons})"
+
+
 class SimDepth:
     """Render the world at the reported pose (x, y, z, yaw ENU); with the policy's `camera.mount = "body"` also at
     the reported roll and pitch (ATTITUDE), as a body-fixed camera would see (docs/camera.md)."""
@@ -57,6 +102,8 @@ class SimDepth:
         self.clock = clock or SystemClock()
         # the training noise at its nominal level: a flight draws no domain randomisation
         self.noise = NoiseModel(cfg.noise.fixed(), 1, [seed], camera=cfg.camera) if noisy else None
+        self.newest = NewestCapture()
+        self.rejected: dict[str, int] = {}  # reason -> frames (only a clock that went back would refuse one)
 
     @property
     def uses_attitude(self) -> bool:
@@ -79,47 +126,77 @@ class SimDepth:
             else:
                 self.noise.apply_depth(depth[None], c.max_range, clean, noisy)
                 depth = decode_depth(noisy[0], c.max_range)
-        return DepthFrame(self.clock.monotonic(), depth)
+        reason = self.newest.offer(DepthFrame(self.clock.monotonic(), depth))
+        if reason is not None:
+            count_reject(self.rejected, reason)
+        return self.newest.frame
 
     def warm_up(self) -> None:
         """Render once, so that the renderer's compilation (~0.5 s) happens before the bridge streams setpoints."""
         render_depth(self.world.cylinders, (0.0, 0.0, 1.0, 0.0), self.cfg.camera)
 
     def stats_line(self) -> str:
-        return ""  # a rendered frame is never rejected
+        return rejects_line(self.rejected, "frame")
 
     def close(self) -> None:
         pass
 
 
 class ReplayDepth:
-    """Feed the depth frames of a flight log in order, stamped now (for re-flying a recorded camera stream)."""
+    """Feed the depth frames of a flight log one per call, stamped now (for re-flying a recorded camera stream).
+
+    The frames go in capture order: each message's own `timestamp` (its capture stamp; the log time where it has
+    none) passes NewestCapture, so a recording whose stamps go back is not replayed backwards. An image that is not
+    32FC1 metres or 16UC1 millimetres (the ROS convention, REP 118) is refused ("bad encoding")."""
 
     def __init__(self, path, clock: Clock | None = None):
         from dprl_flight.flightlog.reader import read_flight_log
 
         self.clock = clock or SystemClock()
         log = read_flight_log(path)
-        self.frames = [m for _, m in log.topics.get("/camera/depth", [])]
+        self.frames = log.topics.get("/camera/depth", [])  # [(log time ns, decoded foxglove.RawImage)]
         if not self.frames:
             raise ValueError(f"{path}: no /camera/depth frames to replay")
         self.i = 0
+        self.newest = NewestCapture()
+        self.rejected: dict[str, int] = {}  # reason -> frames
 
     def latest(self, pose, attitude=None) -> DepthFrame | None:
-        if self.i >= len(self.frames):
-            return None  # the recording has ended: the frame goes stale and the safety layer brakes
-        frame = self.frames[self.i]
-        self.i += 1
-        return DepthFrame(self.clock.monotonic(), np.asarray(frame, dtype=np.float32))
+        while self.i < len(self.frames):
+            t_log, msg = self.frames[self.i]
+            self.i += 1
+            depth = _recorded_metres(msg)
+            if depth is None:
+                count_reject(self.rejected, "bad encoding")
+                continue
+            t_capture = (msg.get("timestamp") or t_log) / 1e9
+            reason = self.newest.offer(DepthFrame(t_capture, depth))
+            if reason is not None:
+                count_reject(self.rejected, reason)
+                continue
+            return DepthFrame(self.clock.monotonic(), depth)
+        return None  # the recording has ended: the frame goes stale and the safety layer brakes
 
     def warm_up(self) -> None:
         pass
 
     def stats_line(self) -> str:
-        return ""
+        return rejects_line(self.rejected, "frame")
 
     def close(self) -> None:
         pass
+
+
+def _recorded_metres(msg) -> np.ndarray | None:
+    """A decoded /camera/depth RawImage's pixels in metres (float32), or None for an encoding that is not depth."""
+    data = msg.get("data") if isinstance(msg, dict) else None
+    if not isinstance(data, np.ndarray) or data.ndim != 2:
+        return None  # an encoding the reader does not decode, or a malformed image it kept as bytes
+    if msg.get("encoding") == "32FC1":
+        return data.astype(np.float32)
+    if msg.get("encoding") == "16UC1":
+        return data.astype(np.float32) / np.float32(1000.0)
+    return None
 
 
 class UdpDepth:
@@ -135,31 +212,26 @@ class UdpDepth:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.sock.setblocking(False)
-        self.last: DepthFrame | None = None
+        self.newest = NewestCapture()
         self.rejected: dict[str, int] = {}  # reason -> datagrams
 
     def latest(self, pose, attitude=None) -> DepthFrame | None:
-        while True:  # drain: only the newest frame matters
+        while True:  # drain: only the newest capture matters
             try:
                 data = self.sock.recv(65536)
             except BlockingIOError:
-                return self.last
+                return self.newest.frame
             frame = self._parse(data, self.clock.monotonic())
-            if isinstance(frame, str):
-                self.rejected[frame] = self.rejected.get(frame, 0) + 1
-            else:
-                self.last = frame
+            reason = frame if isinstance(frame, str) else self.newest.offer(frame)
+            if reason is not None:
+                count_reject(self.rejected, reason)
 
     def warm_up(self) -> None:
         pass
 
     def stats_line(self) -> str:
-        """"" or e.g. "depth: 3 datagrams rejected (future stamp 2, wrong size 1)"."""
-        total = sum(self.rejected.values())
-        if not total:
-            return ""
-        reasons = ", ".join(f"{k} {v}" for k, v in sorted(self.rejected.items()))
-        return f"depth: {total} datagram{'s' * (total != 1)} rejected ({reasons})"
+        """"" or e.g. "depth: 3 datagrams rejected (future stamp 2, out of order 1)"."""
+        return rejects_line(self.rejected, "datagram")
 
     def _parse(self, data: bytes, now: float) -> DepthFrame | str:
         """The frame, or why the datagram is rejected."""
