@@ -33,6 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from dprl_flight import jsontext
+
 Fields = dict[str, tuple[tuple[int, ...], Any]]
 
 
@@ -292,12 +294,23 @@ class ReplayBuffer:
         os.replace(tmp, path)
 
     @classmethod
-    def load(cls, path) -> "ReplayBuffer":
+    def load(cls, path, expect: "ReplayBuffer | None" = None) -> "ReplayBuffer":
+        """The buffer saved at `path` (ValueError naming the file for anything else). With `expect`, the file must
+        hold a buffer of the same capacity, streams, fields and action size, checked before anything is allocated,
+        so that a foreign or hostile file's metadata cannot size the allocation."""
         path = Path(path)
         try:
+            # allow_pickle=False: an object array in the file is an error, never an unpickled object
             with np.load(path, allow_pickle=False) as z:
-                meta = json.loads(str(z["meta"]))
-                fields = {k: (tuple(shape), np.dtype(dt)) for k, (shape, dt) in meta["fields"].items()}
+                meta = jsontext.loads(str(z["meta"]))
+                fields = _meta_fields(meta)
+                if expect is not None:
+                    theirs = {"capacity": meta["capacity"], "num_streams": meta["num_streams"],
+                              "action_dim": meta["action_dim"], "fields": meta["fields"]}
+                    diffs = [f"{k} {theirs[k]!r}, this run's {v!r}" for k, v in expect._meta().items()
+                             if theirs[k] != v]
+                    if diffs:
+                        raise _Mismatch("it holds another run's buffer: " + "; ".join(diffs))
                 buf = cls(meta["capacity"], meta["num_streams"], fields, meta["action_dim"])
                 for name, a in buf._arrays().items():
                     saved = z[name]
@@ -310,8 +323,32 @@ class ReplayBuffer:
                 if not ok.all():
                     raise ValueError("stream counters out of range")
                 buf.rng.bit_generator.state = meta["rng"]
+        except _Mismatch as e:
+            raise ValueError(f"{path}: {e}") from None
         except Exception as e:  # zip, npy, json, key and type errors all mean the same thing: not our buffer file
-            raise ValueError(f"{path}: not a valid replay buffer file ({type(e).__name__}: {e})") from e
+            raise ValueError(f"{path}: not a valid replay buffer file ({type(e).__name__}: {e})") from None
         buf.count = int(buf.valid.sum())
         buf.priority[:] = buf.valid
         return buf
+
+
+class _Mismatch(Exception):
+    """A well-formed buffer file of another configuration."""
+
+
+def _meta_fields(meta: Any) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """The observation fields a buffer file's metadata declares, each a shape of non-negative ints and a numeric
+    dtype (bool, int, float: what buffers store); ValueError for anything else."""
+    if not isinstance(meta, dict) or not isinstance(meta.get("fields"), dict):
+        raise ValueError("its metadata is not a buffer's")
+    fields = {}
+    for name, spec in meta["fields"].items():
+        shape, dt = spec
+        dtype = np.dtype(str(dt))
+        if dtype.kind not in "biuf" or dtype.hasobject or dtype.subdtype is not None:
+            raise ValueError(f"field {name!r}: dtype {dt!r} is not a number type")
+        if not (isinstance(shape, list) and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0
+                                                for d in shape)):
+            raise ValueError(f"field {name!r}: shape {shape!r} is not a list of sizes")
+        fields[name] = (tuple(shape), dtype)
+    return fields
