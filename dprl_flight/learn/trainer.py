@@ -26,8 +26,11 @@ import dataclasses
 import json
 import math
 import os
+import pickle
+import re
 import signal
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -106,19 +109,52 @@ def contract_differences(a: dict, b: dict) -> list[str]:
     return [f"{k}: checkpoint {fa.get(k)!r} vs config {fb.get(k)!r}" for k in keys if fa.get(k) != fb.get(k)]
 
 
+# Checkpoints are read by torch's weights-only unpickler: it builds tensors, dicts, lists, tuples, strings, numbers,
+# booleans and None, and refuses anything else a pickle can name (a function to call is how a hostile .pt runs code).
+# save_checkpoint writes only those kinds (the config as a plain dict, the counters as numbers and strings, the RNG
+# state as a uint8 tensor, the optimisers' state dicts), and so did every earlier version of the format: no class
+# is allow-listed (torch.serialization.add_safe_globals), and a file that needs one was not written by dprl-flight.
+# tests/learn/test_checkpoint_safety.py holds save_checkpoint to this.
+
+
 def load_checkpoint(path: Path) -> dict:
+    """A dprl-flight checkpoint's state dict, read without running anything the file names (weights_only).
+    CheckpointError for a missing, unreadable, foreign or refused file: one line naming the file and why."""
     if not path.exists():
         raise CheckpointError(f"{path}: no checkpoint here (train first, or drop --resume)")
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch's pickle-protocol notes: the error below says all there is
+            state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointError(_refusal(path, exc)) from None
     except Exception as exc:  # torch raises several types for a damaged zip/pickle
-        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: "
+                              f"{_one_line(str(exc))})") from None
     if not isinstance(state, dict) or state.get("format") != "dprl-flight-checkpoint":
         raise CheckpointError(f"{path}: not a dprl-flight checkpoint")
     if state.get("version") != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path}: checkpoint version {state.get('version')} (this dprl-flight reads "
                               f"{CHECKPOINT_VERSION})")
     return state
+
+
+def _one_line(text: str) -> str:
+    return " ".join(text.split())
+
+
+def _refusal(path: Path, exc: pickle.UnpicklingError) -> str:
+    """The weights-only unpickler's refusal in one line: what the file names that is not data, when it names
+    something (a hostile or foreign pickle), else the damage it stopped at."""
+    text = str(exc)
+    named = re.findall(r"GLOBAL ([\w.]+)", text)
+    if named:
+        return (f"{path}: refused: its pickle would call {', '.join(dict.fromkeys(named))} when loaded (how a hostile "
+                f"file runs code); dprl-flight checkpoints hold only tensors and plain data, so this is not one, or "
+                f"it was altered; nothing in it was run")
+    detail = next((line.strip() for line in text.splitlines()[1:] if line.strip() and not line.startswith(
+        ("Please file", "Check the documentation", "WeightsUnpickler error"))), "")
+    return f"{path}: not a readable checkpoint (not a torch file of tensors and plain data: {_one_line(detail)})"
 
 
 class _Logger:
@@ -229,6 +265,8 @@ class Trainer:
         state = None
         if resume:
             state = load_checkpoint(self.ckpt_path)
+            if not isinstance(state.get("config"), dict):
+                raise CheckpointError(f"{self.ckpt_path}: holds no config to resume with")
             diffs = contract_differences(_with_defaults(state["config"], self.ckpt_path), to_dict(cfg))
             if diffs:
                 raise CheckpointError(f"{self.ckpt_path}: does not fit this config: " + "; ".join(diffs))
@@ -271,6 +309,23 @@ class Trainer:
     # ---------------------------------------------------------------------------------------- checkpoints
 
     def _restore(self, state: dict) -> None:
+        try:
+            self._restore_state(state)
+        except (KeyError, TypeError, ValueError, RuntimeError, AttributeError) as exc:
+            # a checkpoint of plain data that is not shaped like ours (weights of another network, missing counters)
+            raise CheckpointError(f"{self.ckpt_path}: cannot resume from it ({type(exc).__name__}: "
+                                  f"{_one_line(str(exc))[:300]})") from None
+        buffer_path = self.out / "buffer.npz"
+        if self.cfg.train.save_buffer and buffer_path.exists():
+            try:
+                # the buffer this config builds is what the file must hold, checked before it allocates anything
+                self.buffer = ReplayBuffer.load(buffer_path, expect=self.buffer)
+            except ValueError as exc:
+                raise CheckpointError(f"{exc}; delete it to resume with a refilled buffer") from None
+        else:
+            self.refill_until = self.env_steps + self.cfg.train.learning_starts
+
+    def _restore_state(self, state: dict) -> None:
         self.agent.load_state_dict(state["agent"])
         c = state["counters"]
         self.env_steps, self.episodes, self.wall_before = c["env_steps"], c["episodes"], c["wall_s"]
@@ -281,11 +336,6 @@ class Trainer:
         for hook in self.hooks:  # a hook the checkpoint does not know runs at its next multiple from here
             hook.next_at = due.get(hook.name, (self.env_steps // hook.interval + 1) * hook.interval)
         torch.set_rng_state(state["torch_rng"])
-        buffer_path = self.out / "buffer.npz"
-        if self.cfg.train.save_buffer and buffer_path.exists():
-            self.buffer = ReplayBuffer.load(buffer_path)
-        else:
-            self.refill_until = self.env_steps + self.cfg.train.learning_starts
 
     def save_checkpoint(self, path: Path | None = None) -> Path:
         path = self.ckpt_path if path is None else path
