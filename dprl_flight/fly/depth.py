@@ -5,17 +5,24 @@ rejected), `close()`.
 
 - `sim`: renders the world file at the vehicle's reported pose (software in the loop), optionally with the
   training noise (the noisy uint8 image decoded back to metres, as a real sensor would deliver metres; with
-  `noise.model = "stereo"` the sensor model's own metres, 0 m where it has no data, as a real stereo camera).
+  `noise.model = "stereo"` the sensor model's own metres, where it has no data max_range as for a real camera).
 - `replay:FILE.mcap`: the /camera/depth frames of a flight log, in order, one per call.
 - `udp:HOST:PORT`: the plug-in point for a real camera. A companion process (RealSense, OAK-D, a ROS node...)
   sends one UDP datagram per frame: a 24-byte little-endian header ``b"DPTH", uint32 height, uint32 width,
   uint32 encoding (1 = float32 metres, 2 = uint16 millimetres), uint64 capture time (CLOCK_MONOTONIC ns)`` then
   the pixels, row-major, planar depth, already resized to the policy's camera size. Zero, negative, NaN or inf = no
-  data (observation.sensor_depth: it reaches the policy as far, never as an obstacle at 0 m).
+  data (observation.sensor_depth), delivered and logged as max_range like a pixel beyond the range: far for the
+  policy, never an obstacle at 0 m.
   Frames older than the safety layer's depth_max_age are refused downstream, so the timestamp must be honest; a
   frame stamped further ahead of the receiver's clock than `future_tolerance` is rejected here (a camera clock
   that runs ahead would otherwise defeat that rule), and every frame's age is also measured from its arrival.
   Rejected datagrams are counted by reason (`rejected`, `stats_line()`), shown in dprl-fly's status line and log.
+
+Every source delivers its frames in the flight log's depth convention (docs/flight_logs.md, `conventional_depth`):
+float32 metres, a pixel without a return within `max_range` (no data, or beyond the range) exactly `max_range`, so
+that what the bridge logs as /camera/depth is what the policy saw and replays bit for bit. The policy's input is
+the same either way (its encoding maps no data, max_range and beyond alike to 0, far); how many pixels had no data
+is kept in the frame's `no_data_pixels`, as the value no longer tells it.
 
 Every source keeps the newest capture (`NewestCapture`, by the frame's capture stamp): a frame captured before the
 one it holds is refused ("out of order") whenever it arrives, so that a late datagram or a reordered recording never
@@ -30,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from dprl_flight.config import Config
+from dprl_flight.config import CameraConfig, Config
 from dprl_flight.fly.clock import Clock, SystemClock
 from dprl_flight.observation import decode_depth, sensor_depth
 from dprl_flight.sim.camera import render_depth
@@ -46,10 +53,18 @@ class DepthFrame:
     t: float  # monotonic seconds when captured (the bridge's clock)
     depth_m: np.ndarray  # (H, W) float32 planar depth, metres
     t_arrival: float | None = None  # monotonic seconds when received (None: at capture)
+    no_data_pixels: int = 0  # pixels the sensor had no data for (now max_range in depth_m, as far ones are)
 
     def __post_init__(self) -> None:
         if self.t_arrival is None:
             self.t_arrival = self.t
+
+
+def conventional_depth(depth_m, max_range: float) -> tuple[np.ndarray, int]:
+    """A sensor's metres -> (the frame's depth_m, its no-data pixel count): float32, no data (0 or less, NaN, +-inf:
+    observation.sensor_depth, the runtime's own rule) and beyond `max_range` both exactly `max_range`."""
+    depth, no_data = sensor_depth(depth_m)
+    return np.minimum(depth, np.float32(max_range)), int(np.count_nonzero(no_data))
 
 
 OUT_OF_ORDER = "out of order"  # captured before the frame the source holds
@@ -126,7 +141,8 @@ class SimDepth:
             else:
                 self.noise.apply_depth(depth[None], c.max_range, clean, noisy)
                 depth = decode_depth(noisy[0], c.max_range)
-        reason = self.newest.offer(DepthFrame(self.clock.monotonic(), depth))
+        depth, no_data = conventional_depth(depth, self.cfg.camera.max_range)
+        reason = self.newest.offer(DepthFrame(self.clock.monotonic(), depth, no_data_pixels=no_data))
         if reason is not None:
             count_reject(self.rejected, reason)
         return self.newest.frame
@@ -147,12 +163,15 @@ class ReplayDepth:
 
     The frames go in capture order: each message's own `timestamp` (its capture stamp; the log time where it has
     none) passes NewestCapture, so a recording whose stamps go back is not replayed backwards. An image that is not
-    32FC1 metres or 16UC1 millimetres (the ROS convention, REP 118) is refused ("bad encoding")."""
+    32FC1 metres or 16UC1 millimetres (the ROS convention, REP 118) is refused ("bad encoding"). Pixels come out in
+    the depth convention at `max_range` (the flying policy's: a log of another camera, or of an older dprl-fly that
+    logged the UDP source's no-data pixels as +inf, is fed and logged as today's)."""
 
-    def __init__(self, path, clock: Clock | None = None):
+    def __init__(self, path, clock: Clock | None = None, max_range: float = CameraConfig.max_range):
         from dprl_flight.flightlog.reader import read_flight_log
 
         self.clock = clock or SystemClock()
+        self.max_range = max_range
         log = read_flight_log(path)
         self.frames = log.topics.get("/camera/depth", [])  # [(log time ns, decoded foxglove.RawImage)]
         if not self.frames:
@@ -169,12 +188,13 @@ class ReplayDepth:
             if depth is None:
                 count_reject(self.rejected, "bad encoding")
                 continue
+            depth, no_data = conventional_depth(depth, self.max_range)
             t_capture = (msg.get("timestamp") or t_log) / 1e9
             reason = self.newest.offer(DepthFrame(t_capture, depth))
             if reason is not None:
                 count_reject(self.rejected, reason)
                 continue
-            return DepthFrame(self.clock.monotonic(), depth)
+            return DepthFrame(self.clock.monotonic(), depth, no_data_pixels=no_data)
         return None  # the recording has ended: the frame goes stale and the safety layer brakes
 
     def warm_up(self) -> None:
@@ -202,11 +222,13 @@ def _recorded_metres(msg) -> np.ndarray | None:
 class UdpDepth:
     """Receive frames from a real camera process (see the module docstring for the datagram format).
 
-    Its clock must be the host's CLOCK_MONOTONIC (the default), the clock the camera process stamps with."""
+    Its clock must be the host's CLOCK_MONOTONIC (the default), the clock the camera process stamps with.
+    `max_range`: the policy's camera.max_range (default: the config's), the value of no-data and far pixels."""
 
     def __init__(self, host: str, port: int, height: int, width: int, future_tolerance: float = 0.05,
-                 clock: Clock | None = None):
+                 clock: Clock | None = None, max_range: float = CameraConfig.max_range):
         self.shape = (height, width)
+        self.max_range = max_range
         self.future_tolerance = future_tolerance
         self.clock = clock or SystemClock()
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -253,8 +275,8 @@ class UdpDepth:
         depth = np.frombuffer(data, dtype=dtype, offset=UDP_HEADER.size).reshape(h, w).astype(np.float32)
         if enc == 2:
             depth /= 1000.0
-        depth, _ = sensor_depth(depth)  # no data -> +inf (far): the runtime's own rule
-        return DepthFrame(t, depth, t_arrival=now)
+        depth, no_data = conventional_depth(depth, self.max_range)
+        return DepthFrame(t, depth, t_arrival=now, no_data_pixels=no_data)
 
     def close(self) -> None:
         self.sock.close()
@@ -268,7 +290,7 @@ def make_depth_source(spec: str, cfg: Config, world: World | None, noisy: bool =
             raise ValueError("--depth sim needs --world FILE.json (the obstacles to render)")
         return SimDepth(cfg, world, noisy, seed, clock)
     if spec.startswith("replay:"):
-        return ReplayDepth(spec.split(":", 1)[1], clock)
+        return ReplayDepth(spec.split(":", 1)[1], clock, cfg.camera.max_range)
     if spec.startswith("udp:"):
         try:
             _, host, port = spec.split(":")
@@ -278,7 +300,8 @@ def make_depth_source(spec: str, cfg: Config, world: World | None, noisy: bool =
         except ValueError:
             raise ValueError(f"--depth {spec!r}: expected udp:HOST:PORT with a port in 1-65535") from None
         try:
-            return UdpDepth(host, port, cfg.camera.height, cfg.camera.width, future_tolerance, clock)
+            return UdpDepth(host, port, cfg.camera.height, cfg.camera.width, future_tolerance, clock,
+                            cfg.camera.max_range)
         except OSError as exc:
             raise ValueError(f"--depth {spec!r}: cannot listen there ({exc.strerror or exc})") from None
     raise ValueError(f"--depth {spec!r}: expected sim, replay:FILE.mcap or udp:HOST:PORT")

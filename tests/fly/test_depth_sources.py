@@ -13,8 +13,29 @@ import pytest
 from dprl_flight.fly.clock import ManualClock
 from dprl_flight.fly.depth import (OUT_OF_ORDER, REPEATED_STAMP, UDP_HEADER, UDP_MAGIC, DepthFrame, NewestCapture,
                                    ReplayDepth, UdpDepth)
+from dprl_flight.observation import encode_sensor_depth
 
 H, W = 4, 5
+MAX_RANGE = 50.0
+
+
+def _sensor_frame():
+    """Metres as sensors and older logs give them: 3 m returns, no data (0, negative, NaN, +-inf) and beyond range."""
+    d = np.full((H, W), 3.0, np.float32)
+    d[0, :] = [0.0, -1.0, np.nan, np.inf, -np.inf]
+    d[1, :2] = [60.0, 1e6]
+    d[1, 2] = MAX_RANGE
+    return d
+
+
+def _assert_conventional(frame, raw, no_data=5):
+    """The frame holds the log's convention: every pixel without a return within range exactly max_range, the
+    rest as measured; the no-data pixels counted; the policy's encoding of it the same as of the raw frame."""
+    assert frame.depth_m.dtype == np.float32 and np.isfinite(frame.depth_m).all()
+    expected = np.where(np.isfinite(raw) & (raw > 0), np.minimum(raw, MAX_RANGE), MAX_RANGE).astype(np.float32)
+    np.testing.assert_array_equal(frame.depth_m, expected)
+    assert frame.no_data_pixels == no_data
+    np.testing.assert_array_equal(encode_sensor_depth(frame.depth_m, MAX_RANGE), encode_sensor_depth(raw, MAX_RANGE))
 
 
 def _frame(t, metres=3.0, t_arrival=None):
@@ -50,7 +71,7 @@ def udp():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    cam = UdpDepth("127.0.0.1", port, H, W)
+    cam = UdpDepth("127.0.0.1", port, H, W, max_range=MAX_RANGE)
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         yield cam, lambda datagram: sender.sendto(datagram, ("127.0.0.1", port))
@@ -101,6 +122,23 @@ def test_udp_a_duplicated_datagram_is_refused(udp):
     send(datagram)
     assert _read(cam, lambda c: c.rejected) is first
     assert cam.rejected == {REPEATED_STAMP: 1}
+
+
+def test_udp_no_data_and_beyond_range_arrive_as_max_range(udp):
+    """Over the socket, float32 metres and uint16 millimetres: no data used to arrive (and be logged) as +inf and a
+    60 m pixel as 60 m; docs/flight_logs.md says both are max_range."""
+    cam, send = udp
+    raw = _sensor_frame()
+    t = time.monotonic_ns()
+    send(_datagram(raw, t))
+    _assert_conventional(_read(cam, lambda c: c.newest.frame is not None), raw)
+    mm = np.full((H, W), 3000, np.uint16)
+    mm[0, :2] = 0  # RealSense / OAK-D: 0 = no data
+    mm[1, :2] = [60000, 65535]
+    send(_datagram(mm, t + 1000, enc=2))
+    frame = _read(cam, lambda c: c.newest.frame.t > t / 1e9)
+    _assert_conventional(frame, mm.astype(np.float32) / 1000.0, no_data=2)
+    assert cam.rejected == {}
 
 
 # --------------------------------------------------------------------------------------------------- replay
@@ -159,9 +197,71 @@ def test_replay_of_a_dprl_fly_log_feeds_its_frames(tmp_path):
     assert replay.latest(None) is None and replay.stats_line() == ""
 
 
+def test_replay_of_an_older_log_feeds_the_convention(tmp_path):
+    """A log of an older dprl-fly's UDP source (+inf for no data, 60 m beyond range) or of another camera is fed, and
+    so logged again, as today's frames: no data and beyond range at max_range."""
+    raw = _sensor_frame()
+    mm = np.full((H, W), 3000, np.uint16)
+    mm[0, :3] = 0
+    path = _recording(tmp_path / "old.mcap", [(1_000_000_000, 1_000_000_000, raw, "32FC1"),
+                                              (2_000_000_000, 2_000_000_000, mm, "16UC1")])
+    replay = ReplayDepth(path, clock=ManualClock(), max_range=MAX_RANGE)
+    _assert_conventional(replay.latest(None), raw)
+    _assert_conventional(replay.latest(None), mm.astype(np.float32) / 1000.0, no_data=3)
+
+
+# ------------------------------------------------------------------------------------------------------ sim
+
+
+def _sim_world():
+    from dprl_flight.sim.world import World
+
+    cyl = np.array([[0.6, 0.0, 0.2, 10.0], [6.0, 1.0, 1.0, 10.0]])  # a pole inside stereo's minimum range, a far one
+    return World(cylinders=cyl, bounds=np.array([[-50.0, 50.0], [-50.0, 50.0], [0.0, 20.0]]),
+                 start=np.array([0.0, 0.0, 1.0]))
+
+
+@pytest.fixture(scope="module")
+def small_cfg():
+    from dprl_flight.config import load_config
+
+    return load_config(None, ["camera.width=20", "camera.height=16", "camera.capture_width=40",
+                              "camera.capture_height=32"])
+
+
+def test_sim_frames_hold_the_convention(small_cfg):
+    """The clean render (what the log's no-return paragraph describes: nothing within range is exactly max_range) and
+    the stereo model's frame (no data at max_range, counted), each what the simulator's policy would see."""
+    from dprl_flight.config import load_config
+    from dprl_flight.fly.depth import SimDepth
+    from dprl_flight.sim.camera import render_depth
+    from dprl_flight.sim.noise import NoiseModel
+
+    world, pose = _sim_world(), (0.0, 0.0, 1.0, 0.0)
+    c = small_cfg.camera
+    clean = SimDepth(small_cfg, world, clock=ManualClock()).latest(pose)
+    render = render_depth(world.cylinders, pose, c)
+    np.testing.assert_array_equal(clean.depth_m, render)
+    assert (clean.depth_m == c.max_range).any() and clean.depth_m.max() == c.max_range and clean.no_data_pixels == 0
+
+    cfg = load_config(None, ["camera.width=20", "camera.height=16", "camera.capture_width=40",
+                             "camera.capture_height=32", "noise.model=stereo", "camera.stereo_baseline=0.05",
+                             "noise.invalid_fraction=0.05"])
+    frame = SimDepth(cfg, world, noisy=True, seed=5, clock=ManualClock()).latest(pose)
+    assert frame.no_data_pixels > 0 and np.isfinite(frame.depth_m).all()
+    assert frame.depth_m.min() > 0 and frame.depth_m.max() == c.max_range
+    c = cfg.camera
+    model = NoiseModel(cfg.noise, 1, [5], camera=c)
+    clean_u8 = np.empty((1, c.height, c.width), np.uint8)
+    noisy_u8 = np.empty_like(clean_u8)
+    model.apply_depth(render[None], c.max_range, clean_u8, noisy_u8)
+    np.testing.assert_array_equal(encode_sensor_depth(frame.depth_m, c.max_range), noisy_u8[0])
+
+
 class UdpCameraOnTheFlightClock:
     """Stands in for the flight's depth source: a UdpDepth on the lock-step flight's clock, fed over loopback by a
-    camera that sends a fresh frame (4 m) every tick and, every fifth tick, one from 0.2 s before (50 m) after it."""
+    camera that sends a fresh frame every tick (4 m, a row without data, a row beyond range) and, every fifth tick,
+    one from 0.2 s before (all 50 m) after it."""
 
     def __init__(self, sim, clock):
         self.clock, self.ticks = clock, 0
@@ -170,21 +270,27 @@ class UdpCameraOnTheFlightClock:
             self.port = probe.getsockname()[1]
         cfg = sim.cfg.camera
         self.shape = (cfg.height, cfg.width)
-        self.inner = UdpDepth("127.0.0.1", self.port, *self.shape, clock=clock)
+        self.max_range = cfg.max_range
+        self.inner = UdpDepth("127.0.0.1", self.port, *self.shape, clock=clock, max_range=cfg.max_range)
         self.sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 
-    def _send(self, metres, t):
+    def _send(self, pixels, t):
         self.sender.sendto(UDP_HEADER.pack(UDP_MAGIC, *self.shape, 1, int(t * 1e9))
-                           + np.full(self.shape, metres, np.float32).tobytes(), ("127.0.0.1", self.port))
+                           + np.asarray(pixels, np.float32).tobytes(), ("127.0.0.1", self.port))
+
+    def fresh(self):
+        d = np.full(self.shape, 4.0, np.float32)
+        d[0], d[1] = 0.0, self.max_range + 10.0
+        return d
 
     def latest(self, pose, attitude=None):
         import select
 
         self.ticks += 1
         now = self.clock.monotonic()
-        self._send(4.0, now)
+        self._send(self.fresh(), now)
         if self.ticks % 5 == 0:
-            self._send(50.0, now - 0.2)
+            self._send(np.full(self.shape, 50.0), now - 0.2)
         select.select([self.inner.sock], [], [], 1.0)
         return self.inner.latest(pose, attitude)
 
@@ -199,9 +305,10 @@ class UdpCameraOnTheFlightClock:
         self.inner.close()
 
 
-def test_the_bridge_reports_out_of_order_frames_and_never_logs_one(actor_onnx, tmp_path):
+def test_the_bridge_reports_out_of_order_frames_and_logs_the_convention(actor_onnx, tmp_path):
     """Through the bridge, lock-step: the reject shows in the status line and as an /events input entry (the
-    bridge's existing reporting of the source's stats_line), and /camera/depth never holds the late frame."""
+    bridge's existing reporting of the source's stats_line); /camera/depth never holds the late frame, and holds the
+    fresh one's no-data and beyond-range rows as max_range."""
     from .test_bridge_lockstep import LockstepFlight
 
     holder = {}
@@ -218,5 +325,7 @@ def test_the_bridge_reports_out_of_order_frames_and_never_logs_one(actor_onnx, t
     assert holder["cam"].inner.rejected.get(OUT_OF_ORDER, 0) >= 5, f.out.getvalue()
     assert "out of order" in summary.faults and "out of order" in f.out.getvalue()
     assert any("out of order" in e["text"] for e in log.events("input"))
+    cam = holder["cam"]
+    expected = np.where(cam.fresh() == 4.0, 4.0, cam.max_range).astype(np.float32)
     images = [img for _, img in log.depth_images()]
-    assert images and all(np.all(img == 4.0) for img in images)
+    assert images and all(np.array_equal(img, expected) for img in images)

@@ -68,15 +68,15 @@ def test_a_udp_frame_of_zeros_is_far_through_observe(runtime, enc, payload):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    cam = UdpDepth("127.0.0.1", port, H, W)
+    cam = UdpDepth("127.0.0.1", port, H, W, max_range=runtime.max_range)
     try:
         frame = _send_and_read(cam, port, payload, enc)
     finally:
         cam.close()
-    assert np.isposinf(frame.depth_m).all()  # the UDP source's rule is sensor_depth's
+    # no data arrives as the log's no-return value (max_range), counted by the source as the value no longer says it
+    assert (frame.depth_m == runtime.max_range).all() and frame.no_data_pixels == H * W
     depth_u8, _ = runtime.observe(frame.depth_m, *POSE)
     assert (depth_u8 == 0).all()
-    assert runtime.invalid_pixels == H * W
 
 
 def test_a_udp_frame_with_holes_keeps_its_valid_pixels(runtime):
@@ -95,9 +95,10 @@ def test_a_udp_frame_with_holes_keeps_its_valid_pixels(runtime):
     np.testing.assert_array_equal(depth_u8[0, 0, :, 5:], encode_depth(np.full((H, 15), 3.0), runtime.max_range))
 
 
-def test_sim_depth_source_with_the_stereo_model_reports_zeros_and_matches_the_simulator(runtime):
-    """`dprl-fly --depth sim` with noise.model = "stereo" delivers metres as a real camera does (0 = no data); the
-    runtime turns that frame into exactly the simulator's noisy observation of the same render and seed."""
+def test_sim_depth_source_with_the_stereo_model_reports_no_data_and_matches_the_simulator(runtime):
+    """`dprl-fly --depth sim` with noise.model = "stereo" delivers metres as a real camera does (no data as
+    max_range, the log's convention); the runtime turns that frame into exactly the simulator's noisy observation of
+    the same render and seed."""
     from dprl_flight.fly.depth import SimDepth
     from dprl_flight.sim.camera import render_depth
     from dprl_flight.sim.noise import NoiseModel
@@ -110,7 +111,7 @@ def test_sim_depth_source_with_the_stereo_model_reports_zeros_and_matches_the_si
                   start=np.array([0.0, 0.0, 1.0]))
     pose = (0.0, 0.0, 1.0, 0.0)
     frame = SimDepth(cfg, world, noisy=True, seed=5).latest(pose)
-    assert (frame.depth_m == 0).any()
+    assert frame.no_data_pixels > 0 and not (frame.depth_m == 0).any()  # no data delivered as max_range
     depth_u8, _ = runtime.observe(frame.depth_m, *POSE)
     c = cfg.camera
     model = NoiseModel(cfg.noise, 1, [5], camera=c)
