@@ -6,6 +6,7 @@ rejected), `close()`.
 - `sim`: renders the world file at the vehicle's reported pose (software in the loop), optionally with the
   training noise (the noisy uint8 image decoded back to metres, as a real sensor would deliver metres; with
   `noise.model = "stereo"` the sensor model's own metres, where it has no data max_range as for a real camera).
+  A surface at 0 m (the camera on the ground, or the near noise value) is delivered as SURFACE_AT_LENS_M, near.
 - `replay:FILE.mcap`: the /camera/depth frames of a flight log, in order, one per call.
 - `udp:HOST:PORT`: the plug-in point for a real camera. A companion process (RealSense, OAK-D, a ROS node...)
   sends one UDP datagram per frame: a 24-byte little-endian header ``b"DPTH", uint32 height, uint32 width,
@@ -65,6 +66,12 @@ def conventional_depth(depth_m, max_range: float) -> tuple[np.ndarray, int]:
     observation.sensor_depth, the runtime's own rule) and beyond `max_range` both exactly `max_range`."""
     depth, no_data = sensor_depth(depth_m)
     return np.minimum(depth, np.float32(max_range)), int(np.count_nonzero(no_data))
+
+
+SURFACE_AT_LENS_M = np.float32(0.001)
+"""What the simulated camera delivers for a surface at 0 m (rendered, or the noise's near uint8 255 decoded): near as
+in training (it encodes to 255), where a 0 m would read as no data (observation.sensor_depth) and reach the policy
+as far. The renderer itself has no no-data pixels."""
 
 
 OUT_OF_ORDER = "out of order"  # captured before the frame the source holds
@@ -140,7 +147,9 @@ class SimDepth:
                 depth = metres[0]
             else:
                 self.noise.apply_depth(depth[None], c.max_range, clean, noisy)
-                depth = decode_depth(noisy[0], c.max_range)
+                depth = np.maximum(decode_depth(noisy[0], c.max_range), SURFACE_AT_LENS_M)
+        else:
+            depth = np.maximum(depth, SURFACE_AT_LENS_M)  # on the ground, or inside an obstacle
         depth, no_data = conventional_depth(depth, self.cfg.camera.max_range)
         reason = self.newest.offer(DepthFrame(self.clock.monotonic(), depth, no_data_pixels=no_data))
         if reason is not None:

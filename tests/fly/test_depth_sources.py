@@ -329,3 +329,33 @@ def test_the_bridge_reports_out_of_order_frames_and_logs_the_convention(actor_on
     expected = np.where(cam.fresh() == 4.0, 4.0, cam.max_range).astype(np.float32)
     images = [img for _, img in log.depth_images()]
     assert images and all(np.array_equal(img, expected) for img in images)
+
+
+def test_sim_a_surface_at_the_lens_reaches_the_policy_as_near_as_in_training(small_cfg):
+    """The renderer's 0 m (the camera on the ground) and the paper noise's near value (uint8 255, decoded to 0 m)
+    are surfaces, not missing data: delivered at SURFACE_AT_LENS_M they encode as the simulator encodes them (255),
+    where a 0 m read as no data and reached the policy as far. Clean, and noisy with much salt-and-pepper."""
+    from dprl_flight.config import load_config
+    from dprl_flight.fly.depth import SURFACE_AT_LENS_M, SimDepth
+    from dprl_flight.observation import encode_depth
+    from dprl_flight.sim.camera import render_depth
+    from dprl_flight.sim.noise import NoiseModel
+
+    world, on_ground = _sim_world(), (3.0, -2.0, 0.0, 0.0)
+    c = small_cfg.camera
+    render = render_depth(world.cylinders, on_ground, c)
+    assert (render == 0).any()
+    frame = SimDepth(small_cfg, world, clock=ManualClock()).latest(on_ground)
+    np.testing.assert_array_equal(frame.depth_m, np.where(render == 0, SURFACE_AT_LENS_M, render))
+    np.testing.assert_array_equal(encode_sensor_depth(frame.depth_m, c.max_range), encode_depth(render, c.max_range))
+
+    cfg = load_config(None, ["camera.width=20", "camera.height=16", "camera.capture_width=40",
+                             "camera.capture_height=32", "noise.salt_pepper_p=0.2"])
+    pose = (0.0, 0.0, 1.0, 0.0)
+    frame = SimDepth(cfg, world, noisy=True, seed=3, clock=ManualClock()).latest(pose)
+    model = NoiseModel(cfg.noise.fixed(), 1, [3], camera=cfg.camera)
+    clean_u8 = np.empty((1, c.height, c.width), np.uint8)
+    noisy_u8 = np.empty_like(clean_u8)
+    model.apply_depth(render_depth(world.cylinders, pose, c)[None], c.max_range, clean_u8, noisy_u8)
+    assert (noisy_u8 == 255).any() and frame.no_data_pixels == 0
+    np.testing.assert_array_equal(encode_sensor_depth(frame.depth_m, c.max_range), noisy_u8[0])
