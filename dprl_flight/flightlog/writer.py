@@ -3,7 +3,12 @@
 Channels (all log_time = publish_time = the caller's t_ns, int nanoseconds: the host's clock when it was logged;
 every channel has a schema, docs/flight_logs.md lists them field by field):
 
-    /camera/depth        foxglove.RawImage        32FC1 metres, frame "camera", step = 4 * width
+    /camera/depth        foxglove.RawImage        32FC1 metres, frame "camera", step = 4 * width: the depth the policy
+                                                  saw, bit for bit (what dprl-replay and --depth replay: read)
+    /camera/depth_mm     foxglove.RawImage        the same frame for viewers: 16UC1 millimetres (the ROS convention,
+                                                  REP 118), 0 = no data (no return, not finite, <= 0), saturated at
+                                                  65535; Foxglove and Lichtblick scale a 32FC1 image by 255 and put
+                                                  colour maps on 16-bit images only, so only this one shows in colour
     /camera/calibration  foxglove.CameraCalibration  frame "camera": the pinhole model of the depth image (K, P from
                                                   the camera's FOV, dprl_flight.sim.camera.intrinsics), once at the
                                                   flight's start (again if an image of another size comes)
@@ -98,6 +103,8 @@ __all__ = [
     "VEHICLE_FRAME",
     "CAMERA_FRAME",
     "TOPICS",
+    "DEPTH_MM_NO_DATA",
+    "depth_to_mm",
     "STATE_NAMES",
     "ACTION_NAMES",
     "JSON_SCHEMAS",
@@ -111,6 +118,7 @@ CAMERA_FRAME = "camera"
 
 TOPICS = {
     "depth": "/camera/depth",
+    "depth_mm": "/camera/depth_mm",
     "tf": "/tf",
     "pose": "/pose",
     "trajectory": "/trajectory",
@@ -136,6 +144,9 @@ ACTION_NAMES = ("vx", "vy", "vz", "yaw_rate")
 # otherwise publish an O(T) message every second, O(T^2) bytes in all. The full-rate path is on /pose.
 TRAJECTORY_MAX_POSES = 2000
 _TRAJECTORY_PERIOD_NS = 1_000_000_000
+# /camera/depth_mm: millimetres in a uint16; 0 is "no data" (REP 118), so a real return is at least 1 mm
+DEPTH_MM_NO_DATA = 0
+_DEPTH_MM_MAX = 65535
 # time_boot_ms going back by more than this is an autopilot reboot: the autopilot clock is anchored again
 _REBOOT_JUMP_NS = 1_000_000_000
 
@@ -324,6 +335,18 @@ def _jsonable(value: Any) -> Any:
     return str(value)
 
 
+def depth_to_mm(depth_m: np.ndarray, max_range: float | None = None) -> np.ndarray:
+    """A depth image in metres as ROS 16UC1 (REP 118): little-endian uint16 millimetres, rounded to the nearest mm.
+
+    DEPTH_MM_NO_DATA (0) where there is no depth: a pixel that is not finite or <= 0, and, with `max_range` (the
+    camera's), a pixel at or beyond float32(max_range), the renderer's "no return" (a pixel equal to max_range saw
+    nothing within range). A real return is at least 1 mm and saturates at 65535 mm (65.5 m)."""
+    d = np.asarray(depth_m, dtype=np.float32)
+    real = (d > 0) & (d < np.float32(np.inf if max_range is None else max_range))  # NaN and +-inf fail these too
+    mm = np.clip(np.rint(np.multiply(d, 1000.0, dtype=np.float64)), 1, _DEPTH_MM_MAX)
+    return np.where(real, mm, DEPTH_MM_NO_DATA).astype("<u2")
+
+
 def _array_record(array: np.ndarray) -> dict:
     return {"dtype": array.dtype.str, "shape": list(array.shape),
             "b64": base64.b64encode(array.tobytes(order="C")).decode("ascii")}
@@ -490,6 +513,8 @@ class FlightLogWriter:
                                      "vehicle_frame": f"{VEHICLE_FRAME} (x forward, y left, z up)",
                                      "camera_frame": f"{CAMERA_FRAME} (optical: z forward, x right, y down)",
                                      "depth_no_return": _NO_RETURN_NOTE,
+                                     "depth_mm": "/camera/depth_mm: /camera/depth as 16UC1 millimetres for viewers "
+                                                 "(REP 118): 0 = no data (no return, not finite, <= 0)",
                                      "time": "int nanoseconds (log_time = publish_time)",
                                      "pose_timestamp": "/pose and /tf timestamp: the autopilot's time_boot_ms on the "
                                                        "log clock when given, else the log time"}}
@@ -597,7 +622,9 @@ class FlightLogWriter:
     def depth(self, t_ns: int, depth_m: np.ndarray) -> None:
         """/camera/depth: an (H, W) depth image in metres as foxglove.RawImage 32FC1 (little-endian), stored as given:
         a pixel equal to the camera's max_range saw nothing within range (see the module docstring). After camera(),
-        an image of another size than the last /camera/calibration gets a calibration of its own size first."""
+        an image of another size than the last /camera/calibration gets a calibration of its own size first.
+        /camera/depth_mm: the same frame as 16UC1 millimetres for viewers (`depth_to_mm`; the no-return pixels are
+        known only after camera())."""
         t = _ns(t_ns)
         img = np.ascontiguousarray(np.asarray(depth_m, dtype="<f4"))
         if img.ndim == 4 and img.shape[:2] == (1, 1):
@@ -612,6 +639,11 @@ class FlightLogWriter:
             if self._camera is not None and self._calibration_size != (w, h):
                 self._write_calibration(t, w, h)
             self._write_proto(TOPICS["depth"], t, msg)
+            max_range = None if self._camera is None else float(self._camera.max_range)
+            mm = RawImage(frame_id=CAMERA_FRAME, width=w, height=h, encoding="16UC1", step=2 * w,
+                          data=depth_to_mm(img, max_range).tobytes())
+            self._timestamp(mm, t)
+            self._write_proto(TOPICS["depth_mm"], t, mm)
 
     def camera(self, t_ns: int, camera: Any, width: int | None = None, height: int | None = None) -> None:
         """The camera, once at the flight's start: /tf_static base_link -> camera (the mount: `mount_pitch_deg`, the

@@ -583,3 +583,38 @@ def test_damaged_summary_and_damaged_header_in_a_cut_log(small_chunks, tmp_path)
     assert log.corrupt[0][0] == chunks[3].chunk_start_offset and log.bytes_skipped > 0
     per_chunk = [chunk_topic_counts(path, chunks[j]) for j in range(9) if j != 3]
     assert len(log.ticks()) == sum(pc.get("/policy/tick", 0) for pc in per_chunk)
+
+
+def test_the_depth_image_for_viewers_is_the_frame_in_millimetres(tmp_path):
+    """/camera/depth_mm: the /camera/depth frame as ROS 16UC1 (REP 118): rounded millimetres, 0 = no data (no return
+    at max_range, not finite, <= 0), saturated at 65535; /camera/depth stays the float32 frame bit for bit."""
+    from dprl_flight.config import CameraConfig
+
+    rng = np.random.default_rng(7)
+    frame = rng.uniform(0.3, 49.9, (80, 100)).astype(np.float32)
+    frame[0, :10] = np.float32(50.0)  # no return: the renderer's max_range
+    frame[1, :3] = (np.inf, np.nan, -np.inf)
+    frame[2, :2] = (0.0, -1.0)
+    frame[3, 0] = np.float32(0.0004)  # a real return rounds to 0 mm: kept as the nearest real depth, 1 mm
+    frame[3, 1] = np.float32(0.0015)
+    path = tmp_path / "depth.mcap"
+    with FlightLogWriter(path) as log:
+        log.depth(T0_NS, frame)  # before camera(): max_range unknown, 50 m is a depth like any other
+        log.camera(T0_NS + 1, CameraConfig(max_range=50.0))
+        log.depth(T0_NS + 2, frame)
+    read = read_flight_log(path)
+    (_, before), (_, after) = read.messages("/camera/depth_mm")
+    raw = read.messages("/camera/depth")
+    assert [m["data"].tobytes() for _, m in raw] == [frame.tobytes()] * 2
+    finite_real = np.isfinite(frame) & (frame > 0)
+    expected = np.where(finite_real, np.rint(np.where(finite_real, frame, 0).astype(np.float64) * 1000), 0)
+    expected[3, 0] = 1
+    for msg in (before, after):
+        assert msg["encoding"] == "16UC1" and msg["step"] == 2 * 100 and msg["frame_id"] == "camera"
+        assert (msg["width"], msg["height"]) == (100, 80) and msg["data"].dtype == np.uint16
+    np.testing.assert_array_equal(before["data"], expected)
+    assert before["data"][0, 0] == 50000 and after["data"][0, 0] == 0
+    expected[0, :10] = 0
+    np.testing.assert_array_equal(after["data"], expected)
+    assert after["data"][3, 1] == 2 and after["data"][1, :3].tolist() == [0, 0, 0]
+
