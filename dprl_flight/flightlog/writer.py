@@ -16,7 +16,11 @@ every channel has a schema, docs/flight_logs.md lists them field by field):
                                                   and roll and pitch for a body-mounted camera)
     /tf_static           foxglove.FrameTransform  "base_link" -> "camera" (the camera mount), once at the start
     /pose                foxglove.PoseInFrame     frame "world"
-    /trajectory          foxglove.PosesInFrame    frame "world"; the path so far, at most once per second of log time
+    /trajectory          foxglove.PosesInFrame    frame "world"; the path so far (<= TRAJECTORY_MAX_POSES), at most
+                                                  once per second of log time, and at close
+    /trajectory/recent   foxglove.PosesInFrame    frame "world"; with every pose: the path from the last /trajectory
+                                                  message's final pose to this one, so that the two drawn together
+                                                  reach the vehicle at every instant for a bounded cost per pose
     /world/obstacles     foxglove.SceneUpdate     one entity "obstacles" (a CylinderPrimitive per cylinder), one
                                                   entity "goal" (a sphere) when the goal is known
     /vehicle/state       JSON dprl_flight.VehicleState  position/velocity (ENU and NED), speed, goal_distance,
@@ -103,6 +107,8 @@ __all__ = [
     "VEHICLE_FRAME",
     "CAMERA_FRAME",
     "TOPICS",
+    "TRAJECTORY_MAX_POSES",
+    "TRAJECTORY_PERIOD_NS",
     "DEPTH_MM_NO_DATA",
     "depth_to_mm",
     "STATE_NAMES",
@@ -122,6 +128,7 @@ TOPICS = {
     "tf": "/tf",
     "pose": "/pose",
     "trajectory": "/trajectory",
+    "trajectory_recent": "/trajectory/recent",
     "obstacles": "/world/obstacles",
     "vehicle_state": "/vehicle/state",
     "policy_tick": "/policy/tick",
@@ -141,9 +148,11 @@ STATE_NAMES = ("goal_dx", "goal_dy", "goal_dz", "vx", "vy", "vz", "yaw_deviation
 ACTION_NAMES = ("vx", "vy", "vz", "yaw_rate")
 
 # Trajectory messages hold at most this many poses (evenly decimated, the newest always kept): a long flight would
-# otherwise publish an O(T) message every second, O(T^2) bytes in all. The full-rate path is on /pose.
+# otherwise publish an O(T) message every second, O(T^2) bytes in all. The full-rate path is on /pose. Republishing
+# the whole path with every pose would cost O(T) per pose; /trajectory/recent carries only the poses since the last
+# /trajectory instead (at most one period's worth), so the drawn path keeps up with the vehicle at O(1) per pose.
 TRAJECTORY_MAX_POSES = 2000
-_TRAJECTORY_PERIOD_NS = 1_000_000_000
+TRAJECTORY_PERIOD_NS = 1_000_000_000
 # /camera/depth_mm: millimetres in a uint16; 0 is "no data" (REP 118), so a real return is at least 1 mm
 DEPTH_MM_NO_DATA = 0
 _DEPTH_MM_MAX = 65535
@@ -728,8 +737,9 @@ class FlightLogWriter:
             self._write_proto(TOPICS["pose"], t, pose)
             self._trajectory.append((t, x, y, z, qt))
             last = self._trajectory_published_ns
-            if last is None or t - last >= _TRAJECTORY_PERIOD_NS:
+            if last is None or t - last >= TRAJECTORY_PERIOD_NS:
                 self._publish_trajectory(t)
+            self._publish_recent_trajectory(t)
 
     def _autopilot_stamp(self, t: int, boot: int) -> int:
         """The autopilot time `boot` (ns since its boot) on the log clock; anchors at the first call and on reboots."""
@@ -755,6 +765,14 @@ class FlightLogWriter:
         self._write_proto(TOPICS["trajectory"], t, msg)
         self._trajectory_published_ns = t
         self._trajectory_published_len = n
+
+    def _publish_recent_trajectory(self, t: int) -> None:
+        # from the last /trajectory's final pose (shared, so the two lines join) to the newest: <= one period of poses
+        points = self._trajectory[max(0, self._trajectory_published_len - 1):]
+        msg = PosesInFrame(frame_id=WORLD_FRAME, poses=[
+            Pose(position=Vector3(x=px, y=py, z=pz), orientation=_quaternion(pq)) for _, px, py, pz, pq in points])
+        self._timestamp(msg, t)
+        self._write_proto(TOPICS["trajectory_recent"], t, msg)
 
     def obstacles(self, t_ns: int, world: Any, goal: Any = None, goal_radius: float = 2.0) -> None:
         """/world/obstacles: one foxglove.SceneUpdate with the world's cylinders (and the goal sphere if known).

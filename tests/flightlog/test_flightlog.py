@@ -618,3 +618,26 @@ def test_the_depth_image_for_viewers_is_the_frame_in_millimetres(tmp_path):
     np.testing.assert_array_equal(after["data"], expected)
     assert after["data"][3, 1] == 2 and after["data"][1, :3].tolist() == [0, 0, 0]
 
+
+def test_the_drawn_trajectory_reaches_the_vehicle_at_every_pose(flight):
+    """/trajectory (the path, <= 1 Hz) and /trajectory/recent (every pose: from the last /trajectory's end to the
+    pose) drawn together are the whole path up to the newest pose, for at most one period of poses a message."""
+    _, _, log = flight
+    poses = log.messages("/pose")
+    full = log.messages("/trajectory")
+    recent = log.messages("/trajectory/recent")
+    assert log.schemas["/trajectory/recent"] == "foxglove.PosesInFrame"
+    assert [t for t, _ in recent] == [t for t, _ in poses]
+
+    def xyz(msg_poses):
+        return [tuple(p["position"][k] for k in "xyz") for p in msg_poses]
+
+    *during, (_, at_close) = full  # the last one is close()'s: the whole path, stamped with the last pose's time
+    assert xyz(at_close["poses"]) == [tuple(p["pose"]["position"][k] for k in "xyz") for _, p in poses]
+    for i, ((t, pose), (_, tail)) in enumerate(zip(poses, recent)):
+        last_full = [m for tf, m in during if tf <= t][-1]
+        drawn = xyz(last_full["poses"]) + xyz(tail["poses"])[1:]
+        assert xyz(tail["poses"])[0] == xyz(last_full["poses"])[-1]  # the two lines join
+        assert drawn == [tuple(p["pose"]["position"][k] for k in "xyz") for _, p in poses[:i + 1]], i
+        assert tail["frame_id"] == "world" and tail["timestamp"] == t
+        assert len(tail["poses"]) <= round(1e9 / DT_NS) + 1
