@@ -5,9 +5,9 @@ writer with the same bytes; and what a killed process leaves of each file.
         [--out docs/results/flightlog_writer_cost.json]
 
 One tick is what the flight bridge logs per tick at 10 Hz (dprl_flight/fly/bridge.py, Bridge._fly): a setpoint,
-the depth image (float32, 40x50 and 80x100: both sizes are measured), the policy tick (its uint8 depth of the same
-size, state, action), pose (/tf, /pose and the once-a-second /trajectory), vehicle state, and the MAVLink traffic of
-a tick (in: 2 LOCAL_POSITION_NED, 2 ATTITUDE, a HEARTBEAT every 10th tick; out: the SET_POSITION_TARGET_LOCAL_NED).
+the depth image (float32 /camera/depth and its 16UC1 /camera/depth_mm; 40x50 and 80x100: both sizes are measured),
+the policy tick (its uint8 depth of the same size, state, action), pose (/tf, /pose, /trajectory/recent and the
+once-a-second /trajectory), vehicle state, and the MAVLink traffic of a tick (in: 2 LOCAL_POSITION_NED, 2 ATTITUDE, a HEARTBEAT every 10th tick; out: the SET_POSITION_TARGET_LOCAL_NED).
 The depth images are rendered beforehand in the paper's training forest along a straight path (realistic content
 for the compression; rendering is not timed).
 
