@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dprl_flight.cli import CliParser, nonneg_int
 from dprl_flight.config import ConfigError, load_config, save_config
 from dprl_flight.observation import decode_depth
 from dprl_flight.sim.env import END_REASONS, NavVectorEnv
@@ -155,13 +156,12 @@ def run_pipeline(out: Path, seed: int = 0, fly_time: float = 20.0) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="dprl-demo", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = CliParser(prog="dprl-demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("logs/demo"), help="output folder (default logs/demo)")
     parser.add_argument("--config", help="config file (TOML/YAML) on top of the paper's defaults")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override one config field, e.g. --set noise.gaussian_sigma=5 (repeatable)")
-    parser.add_argument("--seed", type=int, default=0, help="episode seed (goal bearing, noise)")
+    parser.add_argument("--seed", type=nonneg_int, default=0, help="episode seed (goal bearing, noise)")
     parser.add_argument("--quick", action="store_true", help="only step 1 (the scripted flight in the simulator)")
     args = parser.parse_args(argv)
     try:

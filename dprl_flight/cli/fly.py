@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dprl_flight.cli import CliParser, number
 from dprl_flight.fly.bridge import Bridge, ExitCode, FlyOptions, goal_problem, policy_metadata
 from dprl_flight.policy.runtime import policy_path
 
@@ -49,8 +50,8 @@ exit status:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dprl-fly", description=__doc__, epilog=EPILOG,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = CliParser(prog="dprl-fly", description=__doc__, epilog=EPILOG,
+                  formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--mavlink", required=True, help="autopilot connection (pymavlink string)")
     p.add_argument("--policy", required=True, type=policy_path,
                    help="actor.onnx from dprl-export onnx, or `pretrained` (the shipped model, models/README.md)")
@@ -75,12 +76,12 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("shortcuts for fly fields (override --config/--set)")
     g.add_argument("--no-align", action="store_true", help="fly.align = false: hand over to the policy right after "
                    "take-off, without first yawing to face the goal (the ALIGN phase)")
-    g.add_argument("--max-time", type=float, help="fly.max_time: seconds of policy flight before landing (120)")
-    g.add_argument("--takeoff-alt", type=float, help="fly.takeoff_alt: take-off height in metres (default: the "
+    g.add_argument("--max-time", type=number, help="fly.max_time: seconds of policy flight before landing (120)")
+    g.add_argument("--takeoff-alt", type=number, help="fly.takeoff_alt: take-off height in metres (default: the "
                                                      "world's start height)")
-    g.add_argument("--setup-timeout", type=float, help="fly.setup_timeout: seconds allowed for heartbeat, position, "
+    g.add_argument("--setup-timeout", type=number, help="fly.setup_timeout: seconds allowed for heartbeat, position, "
                                                        "arming and take-off each (90)")
-    g.add_argument("--fence", type=float, nargs=6, metavar=("XMIN", "XMAX", "YMIN", "YMAX", "ZMIN", "ZMAX"),
+    g.add_argument("--fence", type=number, nargs=6, metavar=("XMIN", "XMAX", "YMIN", "YMAX", "ZMIN", "ZMAX"),
                    help="fly.geofence in ENU metres (default: the world's bounds)")
     return p
 

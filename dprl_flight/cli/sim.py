@@ -27,6 +27,7 @@ from typing import Sequence
 
 import numpy as np
 
+from dprl_flight.cli import CliParser, argparse_message, nonneg_int, number, positive_int
 from dprl_flight.config import Config, ConfigError, load_config, save_config
 from dprl_flight.observation import action_to_command
 from dprl_flight.sim.world import GENERATORS, WorldError
@@ -38,11 +39,11 @@ class UsageError(Exception):
     """A user mistake the CLI reports in one line (exit status 2)."""
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that raises UsageError instead of printing the usage and exiting (one-line errors)."""
+class _Parser(CliParser):
+    """The shared one-line parser, raising UsageError (main prints it under PROG, subcommands included)."""
 
     def error(self, message: str):  # type: ignore[override]
-        raise UsageError(message)
+        raise UsageError(argparse_message(message))
 
 
 class _FMT(argparse.RawDescriptionHelpFormatter):
@@ -124,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     w.add_argument("--generator", choices=GENERATORS, help="world family (default: the config's world.generator, "
                                                            "'paper')")
-    w.add_argument("--seed", type=int, help="world seed, an integer >= 0 (default: the config's seed, 0)")
+    w.add_argument("--seed", type=nonneg_int, help="world seed, an integer >= 0 (default: the config's seed, 0)")
     w.add_argument("--out", metavar="FILE.json", help="where to write the generated world (required unless --show)")
     w.add_argument("--show", metavar="FILE.json", help="draw this existing world file instead of generating one "
                                                        "(needs --png)")
@@ -141,13 +142,13 @@ def build_parser() -> argparse.ArgumentParser:
                "--png pair.png --npy noisy.npy",
     )
     r.add_argument("--world", metavar="FILE.json", required=True, help="world file to render")
-    r.add_argument("--pose", nargs="+", type=float, required=True,
+    r.add_argument("--pose", nargs="+", type=number, required=True,
                    help="camera pose: X Y Z YAW (metres, metres, metres, radians)")
-    r.add_argument("--attitude", nargs=2, type=float, metavar=("ROLL", "PITCH"),
+    r.add_argument("--attitude", nargs=2, type=number, metavar=("ROLL", "PITCH"),
                    help="vehicle roll and pitch in radians (aircraft signs: roll right side down, pitch nose up) for "
                         "a body-fixed camera (camera.mount = \"body\"; implies it)")
     r.add_argument("--noisy", action="store_true", help="apply the depth noise pipeline of the config")
-    r.add_argument("--seed", type=int, help="noise seed (default: the config's seed)")
+    r.add_argument("--seed", type=nonneg_int, help="noise seed (default: the config's seed)")
     r.add_argument("--png", metavar="OUT.png", help="write a colour-mapped picture (clean | noisy with --noisy)")
     r.add_argument("--npy", metavar="OUT.npy", help="write the image as float32 metres, shape (H, W)")
     _add_config_args(r)
@@ -160,11 +161,11 @@ def build_parser() -> argparse.ArgumentParser:
                "  dprl-sim bench --envs 64 --steps 300\n"
                "  dprl-sim bench --envs 8 --steps 1000 --world-generator random --threads 2 --out bench.json",
     )
-    b.add_argument("--envs", type=int, default=64, help="number of drones stepped as one batch (default 64)")
-    b.add_argument("--steps", type=int, default=300, help="timed batch steps (default 300)")
-    b.add_argument("--warmup", type=int, default=20, help="untimed warm-up steps (default 20)")
+    b.add_argument("--envs", type=positive_int, default=64, help="number of drones stepped as one batch (default 64)")
+    b.add_argument("--steps", type=positive_int, default=300, help="timed batch steps (default 300)")
+    b.add_argument("--warmup", type=nonneg_int, default=20, help="untimed warm-up steps (default 20)")
     b.add_argument("--world-generator", choices=GENERATORS, help="world family (default: the config's)")
-    b.add_argument("--threads", type=int, help="numba threads (default: numba's, usually the core count)")
+    b.add_argument("--threads", type=positive_int, help="numba threads (default: numba's, usually the core count)")
     b.add_argument("--out", metavar="FILE.json", help="also write the JSON result here")
     _add_config_args(b)
     b.set_defaults(func=cmd_bench)

@@ -27,6 +27,8 @@ import signal
 import sys
 from typing import Sequence
 
+from dprl_flight.cli import CliParser, argparse_message, integer, nonneg_number, number, positive_number
+
 PROG = "dprl-sitl"
 
 
@@ -34,9 +36,9 @@ class UsageError(Exception):
     """A user mistake reported in one line (exit status 2)."""
 
 
-class _Parser(argparse.ArgumentParser):
+class _Parser(CliParser):
     def error(self, message: str):  # type: ignore[override]
-        raise UsageError(message)
+        raise UsageError(argparse_message(message))  # main prints it, after the checks argparse cannot make
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,22 +48,22 @@ def build_parser() -> argparse.ArgumentParser:
                         "tcpin:HOST:PORT, tcp:HOST:PORT, or a serial DEVICE[,BAUD] (e.g. /dev/ttyUSB0,921600)")
     p.add_argument("--world", metavar="FILE.json", help="world file: start position, obstacles and bounds (crashes)")
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot", help="MAVLink dialect")
-    p.add_argument("--home-alt", type=float, default=0.0, help="AMSL altitude of the ground at home (m)")
-    p.add_argument("--heading", type=float, default=0.0, metavar="DEG",
+    p.add_argument("--home-alt", type=number, default=0.0, help="AMSL altitude of the ground at home (m)")
+    p.add_argument("--heading", type=number, default=0.0, metavar="DEG",
                    help="initial compass heading (degrees, 0 north, clockwise)")
     p.add_argument("--dynamics", choices=("light", "jsbsim"), default=None,
                    help="vehicle dynamics backend (default: the config's dynamics.backend, light)")
-    p.add_argument("--rate", type=float, default=None,
+    p.add_argument("--rate", type=positive_number, default=None,
                    help="physics rate (Hz; default 100 with light, 50 with jsbsim)")
-    p.add_argument("--ekf-delay", type=float, default=3.0, metavar="S",
+    p.add_argument("--ekf-delay", type=nonneg_number, default=3.0, metavar="S",
                    help="simulated seconds until a local position is valid (ArduCopter SITL needs ~40 s)")
-    p.add_argument("--speedup", type=float, default=1.0, help="simulated time / wall time")
-    p.add_argument("--sysid", type=int, default=1, help="MAVLink system id of the vehicle")
-    p.add_argument("--max-time", type=float, default=None, metavar="S", help="stop after S wall-clock seconds")
+    p.add_argument("--speedup", type=positive_number, default=1.0, help="simulated time / wall time")
+    p.add_argument("--sysid", type=integer, default=1, help="MAVLink system id of the vehicle")
+    p.add_argument("--max-time", type=positive_number, default=None, metavar="S", help="stop after S wall-clock seconds")
     p.add_argument("--verbose", action="store_true", help="one status line per simulated second")
     p.add_argument("--live", metavar="[HOST:]PORT", help="serve the vehicle live to Foxglove (ws://HOST:PORT); a bare "
                    "PORT binds 127.0.0.1 only, another HOST serves that network, unauthenticated")
-    p.add_argument("--live-rate", type=float, default=20.0, metavar="HZ",
+    p.add_argument("--live-rate", type=positive_number, default=20.0, metavar="HZ",
                    help="--live: pose and state messages per simulated second (default 20)")
     g = p.add_argument_group("configuration")
     g.add_argument("--config", metavar="CFG", help="config file (.toml, .yaml or .json): dynamics, crash distance")
@@ -79,18 +81,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from dprl_flight.sim.world import WorldError, load_world
 
     try:
-        args = build_parser().parse_args(argv)
-        for name in ("rate", "speedup"):
-            if getattr(args, name) is not None and not getattr(args, name) > 0:
-                raise UsageError(f"--{name} must be > 0, got {getattr(args, name)}")
-        if args.ekf_delay < 0:
-            raise UsageError(f"--ekf-delay must be >= 0, got {args.ekf_delay}")
+        args = build_parser().parse_args(argv)  # the types refuse non-numbers, nan, inf and values out of range
         if not 1 <= args.sysid <= 255:
-            raise UsageError(f"--sysid must be in 1..255, got {args.sysid}")
-        if args.max_time is not None and args.max_time <= 0:
-            raise UsageError(f"--max-time must be > 0, got {args.max_time}")
-        if not args.live_rate > 0:
-            raise UsageError(f"--live-rate must be > 0, got {args.live_rate}")
+            raise UsageError(f"--sysid: expected 1..255, got {args.sysid}")
         try:
             parse_endpoint(args.mavlink)  # one line naming --mavlink for a bad string, before anything starts
         except ValueError as exc:

@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from dprl_flight.cli import CliParser, nonneg_int, positive_int
 from dprl_flight.config import ConfigError, load_config
 from dprl_flight.learn.presets import PRESETS, preset_overrides
 
@@ -40,16 +41,16 @@ a signal to the launcher reaches every running seed).
 
 
 def _train_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dprl-train", description="Train a DPRL navigation policy (asymmetric TD3).",
-                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = CliParser(prog="dprl-train", description="Train a DPRL navigation policy (asymmetric TD3).", epilog=EPILOG,
+                  formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="dprl", help="experiment preset (default dprl; see below)")
     p.add_argument("--out", type=Path, required=True, help="run folder (created)")
     p.add_argument("--config", help="config file (TOML/YAML) applied over the preset")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set train.num_envs=8 (repeatable, applied last)")
-    p.add_argument("--total-steps", type=int, help="environment steps to train (train.total_steps)")
-    p.add_argument("--seed", type=int, help="master seed (config seed)")
-    p.add_argument("--seeds", type=int, nargs="+", help="train one run per seed into OUT/seed<S>")
+    p.add_argument("--total-steps", type=positive_int, help="environment steps to train (train.total_steps)")
+    p.add_argument("--seed", type=nonneg_int, help="master seed (config seed)")
+    p.add_argument("--seeds", type=nonneg_int, nargs="+", help="train one run per seed into OUT/seed<S>")
     p.add_argument("--parallel", action="store_true", help="with --seeds: run the seeds as parallel processes")
     p.add_argument("--device", choices=["cpu", "cuda"], help="learner device (train.device)")
     p.add_argument("--collector", choices=["inline", "async", "ray"], help="experience collector (train.collector)")
@@ -170,14 +171,14 @@ def _run_seed_processes(cmds: list[list[str]], parallel: bool, env: dict | None)
 
 
 def bench_main(argv) -> int:
-    p = argparse.ArgumentParser(prog="dprl-train bench",
-                                description="Updates/s of the TD3 learner for each critic mode in fp32 and in bf16 "
-                                            "autocast, which of the two is faster on this machine (and what "
-                                            "train.bf16 = \"auto\" picks here), and env-steps/s of collection. "
-                                            "Prints one JSON object.")
-    p.add_argument("--batch", type=int, default=128)
+    p = CliParser(prog="dprl-train bench",
+                  description="Updates/s of the TD3 learner for each critic mode in fp32 and in bf16 "
+                              "autocast, which of the two is faster on this machine (and what "
+                              "train.bf16 = \"auto\" picks here), and env-steps/s of collection. "
+                              "Prints one JSON object.")
+    p.add_argument("--batch", type=positive_int, default=128)
     p.add_argument("--modes", nargs="+", default=["compact", "noisy-compact", "none", "clean", "clean+noisy"])
-    p.add_argument("--updates", type=int, default=20, help="timed updates per mode and precision")
+    p.add_argument("--updates", type=positive_int, default=20, help="timed updates per mode and precision")
     p.add_argument("--precision", choices=["both", "fp32", "bf16"], default="both",
                    help="time both precisions (default) or just one")
     p.add_argument("--fp32", action="store_true", help="same as --precision fp32")
@@ -210,9 +211,9 @@ def bench_main(argv) -> int:
 
 
 def plot_main(argv) -> int:
-    p = argparse.ArgumentParser(prog="dprl-train plot",
-                                description="SR and AER against env steps from runs' eval.csv; a run folder with "
-                                            "seed*/ subfolders is drawn as the mean with a min-max band over seeds.")
+    p = CliParser(prog="dprl-train plot",
+                  description="SR and AER against env steps from runs' eval.csv; a run folder with "
+                              "seed*/ subfolders is drawn as the mean with a min-max band over seeds.")
     p.add_argument("runs", nargs="+", type=Path, help="run folders (or folders of seed runs)")
     p.add_argument("--out", type=Path, required=True, help="PNG to write")
     p.add_argument("--which", default="heldout", choices=["heldout", "train"], help="evaluation set to draw")
