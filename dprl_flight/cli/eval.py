@@ -38,8 +38,14 @@ safety layer, policy runtime, depth at the reported pose, MAVLink both ways) aga
 as the batch episode. DIR/<name>-bridge.json and .md: both SRs, their paired difference with its 95 % interval, the
 episodes where they disagree (with --log-mcap, each bridge flight's log in DIR/<name>-bridge-episodes/).
 
-Exit status: 0 done, 2 a user mistake (bad policy, world set, override, flag, a taken --live port), printed as one
-line.
+Limits (a mistyped size must not run for days or fill the memory; --force runs beyond them): at most MAX_WORLDS
+(1 000) worlds in a world set, MAX_EPISODES (20 000) episodes in one evaluation (worlds x --episodes: every episode is
+kept in memory until the report, ~5-15 kB each; 20 000 take ~7 minutes on two cores), MAX_LOGGED_EPISODES (100) with
+--log-mcap (each keeps its depth frames, up to ~20 MB, until its log is written) and MAX_JOBS (64) --jobs. An
+evaluation that runs longer than a few seconds shows a progress bar on stderr.
+
+Exit status: 0 done, 2 a user mistake (bad policy, world set, override, flag, a size beyond the limits, a taken
+--live port), printed as one line.
 """
 
 from __future__ import annotations
@@ -49,7 +55,13 @@ import json
 import sys
 from pathlib import Path
 
+from dprl_flight.cli import CliParser, nonneg_int, nonneg_number, positive_int
+
 PROG = "dprl-eval"
+MAX_WORLDS = 1000
+MAX_EPISODES = 20_000
+MAX_LOGGED_EPISODES = 100
+MAX_JOBS = 64
 
 EXAMPLES = """examples:
   dprl-eval pretrained --worlds paper:3024-3033 --episodes 10 --out eval/pretrained
@@ -63,8 +75,8 @@ EXAMPLES = """examples:
 
 
 def _eval_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__, epilog=EXAMPLES,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = CliParser(prog=PROG, description=__doc__, epilog=EXAMPLES,
+                  formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("policy", help="an .onnx file, a .pt checkpoint, a run folder (its selected policy), or "
                                   "pretrained | planner | map-planner")
     p.add_argument("--worlds", required=True, help="FILE.json, a folder of them, paper:SEEDS or random:SEEDS")
@@ -72,14 +84,14 @@ def _eval_parser() -> argparse.ArgumentParser:
     p.add_argument("--live", metavar="[HOST:]PORT", help="serve the evaluation live to Foxglove (bare port: loopback)")
     p.add_argument("--live-episode", default="0:0", metavar="[W:]K",
                    help="--live: the episode served in full, episode K of world W (default 0:0, the first)")
-    p.add_argument("--live-rate", type=float, default=1.0, metavar="R",
+    p.add_argument("--live-rate", type=nonneg_number, default=1.0, metavar="R",
                    help="--live: x real time while that episode flies (default 1; 0: no waiting)")
     p.add_argument("--through", choices=("bridge",),
                    help="also fly every episode through the deployment path (dprl-fly's bridge against the dprl-sitl "
                         "vehicle, lock-step in-process) and report both SRs paired (an .onnx policy or pretrained)")
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
                    help="--through bridge: the vehicle's autopilot dialect (default ardupilot)")
-    p.add_argument("--jobs", type=int, default=2, help="--through bridge: episodes flown side by side (default 2)")
+    p.add_argument("--jobs", type=positive_int, default=2, help="--through bridge: episodes flown side by side (default 2)")
     return p
 
 
@@ -99,20 +111,22 @@ def _live_episode(text: str) -> tuple[int, int]:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--episodes", type=int, default=10, help="episodes per world (default 10)")
-    p.add_argument("--seed", type=int, default=12345, help="evaluation seed: goals and noise draws (default 12345)")
+    p.add_argument("--episodes", type=positive_int, default=10, help="episodes per world (default 10)")
+    p.add_argument("--seed", type=nonneg_int, default=12345, help="evaluation seed: goals and noise draws (default 12345)")
     p.add_argument("--out", type=Path, required=True, help="folder for the JSON, Markdown and PNG reports")
     p.add_argument("--averaged", action="store_true", help="a checkpoint's averaged actor (train.actor_ema)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="config override (world, episode, dynamics backend; repeatable)")
     p.add_argument("--no-figure", action="store_true", help="skip the PNG")
     p.add_argument("--log-mcap", action="store_true", help="write every episode as an MCAP flight log")
+    p.add_argument("--force", action="store_true", help=f"run sizes beyond the limits ({MAX_WORLDS} worlds, "
+                   f"{MAX_EPISODES} episodes, {MAX_LOGGED_EPISODES} with --log-mcap, {MAX_JOBS} --jobs; see above)")
 
 
 def _compare_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=f"{PROG} compare", description="The paper's Table 3 for several policies: "
-                                "each evaluated in the training world and in random worlds, on the same episodes.",
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = CliParser(prog=f"{PROG} compare", description="The paper's Table 3 for several policies: "
+                  "each evaluated in the training world and in random worlds, on the same episodes.",
+                  formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("policies", nargs="+", help="NAME=POLICY (POLICY as for dprl-eval)")
     p.add_argument("--train-world", default="sim/worlds/paper_train.json", help="the training world (default: "
                    "sim/worlds/paper_train.json)")
@@ -136,9 +150,40 @@ def _line(name: str, m: dict) -> str:
             f"{100 * m['crash_rate']:.1f} %, ASSE {m['asse']:.0f}, AER {m['aer']:.1f}, {m['wall_s']} s")
 
 
+def _within(size: int, limit: int, what: str, why: str, force: bool) -> None:
+    """Refuse `size` beyond `limit` (the module docstring's limits) unless --force, in one line naming the flag."""
+    if size > limit and not force:
+        from dprl_flight.eval.evaluate import EvalError
+
+        raise EvalError(f"{what}, more than the limit of {limit} ({why}); --force runs it anyway")
+
+
+def _check_sizes(args, world_specs: list[str], per_set: bool = False) -> None:
+    """The limits, checked on counts (world_set_size expands no seed range) before anything is loaded or built.
+    per_set: `compare`'s --episodes, spread over each world set's worlds."""
+    from dprl_flight.eval.evaluate import world_set_size
+
+    for spec in world_specs:
+        worlds = world_set_size(spec)
+        flag = "--worlds" if not per_set else ("--train-world" if spec == args.train_world else "--random-worlds")
+        _within(worlds, MAX_WORLDS, f"{flag} {spec}: {worlds} worlds", "each is generated or read before the first "
+                "episode", args.force)
+        if worlds == 0:
+            continue  # load_world_set says why
+        total = max(1, round(args.episodes / worlds)) * worlds if per_set else args.episodes * worlds
+        _within(total, MAX_EPISODES, f"--episodes {args.episodes}: {total} episodes in {worlds} "
+                f"world{'s' if worlds > 1 else ''}", "each is kept in memory until the report", args.force)
+        if getattr(args, "log_mcap", False):
+            _within(total, MAX_LOGGED_EPISODES, f"--log-mcap: {total} episodes to log", "each keeps its depth frames "
+                    "in memory until its log is written", args.force)
+    if getattr(args, "through", None) == "bridge":
+        _within(args.jobs, MAX_JOBS, f"--jobs {args.jobs}", "a process each", args.force)
+
+
 def run_eval(args) -> int:
     from dprl_flight.eval.evaluate import EvalError, evaluate, load_policy, load_world_set, write_report
 
+    _check_sizes(args, [args.worlds])
     if args.through == "bridge":
         _bridge_policy_file(args.policy)  # refused before the batch evaluation runs
 
@@ -168,7 +213,8 @@ def run_eval(args) -> int:
                 live = LiveEvaluation(server, policy, worlds, args.episodes, episode=episode, rate=args.live_rate)
             except ValueError as exc:
                 raise EvalError(str(exc)) from None
-        m, episodes = evaluate(policy, bind, worlds, args.episodes, args.seed, record=args.log_mcap, live=live)
+        m, episodes = evaluate(policy, bind, worlds, args.episodes, args.seed, record=args.log_mcap, live=live,
+                               progress=True)
         if live is not None:
             print(f"live: served {live.scenes} scene updates of {live.n} drones and episode world "
                   f"{live.episode[0]} k {live.episode[1]}", flush=True)
@@ -210,10 +256,6 @@ def _through_bridge(args, policy, batch_metrics: dict, episodes: list, worlds) -
     from dprl_flight.eval.bridge_eval import paired_report, run_bridge_episodes
 
     path = _bridge_policy_file(args.policy)
-    if args.jobs < 1:
-        from dprl_flight.eval.evaluate import EvalError
-
-        raise EvalError(f"--jobs must be at least 1, got {args.jobs}")
     log_dir = args.out / f"{policy.name}-bridge-episodes" if args.log_mcap else None
     if log_dir is not None:
         log_dir.mkdir(parents=True, exist_ok=True)
@@ -254,6 +296,7 @@ def run_compare(args) -> int:
     from dprl_flight.eval.evaluate import (MARKDOWN_HEAD, PAPER_TABLE3, EvalError, evaluate, load_policy,
                                            load_world_set, markdown_row, paired_sr_difference, write_report)
 
+    _check_sizes(args, [args.train_world, args.random_worlds], per_set=True)
     specs = []
     for item in args.policies:
         name, sep, spec = item.partition("=")
@@ -269,7 +312,7 @@ def run_compare(args) -> int:
             policy.name = name
             worlds = load_world_set(world_spec, policy.cfg)
             per_world = max(1, round(args.episodes / len(worlds)))  # --episodes per world set, as the paper's 30
-            m, eps = evaluate(policy, bind, worlds, per_world, args.seed)
+            m, eps = evaluate(policy, bind, worlds, per_world, args.seed, progress=True)
             tag = f"{name}-{'train' if label == 'training world' else 'random'}"
             meta = dict(_meta(args, world_spec, worlds), episodes_per_world=per_world)
             write_report(args.out, tag, policy, m, eps, worlds, meta, figure=not args.no_figure)
@@ -316,8 +359,8 @@ def run_compare(args) -> int:
 def run_logs(argv) -> int:
     from dprl_flight.eval.evaluate import log_metrics
 
-    p = argparse.ArgumentParser(prog=f"{PROG} logs", description="SR, end rates, duration, path length, speeds and "
-                                "clearance over a folder of MCAP flight logs (dprl-fly's or dprl-eval --log-mcap's).")
+    p = CliParser(prog=f"{PROG} logs", description="SR, end rates, duration, path length, speeds and "
+                  "clearance over a folder of MCAP flight logs (dprl-fly's or dprl-eval --log-mcap's).")
     p.add_argument("folder", type=Path, help="a folder of .mcap flight logs (searched recursively)")
     p.add_argument("--out", type=Path, help="write the metrics and per-flight rows as JSON here")
     args = p.parse_args(argv)
@@ -346,9 +389,7 @@ def main(argv=None) -> int:
             return 2
     compare = bool(argv) and argv[0] == "compare"
     parser = _compare_parser() if compare else _eval_parser()
-    args = parser.parse_args(argv[1:] if compare else argv)
-    if args.episodes < 1:
-        parser.error("--episodes must be at least 1")
+    args = parser.parse_args(argv[1:] if compare else argv)  # a mistake: one line, exit 2 (dprl_flight.cli)
     try:
         return run_compare(args) if compare else run_eval(args)
     except EvalError as exc:

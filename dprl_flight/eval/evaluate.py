@@ -7,7 +7,7 @@ model, models/pretrained.onnx), `planner` (the map-building planner: noisy depth
 checkpoint (camera, noise, action contract); overrides that would change that contract are refused.
 
 World sets (`load_world_set`): FILE.json, a DIR of them, `paper:SEEDS` or `random:SEEDS` (generated; SEEDS like
-`0-9`, `3,5,8` or `0-4,7`).
+`0-9`, `3,5,8` or `0-4,7`); `world_set_size` counts them without building them (dprl-eval's limits).
 
 Episodes are paired: episode (world w, k) has the same goal and noise draws for every policy evaluated with the same
 worlds and seed (`run_episodes`), so two policies compare episode by episode (`paired_sr_difference`).
@@ -48,26 +48,36 @@ class EvalError(ValueError):
 # ------------------------------------------------------------------------------------------------ world sets
 
 
-def parse_seeds(text: str) -> list[int]:
-    """'0-9' -> 0..9, '3,5,8' -> [3, 5, 8], '0-2,7' -> [0, 1, 2, 7]."""
-    seeds: list[int] = []
+def _seed_ranges(text: str) -> list[range]:
+    """The seed list's parts as ranges, not yet expanded: 'paper:0-999999999' is counted, not materialised."""
+    ranges = []
     try:
         for part in text.split(","):
             part = part.strip()
-            if "-" in part:
-                lo, hi = (int(x) for x in part.split("-", 1))
-                if hi < lo or lo < 0:
-                    raise ValueError
-                seeds.extend(range(lo, hi + 1))
-            else:
-                seeds.append(int(part))
-                if seeds[-1] < 0:
-                    raise ValueError
-    except ValueError:
-        raise EvalError(f"--worlds: {text!r} is not a seed list (like 0-9 or 3,5,8)") from None
-    if not seeds:
-        raise EvalError(f"--worlds: {text!r} names no seed")
-    return seeds
+            lo, hi = (int(x) for x in part.split("-", 1)) if "-" in part else (int(part), int(part))
+            if hi < lo or lo < 0:
+                raise ValueError
+            ranges.append(range(lo, hi + 1))
+    except ValueError:  # also a number beyond int()'s 4300 digits
+        raise EvalError(f"--worlds: {text[:40]!r} is not a seed list (like 0-9 or 3,5,8)") from None
+    return ranges
+
+
+def parse_seeds(text: str) -> list[int]:
+    """'0-9' -> 0..9, '3,5,8' -> [3, 5, 8], '0-2,7' -> [0, 1, 2, 7]."""
+    return [seed for r in _seed_ranges(text) for seed in r]
+
+
+def world_set_size(spec: str) -> int:
+    """How many worlds `spec` names, counted without generating or reading them (a limit is checked on this
+    before anything is built); 0 for a spec that names none (load_world_set says why)."""
+    for generator in ("paper", "random"):
+        if spec.startswith(generator + ":"):
+            return sum(len(r) for r in _seed_ranges(spec[len(generator) + 1:]))
+    path = Path(spec)
+    if path.is_dir():
+        return sum(1 for _ in path.glob("*.json"))
+    return 1 if path.is_file() else 0
 
 
 def load_world_set(spec: str, cfg: Config) -> list[World]:
@@ -250,18 +260,68 @@ def paired_sr_difference(a: list[dict], b: list[dict]) -> dict:
     return {"episodes": len(common), "difference": d, "difference_95": [lo, hi]}
 
 
+PROGRESS_DELAY_S = 2.0
+"""An evaluation shows a progress bar once it has run this long (a short one stays quiet)."""
+
+
+class _Progress:
+    """run_episodes' observer that counts the episodes that count (a drone's first `wanted`, as run_episodes keeps
+    them) on a tqdm bar on stderr, shown after PROGRESS_DELAY_S; it passes every call on to `inner` (--live's
+    observer, or None) and, like it, only reads."""
+
+    def __init__(self, worlds: list[World], episodes_per_world: int, inner, desc: str, batch: int = 20) -> None:
+        import sys
+
+        from tqdm import tqdm
+
+        drones, copies = batch_layout(worlds, episodes_per_world, batch)
+        share = -(-episodes_per_world // copies)
+        # as run_episodes: the last copies of a world may fly fewer episodes (or none: clipped at 0)
+        self.wanted = np.clip([episodes_per_world - (i % copies) * share for i in range(len(drones))], 0, share)
+        self.done = np.zeros(len(drones), dtype=np.int64)
+        self.inner = inner
+        tty = sys.stderr.isatty()
+        # off a terminal (a log file, a pipe) a refresh every 10 s, not a stream of carriage returns
+        self.bar = tqdm(total=len(worlds) * episodes_per_world, desc=desc, unit="episode", delay=PROGRESS_DELAY_S,
+                        mininterval=0.5 if tty else 10.0, dynamic_ncols=tty, file=sys.stderr, leave=False)
+
+    def started(self, env) -> None:
+        if self.inner is not None:
+            self.inner.started(env)
+
+    def before_step(self, env, actions) -> None:
+        if self.inner is not None:
+            self.inner.before_step(env, actions)
+
+    def after_step(self, env, result) -> None:
+        if self.inner is not None:
+            self.inner.after_step(env, result)
+        ended = np.asarray(result[2]) | np.asarray(result[3])
+        if ended.any():
+            self.done[ended] += 1
+            self.bar.update(int(np.minimum(self.done, self.wanted).sum()) - self.bar.n)
+
+    def close(self) -> None:
+        self.bar.close()
+        if self.inner is not None:
+            self.inner.close()
+
+
 def evaluate(policy: Policy, bind, worlds: list[World], episodes_per_world: int, seed: int,
-             record: bool = False, live=None) -> tuple[dict, list]:
+             record: bool = False, live=None, progress: bool = False) -> tuple[dict, list]:
     """Run the episodes and score them. `live`: a dprl_flight.eval.live.LiveEvaluation that watches the batch as it
-    runs (it only reads the simulator's state: the episodes and metrics are those of a run without it)."""
+    runs (it only reads the simulator's state: the episodes and metrics are those of a run without it).
+    `progress`: a progress bar of the episodes on stderr, once the evaluation has run PROGRESS_DELAY_S."""
     if bind is not None:
         bind(batch_layout(worlds, episodes_per_world)[0])  # a planner on the map needs each drone's world
+    observer = _Progress(worlds, episodes_per_world, live, policy.name) if progress else live
     t0 = time.perf_counter()
     try:
-        episodes = run_episodes(policy, policy.cfg, worlds, episodes_per_world, seed, record=record, observer=live)
+        episodes = run_episodes(policy, policy.cfg, worlds, episodes_per_world, seed, record=record,
+                                observer=observer)
     finally:
-        if live is not None:
-            live.close()
+        if observer is not None:
+            observer.close()
     m = metrics(episodes, policy)
     if policy.stats is not None:
         m["planner"] = policy.stats()
