@@ -19,16 +19,24 @@ Stopping never waits on a viewer either: foxglove-sdk's `stop()` waits until eve
 which a stuck client (one that stopped reading, its TCP window full) delays until its TCP connection times out.
 `LiveServer.stop()` waits at most `stop_timeout` seconds for it and then returns; the listening socket is closed
 first, so no new viewer connects, and the process exiting closes what is left.
+
+A client's invalid messages (junk frames, unknown ops) cost the flight one stderr line, not one each: foxglove-sdk
+logs an error per invalid message (through Python's logging, logger `foxglove.websocket.connected_client`), which let
+any local client write 548 lines for 500 junk frames. `invalid_messages` counts them: the first is printed, the rest
+are summed up ("N invalid messages from clients, last: ...") at most every INVALID_REPORT_PERIOD_S seconds and when
+the last server stops. `serve.Replay` (dprl-replay --serve) does the same.
 """
 
 from __future__ import annotations
 
 import ipaddress
+import logging
+import sys
 import threading
 import time
 
 __all__ = ["LiveServer", "LiveServerError", "parse_live_address", "ws_url", "DEFAULT_PORT", "LATCHED_TOPICS",
-           "EARLY_WINDOW_S", "EARLY_MESSAGES"]
+           "EARLY_WINDOW_S", "EARLY_MESSAGES", "INVALID_REPORT_PERIOD_S", "invalid_messages"]
 
 DEFAULT_PORT = 8765
 """Foxglove's default WebSocket port."""
@@ -38,6 +46,85 @@ EARLY_WINDOW_S = 2.0
 EARLY_MESSAGES = 16
 """A channel's first messages (at most EARLY_MESSAGES, logged in its first EARLY_WINDOW_S seconds) go to a client
 that subscribes within that window: it could not have subscribed before the channel was advertised."""
+
+
+INVALID_REPORT_PERIOD_S = 30.0
+"""The shortest time between two summary lines of clients' invalid messages (see the module docstring)."""
+_SDK_CLIENT_LOGGER = "foxglove.websocket.connected_client"  # where foxglove-sdk 0.30 logs "Invalid message from ..."
+_INVALID_PREFIX = "Invalid message from "
+_MAX_REASON = 160  # characters of a client-provided reason printed (it may quote the client's own bytes)
+
+
+class _InvalidMessages(logging.Filter):
+    """The filter on foxglove-sdk's client logger that turns one record per invalid message into the first one and
+    periodic summaries on stderr (module docstring); every other record of the SDK passes unchanged. One per process
+    (the SDK's logger is); `attach` / `detach` by each server, the last `detach` prints what is left to say. It stays
+    on the logger once attached: a server still closing in the background after `stop()` may log more."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._lock = threading.Lock()
+        self._servers = 0
+        self.prog = "dprl-flight"
+        self.count = 0  # invalid messages since the first server attached
+        self._unreported = 0
+        self._last = ""
+        self._reported_at = 0.0
+
+    def attach(self, prog: str) -> None:
+        with self._lock:
+            if self._servers == 0:  # a new serving period: its first invalid message is printed again
+                self.prog, self.count, self._unreported, self._last = prog, 0, 0, ""
+                logging.getLogger(_SDK_CLIENT_LOGGER).addFilter(self)  # idempotent
+            self._servers += 1
+
+    def detach(self) -> None:
+        with self._lock:
+            self._servers = max(0, self._servers - 1)
+            if self._servers == 0:
+                self._summary()
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        try:
+            text = record.getMessage()
+        except Exception:  # noqa: BLE001 - a record that cannot format is the SDK's business, not ours
+            return True
+        if not text.startswith(_INVALID_PREFIX):
+            return True
+        reason = _printable(text[len(_INVALID_PREFIX):])
+        with self._lock:
+            self.count += 1
+            self._last = reason
+            now = time.monotonic()
+            if self.count == 1:
+                self._reported_at = now
+                self._print(f"invalid message from {reason} (further ones are counted: a summary every "
+                            f"{INVALID_REPORT_PERIOD_S:g} s at most, and at the end)")
+            else:
+                self._unreported += 1
+                if now - self._reported_at >= INVALID_REPORT_PERIOD_S:
+                    self._summary()
+        return False
+
+    def _summary(self) -> None:  # under the lock
+        if self._unreported:
+            self._print(f"{self._unreported} more invalid messages from clients ({self.count} in all), last: from "
+                        f"{self._last}")
+            self._unreported = 0
+            self._reported_at = time.monotonic()
+
+    def _print(self, text: str) -> None:
+        print(f"{self.prog}: warning: live view: {text}", file=sys.stderr, flush=True)
+
+
+def _printable(text: str) -> str:
+    """A client-controlled reason as one short, harmless line (no terminal escapes, no newlines)."""
+    clean = "".join(c if c.isprintable() else "?" for c in " ".join(text.split()))
+    return clean if len(clean) <= _MAX_REASON else clean[:_MAX_REASON] + "..."
+
+
+invalid_messages = _InvalidMessages()
+"""The process's counter of clients' invalid messages (`count`), shared by every live and replay server."""
 
 
 class LiveServerError(ValueError):
@@ -102,10 +189,12 @@ class LiveServer:
             def on_subscribe(self, client, channel) -> None:  # a late viewer still gets the scene
                 server._resend(channel.topic, getattr(client, "id", None))
 
+        invalid_messages.attach(name)
         try:
             self._server = foxglove.start_server(name=name, host=self.host, port=port, context=self._context,
                                                  server_listener=_Listener(), message_backlog_size=int(backlog))
         except RuntimeError as exc:
+            invalid_messages.detach()
             raise LiveServerError(f"live view on {self.host}:{port}: {exc}") from None
         self.port = int(self._server.port)
         self._stopped = False
@@ -183,3 +272,4 @@ class LiveServer:
 
         threading.Thread(target=_stop, name="live-server-stop", daemon=True).start()
         self.stopped_cleanly = done.wait(self.stop_timeout)
+        invalid_messages.detach()  # the last server's stop prints the summary of what was not yet reported

@@ -14,8 +14,9 @@ last message before the new time again: the obstacles, the camera mount and cali
 the end. A message's log time is its original one: the timeline shows the flight as it was recorded.
 
 The server is foxglove-sdk's (its own context), bound like `live.LiveServer`: `[HOST:]PORT`, a bare port binds to
-loopback, port 0 picks a free one, a taken port is a `LiveServerError`. It is not `LiveServer` itself because the
-playback control needs the server started with a time range and a listener of its own.
+loopback, port 0 picks a free one, a taken port is a `LiveServerError`, and clients' invalid messages are counted,
+not printed one line each (`live.invalid_messages`). It is not `LiveServer` itself because the playback control needs
+the server started with a time range and a listener of its own.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from dprl_flight.flightlog.live import DEFAULT_PORT, LATCHED_TOPICS, LiveServerError, parse_live_address, ws_url
+from dprl_flight.flightlog.live import (DEFAULT_PORT, LATCHED_TOPICS, LiveServerError, invalid_messages,
+                                        parse_live_address, ws_url)
 from dprl_flight.flightlog.reader import FlightLogError
 
 __all__ = ["Recording", "Replay", "load_recording", "DEFAULT_PORT"]
@@ -168,12 +170,14 @@ class Replay:
                 return replay._on_control(request)
 
         self._context = foxglove.Context()
+        invalid_messages.attach(name)
         try:
             self._server = foxglove.start_server(
                 name=name, host=self.host, port=port, context=self._context, server_listener=_Listener(),
                 capabilities=[Capability.Time], message_backlog_size=int(backlog),
                 playback_time_range=(recording.start, max(recording.end, recording.start + 1)))
         except RuntimeError as exc:
+            invalid_messages.detach()
             raise LiveServerError(f"replay server on {self.host}:{port}: {exc}") from None
         self.port = int(self._server.port)
         self._channels = {
@@ -351,3 +355,4 @@ class Replay:
         done = threading.Thread(target=self._server.stop, name="replay-server-stop", daemon=True)
         done.start()
         done.join(timeout)
+        invalid_messages.detach()  # the last server's stop prints the summary of what was not yet reported

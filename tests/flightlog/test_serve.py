@@ -322,3 +322,34 @@ def test_ctrl_c_stops_a_looping_replay_cleanly(flight):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0 and "stopped" in out and "Traceback" not in err, (out, err)
+
+
+@pytest.mark.parametrize("server", ["live", "replay"])
+def test_500_junk_frames_cost_two_stderr_lines_not_500(flight, capsys, server):
+    """Observed: any local client wrote one dprl-fly stderr line per invalid message (foxglove-sdk logs each):
+    548 lines for 500 junk frames. Now the first is printed and the rest summed up (here at the stop)."""
+    from websockets.sync.client import connect
+
+    from dprl_flight.flightlog.live import invalid_messages
+
+    serving = LiveServer(0, name="dprl-fly") if server == "live" else Replay(load_recording(flight), 0)
+    capsys.readouterr()
+    try:
+        with connect(serving.url, subprotocols=["foxglove.sdk.v1"], open_timeout=5, close_timeout=1) as ws:
+            for i in range(500):  # junk text, an unknown binary opcode, an unknown op quoting a terminal escape
+                ws.send(f"junk {i}" if i % 3 == 0 else bytes([0x07, i % 256]) if i % 3 == 1
+                        else json.dumps({"op": "\x1b[2J" + "x" * 500}))
+            end = time.monotonic() + 10
+            while invalid_messages.count < 500 and time.monotonic() < end:
+                time.sleep(0.02)
+            assert invalid_messages.count == 500
+            serving.stop()  # the summary line: printed when the last server stops
+    finally:
+        serving.stop()
+    err = capsys.readouterr().err.strip().splitlines()
+    prog = "dprl-fly" if server == "live" else "dprl-replay"
+    assert len(err) == 2, err
+    assert err[0].startswith(f"{prog}: warning: live view: invalid message from 127.0.0.1:"), err
+    assert err[1].startswith(f"{prog}: warning: live view: 499 more invalid messages from clients (500 in all), "
+                             "last: from 127.0.0.1:"), err
+    assert all("\x1b" not in line and len(line) < 400 for line in err), err
