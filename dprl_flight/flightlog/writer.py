@@ -211,6 +211,10 @@ _JSON_SCHEMAS: dict[str, dict] = {
             "phase": {"type": "string", "description": "the bridge's phase (ALIGN, FLY, ...)"},
             "time_boot_ms": {"type": "integer", "description": "the autopilot's time since boot of this state "
                                                                "(LOCAL_POSITION_NED.time_boot_ms); absent if unknown"},
+            "plausible": {"type": "boolean", "description": "the safety layer found this state plausible (false: "
+                                                           "not fed to the policy, not on /pose)"},
+            "state_problem": {"type": "string", "description": "why the safety layer found the state implausible "
+                                                             "(its verdict's reason); absent when plausible"},
             # what dprl-sitl --live adds (dprl_flight/sitl/live.py): the simulated vehicle's own flags
             "height": _num("m above home (dprl-sitl)"),
             "landed": {"type": "boolean", "description": "dprl-sitl: on the ground"},
