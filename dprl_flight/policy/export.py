@@ -263,6 +263,12 @@ def export_onnx(actor: torch.nn.Module, cfg: Config, path: str | os.PathLike, ru
             onnx.checker.check_model(proto, full_check=True)
         except Exception as exc:
             raise ExportError(f"onnx.checker rejects the exported model: {exc}") from None
+        from dprl_flight.policy.runtime import model_problems
+
+        problems = model_problems(proto)  # what the runtime would refuse (say, a newer exporter's custom domains)
+        if problems:
+            raise ExportError(f"the exported model would be refused by the policy runtime: {'; '.join(problems)}; "
+                              f"{path} not written")
         onnx.save(proto, os.fspath(tmp))
 
         try:

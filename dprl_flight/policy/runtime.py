@@ -7,6 +7,10 @@ The model's contract (metadata ``dprl_flight.contract``, see policy.export) is c
 session's inputs and outputs and against `expect`; any difference is a ContractError that names the key, the
 model's value and the expected one. Preprocessing calls dprl_flight.observation (encode_depth, build_state,
 depth_to_network) with the Config rebuilt from the contract: the very code the simulator runs.
+
+A model file is untrusted input (docs/security.md): before onnxruntime parses it, `checked_model_bytes` refuses
+operators outside ONNX's standard domains (a custom op would need a library loaded, and none ever is) and weights
+stored in other files; the contract is parsed with jsontext, so a malformed or hostile one is a ContractError.
 """
 
 from __future__ import annotations
@@ -19,13 +23,15 @@ from typing import Any
 
 import numpy as np
 
+from dprl_flight import jsontext
 from dprl_flight.config import Config, ConfigError, from_dict
 from dprl_flight.observation import (action_bounds, action_fields, action_to_command, build_state, command_bounds,
                                      depth_to_network, encode_depth, sensor_depth, state_dim, state_fields,
                                      state_scales)
 from dprl_flight.policy.export import CONTRACT_KEY, CONTRACT_VERSION, INPUT_NAMES, OUTPUT_NAME
 
-__all__ = ["ContractError", "PolicyRuntime", "contract_get", "contract_differences"]
+__all__ = ["ContractError", "PolicyRuntime", "contract_get", "contract_differences", "checked_model_bytes",
+           "model_problems"]
 
 _REQUIRED = object()
 _MISSING = object()
@@ -115,6 +121,95 @@ def contract_differences(contract: dict, expect: dict) -> list[str]:
     return out
 
 
+# ------------------------------------------------------------------------------------- untrusted files
+
+STANDARD_DOMAINS = ("", "ai.onnx")
+"""The operator domains a policy may use: ONNX's own operators (all an exported actor needs). Anything else
+(com.microsoft's contrib and EPContext nodes, which can name files to load, or a custom domain that would need a
+custom-op library) is refused before onnxruntime sees the model. No custom-op library is ever registered: the
+session options never call register_custom_ops_library, whatever the model or its metadata says."""
+
+MAX_MODEL_BYTES = 2**31 - 1
+"""protobuf's limit on one message: an ONNX file past it cannot be a model without external data."""
+
+
+def checked_model_bytes(path: str | os.PathLike) -> bytes:
+    """The bytes of the ONNX file at `path`, after checking that running it needs nothing but ONNX's standard
+    operators and the file itself; ContractError (naming the file and the problem) otherwise.
+
+    Refused: operators of any other domain (also in subgraphs and in the opset imports), model-local functions
+    (their own domains), and tensors stored as external data (weights read from other files, at any path: a
+    dprl-flight export keeps every weight inside the .onnx file)."""
+    import onnx
+    from google.protobuf.message import DecodeError
+
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size > MAX_MODEL_BYTES:
+            raise ContractError(f"{path}: {size} bytes, more than an ONNX model file can hold "
+                                f"({MAX_MODEL_BYTES}); not a dprl-flight policy")
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ContractError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    model = onnx.ModelProto()
+    try:
+        model.ParseFromString(data)
+    except (DecodeError, RuntimeError, ValueError) as exc:  # RecursionError (too-deep nesting) is a RuntimeError
+        raise ContractError(f"{path}: not a loadable ONNX model (not ONNX protobuf: {exc})") from None
+    problems = model_problems(model)
+    if problems:
+        raise ContractError(f"{path}: refused: " + "; ".join(problems[:5])
+                            + (f"; and {len(problems) - 5} more" if len(problems) > 5 else ""))
+    return data
+
+
+def model_problems(model) -> list[str]:
+    """Why an onnx.ModelProto needs more than ONNX's standard operators and its own file to run (empty: it does
+    not). Walks the main graph and every subgraph (If, Loop, Scan bodies) without recursion."""
+    import onnx
+
+    problems = []
+    for opset in model.opset_import:
+        if opset.domain not in STANDARD_DOMAINS:
+            problems.append(f"it imports operator domain {opset.domain!r} (only ONNX's standard operators run here)")
+    for function in model.functions:
+        problems.append(f"it defines function {function.domain}:{function.name} (only ONNX's standard operators "
+                        f"run here)")
+
+    def external(tensor, where: str) -> None:
+        if tensor.data_location == onnx.TensorProto.EXTERNAL or len(tensor.external_data):
+            location = next((e.value for e in tensor.external_data if e.key == "location"), "?")
+            problems.append(f"{where} {tensor.name!r} is stored in another file ({location!r}); a policy keeps every "
+                            f"weight inside its .onnx file")
+
+    graphs = [(model.graph, "graph")]
+    while graphs:
+        graph, where = graphs.pop()
+        for tensor in graph.initializer:
+            external(tensor, f"{where} initializer")
+        for sparse in graph.sparse_initializer:
+            external(sparse.values, f"{where} sparse initializer")
+            external(sparse.indices, f"{where} sparse initializer")
+        for node in graph.node:
+            if node.domain not in STANDARD_DOMAINS:
+                problems.append(f"{where} node {node.name or node.op_type!r} is operator {node.domain}:{node.op_type}, "
+                                f"not an ONNX standard operator (custom operators are never loaded)")
+            for attr in node.attribute:
+                for tensor in [attr.t] if attr.HasField("t") else []:
+                    external(tensor, f"{where} node {node.name or node.op_type!r} constant")
+                for tensor in attr.tensors:
+                    external(tensor, f"{where} node {node.name or node.op_type!r} constant")
+                for sparse in ([attr.sparse_tensor] if attr.HasField("sparse_tensor") else []) + list(
+                        attr.sparse_tensors):
+                    external(sparse.values, f"{where} node {node.name or node.op_type!r} constant")
+                    external(sparse.indices, f"{where} node {node.name or node.op_type!r} constant")
+                if attr.HasField("g"):
+                    graphs.append((attr.g, f"{where} > {node.op_type}.{attr.name}"))
+                graphs.extend((g, f"{where} > {node.op_type}.{attr.name}") for g in attr.graphs)
+    return problems
+
+
 # ------------------------------------------------------------------------------------------- runtime
 
 
@@ -132,9 +227,12 @@ class PolicyRuntime:
         opts.inter_op_num_threads = 1
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.log_severity_level = 3
+        # the bytes that were checked are the bytes onnxruntime parses (no second read of a file that may have
+        # changed), as ONNX protobuf only
+        opts.add_session_config_entry("session.load_model_format", "ONNX")
+        model_bytes = checked_model_bytes(self.path)
         try:
-            self.session = ort.InferenceSession(os.fspath(self.path), sess_options=opts,
-                                                providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(model_bytes, sess_options=opts, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own pybind types for a damaged or foreign file
             raise ContractError(f"{self.path}: not a loadable ONNX model ({type(exc).__name__}: "
                                 f"{str(exc).strip().splitlines()[0] if str(exc).strip() else ''})") from None
@@ -143,7 +241,7 @@ class PolicyRuntime:
             raise ContractError(f"{self.path}: not a dprl-flight policy (no '{CONTRACT_KEY}' metadata; export it "
                                 f"with dprl-export onnx)")
         try:
-            contract = json.loads(meta[CONTRACT_KEY])
+            contract = jsontext.loads(meta[CONTRACT_KEY])
         except json.JSONDecodeError as exc:
             raise ContractError(f"{self.path}: the '{CONTRACT_KEY}' metadata is not valid JSON ({exc})") from None
         if not isinstance(contract, dict):
