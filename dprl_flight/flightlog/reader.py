@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import base64
 import io
-import json
 import mmap
 import os
 import struct
@@ -36,8 +35,9 @@ from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, ChunkIndex, Message, Metadata, MetadataIndex, Schema, Statistics
-from mcap.stream_reader import get_chunk_data_stream
 from mcap_protobuf.decoder import DecoderFactory
+
+from dprl_flight import jsontext
 
 __all__ = ["FlightLogError", "FlightLog", "read_flight_log"]
 
@@ -124,8 +124,8 @@ class FlightLog:
 
         def load(key):
             try:
-                return json.loads(info[key])
-            except (KeyError, ValueError):
+                return jsontext.loads(info[key])
+            except (KeyError, ValueError):  # jsontext reports too-deep nesting as a ValueError (JSONDecodeError)
                 return None
 
         bounds, start, goal = load("bounds"), load("start"), load("goal")
@@ -200,8 +200,11 @@ def _decode_raw_image(d: dict) -> dict:
 
 
 def _decode_array(rec: dict) -> np.ndarray:
+    dtype = np.dtype(str(rec["dtype"]))
+    if dtype.kind not in "biuf" or dtype.hasobject or dtype.subdtype is not None:
+        raise ValueError(f"array dtype {rec['dtype']!r} is not a number type")
     raw = base64.b64decode(rec["b64"])
-    arr = np.frombuffer(raw, dtype=np.dtype(rec["dtype"])).reshape(rec["shape"])
+    arr = np.frombuffer(raw, dtype=dtype).reshape(rec["shape"])
     return arr.astype(arr.dtype.newbyteorder("="), copy=True)  # native byte order, writable
 
 
@@ -212,8 +215,16 @@ class _Decoder:
 
     def __call__(self, schema: Schema | None, channel: Channel, message: Message) -> Any:
         enc = channel.message_encoding
+        value = self._decode(schema, channel, message)
+        check = _SHAPES.get(channel.topic)
+        if check is not None:
+            check(value)
+        return value
+
+    def _decode(self, schema: Schema | None, channel: Channel, message: Message) -> Any:
+        enc = channel.message_encoding
         if enc == "json":
-            obj = json.loads(message.data)
+            obj = jsontext.loads(message.data)
             if channel.topic == "/policy/tick" and isinstance(obj, dict):
                 for key, out in (("depth", "depth_u8"), ("state", "state"), ("action", "action")):
                     if isinstance(obj.get(key), dict) and "b64" in obj[key]:
@@ -230,6 +241,76 @@ class _Decoder:
                 d = _decode_raw_image(d)
             return d
         return message.data  # unknown encoding: the raw bytes
+
+
+# The topics FlightLog's accessors (and so the replay and evaluation metrics) interpret, and what each of their
+# messages must hold: a file can name any schema and encoding for any topic, so a message that is not shaped like
+# the writer's fails its chunk as undecodable (listed in FlightLog.corrupt) instead of a KeyError in a metric.
+
+def _at(value: Any, path: str) -> Any:
+    for part in path.split("."):
+        if not isinstance(value, dict) or part not in value:
+            raise ValueError(f"it has no {path}")
+        value = value[part]
+    return value
+
+
+def _numbers(value: Any, *paths: str) -> None:
+    for path in paths:
+        v = _at(value, path)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"its {path} is {type(v).__name__}, not a number")
+
+
+def _object(value: Any) -> None:
+    if not isinstance(value, dict):
+        raise ValueError(f"it is a {type(value).__name__}, not an object")
+
+
+def _list_of_objects(value: Any, path: str) -> list:
+    items = _at(value, path)
+    if not isinstance(items, list) or not all(isinstance(item, dict) for item in items):
+        raise ValueError(f"its {path} is not a list of objects")
+    return items
+
+
+def _pose_shape(value: Any) -> None:
+    _numbers(value, "pose.position.x", "pose.position.y", "pose.position.z", "pose.orientation.x",
+             "pose.orientation.y", "pose.orientation.z", "pose.orientation.w")
+    stamp = value.get("timestamp")
+    if stamp is not None and not (isinstance(stamp, int) and 0 <= stamp < _INT64_LIMIT):
+        raise ValueError(f"its timestamp {stamp!r} is not a time in ns")
+
+
+def _tick_shape(value: Any) -> None:
+    _object(value)
+    for key in ("depth_u8", "state", "action"):
+        if not isinstance(value.get(key), np.ndarray):
+            raise ValueError(f"it has no {key} array")
+    if not isinstance(value.get("extra", {}), dict):
+        raise ValueError("its extra is not an object")
+
+
+def _scene_shape(value: Any) -> None:
+    for entity in _list_of_objects(value, "entities"):
+        if entity.get("id") == "obstacles":
+            for kv in _list_of_objects(entity, "metadata"):
+                if not (isinstance(kv.get("key"), str) and isinstance(kv.get("value"), str)):
+                    raise ValueError("its obstacles metadata is not key/value strings")
+            for c in _list_of_objects(entity, "cylinders"):
+                _numbers(c, "pose.position.x", "pose.position.y", "size.x", "size.z")
+        elif entity.get("id") == "goal":
+            for sphere in _list_of_objects(entity, "spheres"):
+                _numbers(sphere, "pose.position.x", "pose.position.y", "pose.position.z")
+
+
+def _image_shape(value: Any) -> None:
+    _at(value, "data")
+
+
+_SHAPES = {"/pose": _pose_shape, "/policy/tick": _tick_shape, "/events": _object, "/mavlink/setpoint": _object,
+           "/world/obstacles": _scene_shape, "/camera/depth": _image_shape}
+_INT64_LIMIT = 2**63  # times are numpy int64 ns downstream
 
 
 # -------------------------------------------------------------------------------------------- reading
@@ -257,11 +338,44 @@ def _opcode_name(op: int) -> str:
         return f"opcode 0x{op:02x}"
 
 
+MAX_CHUNK_BYTES = 256 * 1024 * 1024
+"""The largest chunk read (uncompressed; the writer's are ~256 KiB, one depth frame more at most): a chunk claiming
+more is damaged or hostile (a small zstd frame can expand to gigabytes), and no decompression ever produces more
+than the chunk's own stated size."""
+
+
+def _decompress(chunk: Chunk) -> bytes:
+    """A chunk's data, decompressed to at most one byte more than its stated size (so a longer output is seen as
+    a mismatch without ever being held whole)."""
+    size = chunk.uncompressed_size
+    if size > MAX_CHUNK_BYTES:
+        raise _Damaged(f"it claims {size} bytes uncompressed, more than a flight log's chunk holds "
+                       f"({MAX_CHUNK_BYTES})")
+    if chunk.compression == "zstd":
+        import zstandard
+
+        with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(chunk.data)) as reader:
+            return reader.read(size + 1)
+    if chunk.compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=size + 1)
+    if chunk.compression == "":
+        return chunk.data
+    raise _Damaged(f"unknown compression {chunk.compression!r}")
+
+
 def _chunk_records(chunk: Chunk) -> list[Any]:
     """The Schema, Channel and Message records of a chunk, its CRC checked (when it has one) and its size too."""
-    stream, length = get_chunk_data_stream(chunk, validate_crc=True)
+    data = _decompress(chunk)
+    length = len(data)
     if length != chunk.uncompressed_size:
-        raise _Damaged(f"decompressed to {length} bytes, the chunk says {chunk.uncompressed_size}")
+        raise _Damaged(f"decompressed to {length if length <= chunk.uncompressed_size else 'more than'} bytes, "
+                       f"the chunk says {chunk.uncompressed_size}")
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise _Damaged(f"CRC mismatch: the chunk says {chunk.uncompressed_crc:#010x}, its data has "
+                       f"{zlib.crc32(data):#010x}")
+    stream = ReadDataStream(io.BytesIO(data))
     records: list[Any] = []
     while stream.count < length:
         if length - stream.count < 9:
@@ -365,6 +479,8 @@ class _Collector:
                 if channel is None:
                     raise _Damaged(f"a message on unknown channel {record.channel_id}")
                 schema = self.schemas.get(channel.schema_id)
+                if record.log_time >= _INT64_LIMIT:
+                    raise _Damaged(f"a {channel.topic} message's log time {record.log_time} is past any flight's")
                 try:
                     value = self.decode(schema, channel, record)
                 except Exception as exc:  # noqa: BLE001 - JSON, protobuf, base64, numpy: each fails its own way
