@@ -107,6 +107,16 @@ def _load_policy(path: Path):
         raise _Error(f"{path}: cannot load the policy ({type(exc).__name__}: {exc})") from None
 
 
+def _interpreted(flight: Path, fn, *args):
+    """fn(*args) over the log's messages; one that the reader passed but that still does not fit (a foreign file's
+    own schema under a dprl-flight topic name) is a user-facing error naming the file, not a traceback."""
+    try:
+        return fn(*args)
+    except (KeyError, TypeError, IndexError, AttributeError, OverflowError) as exc:
+        raise _Error(f"{flight}: its messages are not shaped like a dprl-flight flight log's "
+                     f"({type(exc).__name__}: {exc})") from None
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog=PROG, description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -138,7 +148,7 @@ def main(argv=None) -> int:
     try:
         log = read_flight_log(args.flight)
         world = load_world(args.world) if args.world else None
-        metrics = flight_metrics(log, world)
+        metrics = _interpreted(args.flight, flight_metrics, log, world)
         print(format_metrics(metrics, log.truncation))
         out = {"metrics": metrics}
         if args.policy:
@@ -150,7 +160,7 @@ def main(argv=None) -> int:
             from dprl_flight.eval.plots import plot_world
 
             if world is None:
-                world = log.world()
+                world = _interpreted(args.flight, log.world)
             if world is None:
                 raise _Error(f"{args.flight}: the log has no /world/obstacles; pass --world FILE.json for --png")
             traj = log.poses()[:, 1:]
