@@ -150,3 +150,14 @@ def test_truncated_and_junk_files(tmp_path, capsys):
         assert replay_main([str(junk)]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("dprl-replay: error:") and str(junk) in err and "\n" not in err
+
+
+def test_metadata_the_metrics_cannot_use_is_one_replay_error_line(tmp_path, capsys):
+    """Shaped like the writer's, yet unusable: world bounds that are an object, not a box."""
+    scene = {"entities": [{"id": "obstacles", "metadata": [{"key": "bounds", "value": '{"a": 1}'}],
+                           "cylinders": [{"pose": {"position": {"x": 3.0, "y": 0.0}}, "size": {"x": 1.0, "z": 5.0}}]}]}
+    path = _log(tmp_path / "bounds.mcap", [_pose(1_000_000_000), ("/world/obstacles", 1_000_000_000,
+                                                                  json.dumps(scene).encode())])
+    assert replay_main([str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("dprl-replay: error:") and str(path) in err and "\n" not in err

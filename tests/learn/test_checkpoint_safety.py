@@ -152,3 +152,32 @@ def test_a_resumed_run_refuses_a_buffer_file_of_another_config(tmp_path):
     (out / "buffer.npz").write_bytes(b"junk")
     with pytest.raises(CheckpointError, match="not a valid replay buffer file"):
         Trainer(cfg, out, resume=True, progress=False)
+
+
+def test_a_buffer_file_s_metadata_cannot_declare_objects_or_nest_too_deeply(tmp_path):
+    """buffer.npz is read with allow_pickle=False and its metadata JSON through jsontext: an object-dtype field or
+    a too-deep document is 'not a valid replay buffer file', never an unpickled object or a RecursionError."""
+    import json
+
+    import numpy as np
+
+    from dprl_flight.learn.buffer import ReplayBuffer
+
+    fields = {"depth": ((1, 4, 4), np.uint8)}
+    good = tmp_path / "good.npz"
+    ReplayBuffer(8, 2, fields, action_dim=4).save(good)
+    with np.load(good) as z:
+        arrays = dict(z)
+    meta = json.loads(str(arrays["meta"]))
+    for name, text in (("object", json.dumps(dict(meta, fields={"depth": [[1, 4, 4], "|O"]}))),
+                       ("deep", "[" * 100_000 + "]" * 100_000)):
+        bad = tmp_path / f"{name}.npz"
+        np.savez(bad, **dict(arrays, meta=np.array(text)))
+        with pytest.raises(ValueError, match="not a valid replay buffer file") as e:
+            ReplayBuffer.load(bad)
+        assert str(bad) in str(e.value)
+    pickled = tmp_path / "pickled.npz"
+    np.savez(pickled, **dict(arrays, reward=np.array([_Payload(f"touch {tmp_path / 'ran'}")], dtype=object)))
+    with pytest.raises(ValueError, match="not a valid replay buffer file"):
+        ReplayBuffer.load(pickled)
+    assert not (tmp_path / "ran").exists()
