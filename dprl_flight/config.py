@@ -556,6 +556,27 @@ class FlyConfig:
     """... for this many seconds is on the ground (for an autopilot that reports neither a landed state nor a crash):
     commanding ends, the vehicle is landed / disarmed, exit 3 CRASH. A landed state ON_GROUND (EXTENDED_SYS_STATE) or
     a crash / "Hit ground" STATUSTEXT ends the flight the same way at once."""
+    max_position_jump: float = 1.5
+    """A reported position further than this (metres, plus what 1 g could add over the gap) from where the last
+    plausible position and the reported velocities put the vehicle is a jump (a glitch, a spoofed or corrupt report):
+    verdict `jump`, brake, not fed to the policy, left out of the log's /pose and the flight's metrics."""
+    position_jump_reset_s: float = 1.0
+    """A jump that persists this many seconds is taken as the estimator's reset: the new position becomes the
+    reference (braking until then)."""
+    below_ground_margin: float = 1.0
+    """Armed in ALIGN / FLY, a reported height more than this below the take-off point is implausible (the vehicle
+    cannot be under the ground): verdict `below_ground`, brake, not fed to the policy; the low-and-still ground rule
+    ignores it."""
+    below_floor_margin: float = 0.3
+    """Armed in ALIGN / FLY with the floor on, a vehicle more than this below the floor (it sank or was pushed there):
+    verdict `below_floor`, horizontal motion and yaw stopped and a climb back at (depth under the floor) /
+    floor_approach_s, at least 0.2 m/s."""
+    max_tilt_deg: float = 60.0
+    """A roll or pitch beyond this (degrees; no multirotor flies there on purpose, and a body-fixed camera then looks
+    at the sky or the ground) ..."""
+    max_tilt_time: float = 0.5
+    """... for longer than this many seconds: verdict `tilt`, brake (the autopilot levels the vehicle), the policy not
+    fed."""
 
 
 @dataclass
@@ -804,11 +825,12 @@ def _check_fly(f: FlyConfig) -> None:
                 "state_max_age", "heartbeat_timeout", "max_plausible_speed", "max_plausible_distance"):
         if not getattr(f, key) > 0:
             raise ConfigError(f"fly.{key}: must be positive, got {getattr(f, key)}")
-    for key in ("floor_approach_s", "ground_time"):
+    for key in ("floor_approach_s", "ground_time", "max_position_jump", "position_jump_reset_s", "max_tilt_deg",
+                "max_tilt_time"):
         if not getattr(f, key) > 0:
             raise ConfigError(f"fly.{key}: must be positive, got {getattr(f, key)}")
     for key in ("align_tolerance_deg", "min_goal_height", "min_height", "ceiling_margin", "goal_clearance", "depth_future_tolerance",
-                "ground_height", "ground_speed"):
+                "ground_height", "ground_speed", "below_ground_margin", "below_floor_margin"):
         if getattr(f, key) < 0:
             raise ConfigError(f"fly.{key}: must be >= 0, got {getattr(f, key)}")
     if f.takeoff_alt is not None and f.takeoff_alt <= 0:

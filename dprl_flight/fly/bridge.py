@@ -44,6 +44,7 @@ from dprl_flight import __version__, frames
 from dprl_flight.config import FlyConfig, to_dict
 from dprl_flight.fly.clock import Clock, SystemClock
 from dprl_flight.fly.dialects import MAV
+from dprl_flight.fly.depth import ReplayDepth
 from dprl_flight.fly.safety import SafetyLayer, SafetyLimits, Verdict
 
 DEFAULT_FENCE = ((-100.0, 100.0), (-100.0, 100.0), (0.2, 30.0))  # ENU, without a world file or fly.geofence
@@ -189,6 +190,11 @@ class Bridge:
         self._last_depth_faults = ""
         self.ground_z = np.nan  # ENU height of the take-off point (the floor and the ground rule are relative to it)
         self._low_since: float | None = None  # the ground rule: since when the vehicle is low and still
+        self._streaming = False  # inside streaming(True): every wait keeps a zero-velocity stream up
+        self._recorded_t = 0.0  # outside ALIGN / FLY: the last position sample recorded, and when (bridge clock)
+        self._last_record = -np.inf
+        self._recorded_depth_t = None
+        link.on_idle = self._idle
 
     # ----------------------------------------------------------------------------------------- reporting
 
@@ -394,9 +400,11 @@ class Bridge:
                 last_request = now
             link.poll()
             link.heartbeat()
+            self._record()
             st = link.state
             if st.t_position > 0 and st.t_attitude > 0 and st.pose() is not None:
                 self.ground_z = float(st.position[2])
+                self.safety.limits.ground_z = self.ground_z
                 if self.fly.floor:
                     self.safety.limits.floor_z = self.ground_z + self.fly.min_height
                 self.event("position", f"local position valid: {np.round(st.position, 2).tolist()} ENU, "
@@ -447,12 +455,55 @@ class Bridge:
     def streaming(self, on: bool = True):
         """While inside, every wait of the link keeps a 10 Hz zero-velocity stream (PX4: OFFBOARD needs > 2 Hz
         setpoints before it is accepted and fails safe COM_OF_LOSS_T after the last one)."""
-        previous = self.link.on_idle
-        self.link.on_idle = self._stream_hold if on else previous
+        previous = self._streaming
+        self._streaming = on or previous
         try:
             yield
         finally:
-            self.link.on_idle = previous
+            self._streaming = previous
+
+    def _idle(self) -> None:
+        """What every wait of the link does between polls: keep the hold stream up (inside streaming(True)) and
+        record the vehicle (outside ALIGN / FLY)."""
+        if self._streaming:
+            self._stream_hold()
+        self._record()
+
+    def _record(self) -> None:
+        """Outside ALIGN and FLY, whose ticks log themselves with their setpoints: the vehicle state, its pose and the
+        depth source's newest frame at most fly.rate_hz, from the first position to the disarm, so that the record
+        covers connecting, take-off and landing too. A state the safety layer finds implausible is logged with its
+        verdict, and left out of /pose (and so of the flight's metrics)."""
+        st, now = self.link.state, self.clock.monotonic()
+        if (self.log is None or self.phase in (Phase.ALIGN, Phase.FLY) or not st.t_position
+                or st.t_position == self._recorded_t or now - self._last_record < 1.0 / self.fly.rate_hz):
+            return
+        self._recorded_t, self._last_record = st.t_position, now
+        problem = self.safety.state_problem(st.position, st.velocity, st.yaw, st.yaw_rate, position_t=st.t_position)
+        pose = st.pose() if problem is None else None
+        t_ns = time.time_ns()
+        if pose is not None and not isinstance(self.depth_source, ReplayDepth):  # a replay's frames are for FLY
+            frame = self.depth_source.latest(pose, attitude=st.attitude())
+            if frame is not None and frame.t != self._recorded_depth_t:
+                self._recorded_depth_t = frame.t
+                self.log.depth(t_ns, frame.depth_m.astype(np.float32))
+        self._log_vehicle(t_ns, st, pose, problem, commanded=None)
+
+    def _log_vehicle(self, t_ns: int, st, pose, problem, commanded) -> None:
+        """/pose (a plausible state only), /vehicle/state (every state, with the safety layer's word on it)."""
+        if pose is not None:  # a body-mounted camera tilts with base_link: its /tf carries roll and pitch
+            attitude = st.attitude() if self.runtime.cfg.camera.mount == "body" else None
+            self.log.pose(t_ns, st.position, st.yaw, time_boot_ms=st.time_boot_ms, attitude=attitude)
+        record = {"position_enu": st.position.tolist(), "velocity_enu": st.velocity.tolist(),
+                  "speed": float(np.linalg.norm(st.velocity)),
+                  "goal_distance": float(np.linalg.norm(st.position - self.o.goal_enu)) if self.o.goal_enu is not None
+                  else None,
+                  "yaw": st.yaw, "yaw_rate": st.yaw_rate, "roll": st.roll, "pitch": st.pitch, "mode": st.mode,
+                  "armed": st.armed, "phase": self.phase.value, "time_boot_ms": st.time_boot_ms,
+                  "plausible": problem is None, "state_problem": problem.reason if problem is not None else None}
+        if commanded is not None:
+            record["commanded_velocity_enu"] = commanded
+        self.log.vehicle_state(t_ns, record)
 
     def _hold(self) -> None:
         """A zero-velocity setpoint."""
@@ -483,6 +534,7 @@ class Bridge:
                 return ExitCode.INTERRUPTED, "interrupted during take-off"
             link.poll()
             link.heartbeat()
+            self._record()
             z = link.state.position[2]
             if np.isfinite(z) and z >= alt - 0.3:
                 self.event("takeoff", f"at {z:.1f} m")
@@ -549,7 +601,9 @@ class Bridge:
             if next_tick < now:
                 next_tick = now + period  # fell behind: skip the missed ticks rather than burst-send them
 
-            state_problem = self.safety.state_problem(st.position, st.velocity, st.yaw, st.yaw_rate)
+            # ALIGN and FLY are flight: the below-ground rule applies while armed
+            judged = dict(position_t=st.t_position, roll=st.roll, pitch=st.pitch, flying=st.armed)
+            state_problem = self.safety.state_problem(st.position, st.velocity, st.yaw, st.yaw_rate, **judged)
             pose = st.pose() if state_problem is None else None
             frame = self.depth_source.latest(pose, attitude=st.attitude() if pose is not None else None)
             if frame is not None:
@@ -564,14 +618,16 @@ class Bridge:
             # a frame is as old as the older of its capture stamp and its arrival
             depth_t = min(depth_frame.t, depth_frame.t_arrival) if depth_frame is not None else None
             decision = self.safety.check(action, depth_t=depth_t, state_t=st.t_state, heartbeat_t=st.t_heartbeat,
-                                         position=st.position, velocity=st.velocity, yaw=st.yaw, yaw_rate=st.yaw_rate)
+                                         position=st.position, velocity=st.velocity, yaw=st.yaw, yaw_rate=st.yaw_rate,
+                                         **judged)
             t_ns = time.time_ns()
             if decision.verdict is not Verdict.POLICY:
                 self.interventions[decision.verdict.value] = self.interventions.get(decision.verdict.value, 0) + 1
-                # a clamp is logged once, a floor / ceiling once per stretch of ticks under it, the rest every time
+                # a clamp is logged once, a verdict that lasts (floor, jump, ...) once per stretch of ticks under
+                # it, the rest every time
                 if (decision.verdict is Verdict.CLAMP and self.interventions["clamp"] == 1
-                        or decision.verdict in (Verdict.FLOOR, Verdict.CEILING) and decision.verdict is not last_verdict
-                        or decision.verdict not in (Verdict.CLAMP, Verdict.FLOOR, Verdict.CEILING)):
+                        or decision.verdict in STRETCH_VERDICTS and decision.verdict is not last_verdict
+                        or decision.verdict not in (Verdict.CLAMP, *STRETCH_VERDICTS)):
                     self.event("safety", f"{decision.verdict.value}: {decision.reason}", verdict=decision.verdict.value)
             last_verdict = decision.verdict
             if decision.verdict is Verdict.STOP:
@@ -587,18 +643,7 @@ class Bridge:
                     self.log.depth(t_ns, depth_frame.depth_m.astype(np.float32))
                     self.log.policy_tick(t_ns, depth_u8, state, np.asarray(action, dtype=np.float32),
                                          {"verdict": decision.verdict.value})
-                if pose is not None:  # a body-mounted camera tilts with base_link: its /tf carries roll and pitch
-                    attitude = st.attitude() if self.runtime.cfg.camera.mount == "body" else None
-                    self.log.pose(t_ns, st.position, st.yaw, time_boot_ms=st.time_boot_ms, attitude=attitude)
-                goal_dist = float(np.linalg.norm(st.position - o.goal_enu))
-                self.log.vehicle_state(t_ns, {"position_enu": st.position.tolist(),
-                                              "velocity_enu": st.velocity.tolist(),
-                                              "speed": float(np.linalg.norm(st.velocity)),
-                                              "goal_distance": goal_dist,
-                                              "commanded_velocity_enu": self._commanded_world(decision.action, st),
-                                              "yaw": st.yaw, "yaw_rate": st.yaw_rate, "roll": st.roll,
-                                              "pitch": st.pitch, "mode": st.mode, "armed": st.armed,
-                                              "phase": self.phase.value, "time_boot_ms": st.time_boot_ms})
+                self._log_vehicle(t_ns, st, pose, state_problem, self._commanded_world(decision.action, st))
             dist = float(np.linalg.norm(st.position - o.goal_enu)) if pose is not None else np.nan
             if pose is not None:
                 if last_pos is not None:
@@ -637,9 +682,10 @@ class Bridge:
         # a landed state from before ALIGN may still say where the climb began
         if st.landed_state == MAV.MAV_LANDED_STATE_ON_GROUND and st.t_landed_state > self.fly_started:
             return ExitCode.CRASH, f"the autopilot reports the vehicle on the ground ({height:.2f} m)"
-        # vertically still, not still: PX4's SIH slides on the ground at ~0.5 m/s after a hard touchdown
+        # vertically still, not still: PX4's SIH slides on the ground at ~0.5 m/s after a hard touchdown; a height
+        # under the ground is a bad report (the below_ground verdict), not ground contact
         climb = abs(float(st.velocity[2]))
-        if height < fly.ground_height and climb < fly.ground_speed:
+        if -fly.below_ground_margin <= height < fly.ground_height and climb < fly.ground_speed:
             if self._low_since is None:
                 self._low_since = now
             elif now - self._low_since >= fly.ground_time:
@@ -690,6 +736,11 @@ class Bridge:
         landed = link.wait(lambda: not link.state.armed, self.fly.land_timeout)
         self.event("landing", "landed and disarmed" if landed else "no touchdown within the land timeout")
         return landed
+
+
+# verdicts logged once per stretch of ticks under them (they last while the vehicle is where it is)
+STRETCH_VERDICTS = (Verdict.FLOOR, Verdict.CEILING, Verdict.BELOW_FLOOR, Verdict.BELOW_GROUND, Verdict.JUMP,
+                    Verdict.TILT)
 
 
 def _setpoint_log(fields: dict) -> dict:

@@ -250,7 +250,9 @@ def test_a_flight_log_reads_as_foxglove_reads_it(which, request):
 
     # the plot fields
     states = [s for _, s in by_topic["/vehicle/state"]]
-    flying = [s for s in states if "position_enu" in s]
+    # the bridge records the vehicle in every phase; a setpoint is commanded in ALIGN and FLY (dprl-sitl --live's
+    # states have no phase)
+    flying = [s for s in states if "position_enu" in s and s.get("phase", "FLY") in ("ALIGN", "FLY")]
     assert flying and all({"speed", "goal_distance", "commanded_velocity_enu"} <= set(s) for s in flying)
     for s in flying:
         assert s["speed"] == pytest.approx(float(np.linalg.norm(s["velocity_enu"])))
@@ -347,7 +349,7 @@ def test_commanded_velocity_is_the_setpoint_in_the_world_frame(level_flight):
     """/vehicle/state's commanded_velocity_enu equals the world-frame velocity the fake autopilot took from the
     setpoint of that tick (FakeLink turns a heading-frame command by its own yaw), tick by tick."""
     f, _, _, log = level_flight
-    commanded = [s["commanded_velocity_enu"] for _, s in log.messages("/vehicle/state")]
+    commanded = [s["commanded_velocity_enu"] for _, s in log.messages("/vehicle/state") if s["phase"] in ("ALIGN", "FLY")]
     fly_setpoints = [v[:3] for t, mode, v in f.link.setpoints]
     # the FLY loop's setpoints, one per tick, in order (the fake turns a heading command by its yaw of that instant,
     # the bridge by the last ATTITUDE's: hence the tolerance)

@@ -208,7 +208,9 @@ def test_sim_depth_of_a_body_camera_renders_at_the_reported_attitude(actor_onnx,
     calls = [c for c in f.depth.calls if c[0] is not None]
     assert calls and all(att == (0.08, -0.12) for _, att, _ in calls)
     cam = f.depth.inner.cfg.camera
-    pose, att, frame = calls[-1]
+    # the depth is recorded from the first position on; on the ground a tilted camera sees the ground at 0 m, which
+    # the source delivers as 1 mm (near): compare a frame taken in the air
+    pose, att, frame = [c for c in calls if c[0][2] > 1.0][-1]
     np.testing.assert_array_equal(frame.depth_m, render_depth(f.world.cylinders, pose, cam, attitude=att))
     assert not np.array_equal(frame.depth_m, render_depth(f.world.cylinders, pose, f.runtime.cfg.camera))
 
@@ -232,8 +234,7 @@ def test_sim_depth_body_camera_without_an_attitude_gives_no_frame(actor_onnx):
 
 
 def _heights_in_fly(log):
-    fly_from = next(e["t_ns"] for e in log.events("phase") if e["phase"] == "FLY")
-    return np.array([s["position_enu"][2] for t, s in log.messages("/vehicle/state") if t >= fly_from])
+    return np.array([s["position_enu"][2] for _, s in log.messages("/vehicle/state") if s["phase"] == "FLY"])
 
 
 def test_the_floor_holds_a_diving_policy_above_the_ground(actor_onnx, tmp_path):
