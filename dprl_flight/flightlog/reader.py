@@ -39,7 +39,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from dprl_flight import jsontext
 
-__all__ = ["FlightLogError", "FlightLog", "read_flight_log"]
+__all__ = ["FlightLogError", "FlightLog", "read_flight_log", "decompress_chunk", "MAX_CHUNK_BYTES"]
 
 _MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
 
@@ -344,9 +344,12 @@ more is damaged or hostile (a small zstd frame can expand to gigabytes), and no 
 than the chunk's own stated size."""
 
 
-def _decompress(chunk: Chunk) -> bytes:
+def decompress_chunk(chunk: Chunk) -> bytes:
     """A chunk's data, decompressed to at most one byte more than its stated size (so a longer output is seen as
-    a mismatch without ever being held whole)."""
+    a mismatch without ever being held whole): the caller compares the length with `chunk.uncompressed_size`. A
+    stated size over MAX_CHUNK_BYTES or an unknown compression raises an McapError before anything is decompressed;
+    bad compressed data raises zstandard's or lz4's own error. Every reader of a user-given MCAP file goes through
+    this (read_flight_log, and dprl-replay --serve's load_recording), never through mcap's own decompression."""
     size = chunk.uncompressed_size
     if size > MAX_CHUNK_BYTES:
         raise _Damaged(f"it claims {size} bytes uncompressed, more than a flight log's chunk holds "
@@ -365,9 +368,12 @@ def _decompress(chunk: Chunk) -> bytes:
     raise _Damaged(f"unknown compression {chunk.compression!r}")
 
 
+_decompress = decompress_chunk  # its name before it was shared
+
+
 def _chunk_records(chunk: Chunk) -> list[Any]:
     """The Schema, Channel and Message records of a chunk, its CRC checked (when it has one) and its size too."""
-    data = _decompress(chunk)
+    data = decompress_chunk(chunk)
     length = len(data)
     if length != chunk.uncompressed_size:
         raise _Damaged(f"decompressed to {length if length <= chunk.uncompressed_size else 'more than'} bytes, "

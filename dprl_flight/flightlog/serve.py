@@ -1,10 +1,13 @@
 """Play a recorded flight log back live: every channel of an MCAP file served on a Foxglove WebSocket server with
 its original schema and message bytes, paced by log time at `rate` x real time (`dprl-replay FILE --serve`).
 
-`load_recording` reads the file with the `mcap` library (schemas, channels, raw message bytes, in log-time order:
-nothing is decoded or re-encoded, so a viewer receives exactly what the file holds). A file cut short or damaged
-part-way is played up to what could be read (`Recording.problem` says where it stopped); a file with nothing to
-play (not MCAP, no message) is a `FlightLogError` (dprl_flight.flightlog.reader: the CLIs exit 2 on it).
+`load_recording` reads the file record by record (schemas, channels, raw message bytes, sorted by log time:
+nothing is decoded or re-encoded, so a viewer receives exactly what the file holds). It is untrusted input: each
+chunk is decompressed by the flight log reader's bounded `decompress_chunk` (at most its stated size, <= 256 MiB),
+never by mcap's reader, which expands a chunk to whatever it claims. A chunk that cannot be read is skipped and a
+file cut short or damaged part-way is played up to what could be read (`Recording.problem` says what was lost);
+a file with nothing to play (not MCAP, no message) is a `FlightLogError` (dprl_flight.flightlog.reader: the CLIs
+exit 2 on it).
 
 `Replay` serves it. The server advertises every channel of the file at once and, by default, starts playing when
 the first viewer subscribes (so a viewer sees the flight from its start; `wait=False` starts at once). The viewer's
@@ -27,9 +30,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from mcap.exceptions import McapError
+
 from dprl_flight.flightlog.live import (DEFAULT_PORT, LATCHED_TOPICS, LiveServerError, invalid_messages,
                                         parse_live_address, ws_url)
-from dprl_flight.flightlog.reader import FlightLogError
+from dprl_flight.flightlog.reader import FlightLogError, decompress_chunk
 
 __all__ = ["Recording", "Replay", "load_recording", "DEFAULT_PORT"]
 
@@ -51,8 +56,8 @@ class ChannelInfo:
 @dataclass
 class Recording:
     """A flight log's channels (topic -> ChannelInfo, in the file's order) and messages, (log_time, topic, bytes)
-    sorted by log time (stable: equal times keep the file's order). problem: why the reading stopped early, None
-    for a file read to its end."""
+    sorted by log time (stable: equal times keep the file's order). problem: the chunks skipped and why the
+    reading stopped early, None for a file read whole to its end."""
 
     path: Path
     channels: dict[str, ChannelInfo] = field(default_factory=dict)
@@ -80,11 +85,43 @@ def _collect(rec: Recording, schema, channel, message, order: list) -> None:
     order.append((message.log_time, channel.topic, bytes(message.data)))
 
 
+def _why(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text if isinstance(exc, McapError) and text else f"{type(exc).__name__}: {text}" if text else \
+        type(exc).__name__
+
+
+def _chunk_records(chunk) -> list:
+    """A chunk's Schema, Channel and Message records. Decompressed by the flight log reader's bounded
+    `decompress_chunk` (never more than the chunk's stated size, itself at most MAX_CHUNK_BYTES), its size and CRC
+    checked; only the decompressed bytes are handed to mcap's record parser."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import breakup_chunk
+
+    data = decompress_chunk(chunk)
+    if len(data) != chunk.uncompressed_size:
+        raise McapError(f"it decompresses to {len(data) if len(data) <= chunk.uncompressed_size else 'more than'} "
+                        f"bytes, the chunk says {chunk.uncompressed_size}")
+    plain = Chunk(compression="", data=data, message_start_time=chunk.message_start_time,
+                  message_end_time=chunk.message_end_time, uncompressed_crc=chunk.uncompressed_crc,
+                  uncompressed_size=chunk.uncompressed_size)
+    return breakup_chunk(plain, validate_crc=True)
+
+
 def load_recording(path) -> Recording:
-    """Read every schema, channel and message of the MCAP file `path`; see the module docstring."""
-    from mcap.reader import make_reader
-    from mcap.records import Channel, Message, Schema
-    from mcap.stream_reader import StreamReader
+    """Read every schema, channel and message of the MCAP file `path`; see the module docstring.
+
+    The file is walked record by record through its data section (mcap's readers are not used: they decompress a
+    chunk to whatever size it claims, and a small hostile chunk can claim gigabytes). A chunk that cannot be read
+    (too large, bad compression, CRC, records that do not parse) is skipped: it costs its own messages, and
+    `problem` names it; a record that runs past the end of the file or cannot be parsed ends the reading there."""
+    import io
+    import mmap
+    import struct
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap.records import Channel, Chunk, Message, Schema
 
     path = Path(path)
     if not path.exists():
@@ -94,35 +131,71 @@ def load_recording(path) -> Recording:
     try:
         with open(path, "rb") as f:
             head = f.read(len(_MAGIC))
-    except OSError as exc:
+            if head != _MAGIC:
+                raise FlightLogError(f"{path}: not an MCAP file (bad magic {head[:8]!r})")
+            buf = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    except (OSError, ValueError) as exc:
         raise FlightLogError(f"{path}: cannot read ({exc})") from None
-    if head != _MAGIC:
-        raise FlightLogError(f"{path}: not an MCAP file (bad magic {head[:8]!r})")
     rec = Recording(path=path)
     items: list[tuple[int, str, bytes]] = []
-    try:  # a sound file: through its summary and indexes, in log-time order
-        with open(path, "rb") as f:
-            for schema, channel, message in make_reader(f, validate_crcs=True).iter_messages(log_time_order=True):
-                _collect(rec, schema, channel, message, items)
-    except Exception as exc:  # noqa: BLE001 - mcap raises many kinds on a damaged or cut-short file
-        # record by record from the start, up to the first record that cannot be read
-        rec, items = Recording(path=path), []
-        schemas: dict[int, Schema] = {}
-        channels: dict[int, Channel] = {}
-        try:
-            with open(path, "rb") as f:
-                for record in StreamReader(f, validate_crcs=True).records:
-                    if isinstance(record, Schema):
-                        schemas[record.id] = record
-                    elif isinstance(record, Channel):
-                        channels[record.id] = record
-                    elif isinstance(record, Message) and record.channel_id in channels:
-                        ch = channels[record.channel_id]
-                        _collect(rec, schemas.get(ch.schema_id), ch, record, items)
-            rec.problem = f"the indexed read failed ({type(exc).__name__}: {exc}); read record by record"
-        except Exception as exc2:  # noqa: BLE001
-            rec.problem = (f"damaged or cut short after {len(items)} messages ({type(exc2).__name__}: {exc2}); "
-                           f"playing what could be read")
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    skipped: list[str] = []
+    stopped = None
+
+    def add(records) -> None:
+        for record in records:
+            if isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Message) and record.channel_id in channels:
+                ch = channels[record.channel_id]
+                _collect(rec, schemas.get(ch.schema_id), ch, record, items)
+
+    with buf:
+        size, pos, chunks = len(buf), len(_MAGIC), 0
+        while True:
+            if pos >= size:
+                stopped = f"no footer: the file ends at byte {size}"
+                break
+            if size - pos < 9:
+                stopped = f"a record header cut short at byte {pos}"
+                break
+            opcode, length = buf[pos], struct.unpack_from("<Q", buf, pos + 1)[0]
+            end = pos + 9 + length
+            if end > size:
+                stopped = f"a record at byte {pos} claims {length} bytes, past the end of the file ({size} bytes)"
+                break
+            if opcode in (Opcode.DATA_END, Opcode.FOOTER):  # every message is in the data section
+                break
+            try:
+                body = ReadDataStream(io.BytesIO(buf[pos + 9:end]))
+                if opcode == Opcode.CHUNK:
+                    chunks += 1
+                    chunk = Chunk.read(body)
+                    try:
+                        records = _chunk_records(chunk)
+                    except Exception as exc:  # noqa: BLE001 - zstd, lz4, CRC, struct, EOF: any is a bad chunk
+                        skipped.append(f"chunk {chunks} at byte {pos}: {_why(exc)}")
+                        records = []
+                    add(records)
+                elif opcode == Opcode.SCHEMA:
+                    add([Schema.read(body)])
+                elif opcode == Opcode.CHANNEL:
+                    add([Channel.read(body)])
+                elif opcode == Opcode.MESSAGE:
+                    add([Message.read(body, length)])
+            except Exception as exc:  # noqa: BLE001 - a record whose fields do not parse
+                stopped = f"an unreadable record at byte {pos} ({_why(exc)})"
+                break
+            pos = end
+    problems = []
+    if skipped:
+        problems.append(f"{len(skipped)} chunk{'' if len(skipped) == 1 else 's'} skipped, the first {skipped[0]}")
+    if stopped:
+        problems.append(f"the reading stopped after {len(items)} messages: {stopped}")
+    rec.problem = "; ".join(problems) or None
     items.sort(key=lambda item: item[0])
     rec.messages = items
     if not items:

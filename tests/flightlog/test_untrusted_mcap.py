@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import io
 import json
+import tracemalloc
+import zlib
 
+import lz4.frame
 import pytest
 import zstandard
 from mcap.data_stream import RecordBuilder
@@ -16,6 +19,7 @@ from mcap.writer import CompressionType, Writer
 
 from dprl_flight.cli.replay import main as replay_main
 from dprl_flight.flightlog.reader import FlightLogError, read_flight_log
+from dprl_flight.flightlog.serve import load_recording
 
 MAGIC = bytes([137, 77, 67, 65, 80, 48, 13, 10])
 GOOD_POSE = {"timestamp": 1_000, "frame_id": "world",
@@ -87,24 +91,31 @@ def test_world_metadata_nested_too_deeply_is_ignored(tmp_path):
     assert world is not None and world.cylinders.shape == (1, 4)  # the bounds fall back to the box around it all
 
 
-def _raw_file(path, chunk: Chunk):
-    """magic, header, one chunk, data end, a footer without summary, magic: read record by record."""
+def _raw_file(path, *chunks: Chunk):
+    """magic, header, the chunks, data end, a footer without summary, magic: read record by record."""
     b = RecordBuilder()
     Header(profile="", library="test").write(b)
-    chunk.write(b)
+    for chunk in chunks:
+        chunk.write(b)
     DataEnd(data_section_crc=0).write(b)
     Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
     path.write_bytes(MAGIC + b.end() + MAGIC)
     return path
 
 
-def _chunk_records() -> bytes:
+def _chunk_records(log_time: int = 1) -> bytes:
     b = RecordBuilder()
     Schema(id=1, name="any", encoding="jsonschema", data=b"{}").write(b)
     Channel(id=1, topic="/pose", message_encoding="json", schema_id=1, metadata={}).write(b)
     data = json.dumps(GOOD_POSE).encode()
-    Message(channel_id=1, sequence=0, log_time=1, publish_time=1, data=data).write(b)
+    Message(channel_id=1, sequence=0, log_time=log_time, publish_time=log_time, data=data).write(b)
     return b.end()
+
+
+def _sound_chunk(log_time: int = 1) -> Chunk:
+    records = _chunk_records(log_time)
+    return Chunk(compression="zstd", data=zstandard.ZstdCompressor().compress(records), message_start_time=log_time,
+                 message_end_time=log_time, uncompressed_crc=0, uncompressed_size=len(records))
 
 
 def test_a_chunk_claiming_gigabytes_is_refused_before_decompressing(tmp_path):
@@ -161,3 +172,49 @@ def test_metadata_the_metrics_cannot_use_is_one_replay_error_line(tmp_path, caps
     assert replay_main([str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("dprl-replay: error:") and str(path) in err and "\n" not in err
+
+
+# ------------------------------------------------------------------------------- dprl-replay --serve's reading
+
+
+def test_serve_refuses_a_chunk_claiming_gigabytes_in_one_line(tmp_path, capsys):
+    """load_recording read chunks with mcap's own reader, which decompresses whatever a chunk claims: this chunk
+    (sound data, a stated size of 1 TiB) was played. Now the bounded reader's rule holds: nothing to play, exit 2."""
+    records = _chunk_records()
+    chunk = Chunk(compression="zstd", data=zstandard.ZstdCompressor().compress(records), message_start_time=1,
+                  message_end_time=1, uncompressed_crc=0, uncompressed_size=2**40)
+    path = _raw_file(tmp_path / "claims.mcap", chunk)
+    with pytest.raises(FlightLogError, match="no message to play.*claims 1099511627776 bytes uncompressed"):
+        load_recording(path)
+    assert replay_main([str(path), "--serve", "0", "--no-wait"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"dprl-replay: error: {path}: ") and "claims" in err and "\n" not in err, err
+
+
+def test_serve_never_holds_more_of_a_chunk_than_it_states(tmp_path):
+    """An lz4 bomb: a 1 kB chunk by its header, 8 MB when decompressed (mcap's reader held all of it). Only the
+    stated size + 1 byte is ever decompressed; the chunk is skipped, the sound chunk before it is still played."""
+    bomb = Chunk(compression="lz4", data=lz4.frame.compress(_chunk_records(2) + b"\x00" * (8 << 20)),
+                 message_start_time=2, message_end_time=2, uncompressed_crc=0, uncompressed_size=1024)
+    path = _raw_file(tmp_path / "bomb.mcap", _sound_chunk(1), bomb)
+    assert path.stat().st_size < 100_000
+    tracemalloc.start()
+    try:
+        rec = load_recording(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 2 << 20, peak
+    assert [(t, topic) for t, topic, _ in rec.messages] == [(1, "/pose")]
+    assert rec.problem and "1 chunk skipped" in rec.problem and "more than" in rec.problem, rec.problem
+
+
+def test_serve_skips_only_the_damaged_chunk(tmp_path):
+    """A chunk whose data fails its CRC costs its own messages; those after it are played."""
+    records = _chunk_records(2)
+    bad = Chunk(compression="", data=records, message_start_time=2, message_end_time=2,
+                uncompressed_crc=zlib.crc32(records) ^ 1, uncompressed_size=len(records))
+    rec = load_recording(_raw_file(tmp_path / "crc.mcap", _sound_chunk(1), bad, _sound_chunk(3)))
+    assert [t for t, _, _ in rec.messages] == [1, 3]
+    assert rec.problem and "CRC" in rec.problem, rec.problem
+    assert load_recording(_raw_file(tmp_path / "sound.mcap", _sound_chunk(1), _sound_chunk(3))).problem is None
