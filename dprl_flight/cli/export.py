@@ -13,6 +13,7 @@ import json
 import sys
 from pathlib import Path
 
+from dprl_flight.cli import CliParser, nonneg_int, nonneg_number, positive_int
 from dprl_flight.config import ConfigError
 
 EPILOG = """examples:
@@ -30,9 +31,17 @@ not a dprl-flight model).
 """
 
 
+def _seed(text: str) -> int:
+    """A torch seed: an integer 0 .. 2**64 - 1 (torch.manual_seed raises ValueError beyond)."""
+    value = nonneg_int(text)
+    if value >= 2**64:
+        raise argparse.ArgumentTypeError(f"expected an integer below 2**64, got {text[:20]}{'...' * (len(text) > 20)}")
+    return value
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="dprl-export", description="Export dprl-flight actors to ONNX; inspect them.",
-                                epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = CliParser(prog="dprl-export", description="Export dprl-flight actors to ONNX; inspect them.",
+                  epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True, metavar="{onnx,inspect}")
     o = sub.add_parser("onnx", help="export a checkpoint's actor (or an untrained one) to ONNX")
     o.add_argument("checkpoint", nargs="?", type=Path,
@@ -42,16 +51,16 @@ def _parser() -> argparse.ArgumentParser:
                    help="export the checkpoint's averaged actor (runs trained with train.actor_ema; eval.csv's ema_* "
                         "columns score it) instead of its actor")
     o.add_argument("--out", type=Path, required=True, help="ONNX file to write (atomically, after verification)")
-    o.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
-    o.add_argument("--observations", type=int, default=100,
+    o.add_argument("--opset", type=positive_int, default=17, help="ONNX opset (default 17)")
+    o.add_argument("--observations", type=positive_int, default=100,
                    help="simulator observations to verify onnxruntime against PyTorch on (default 100, minimum 100)")
-    o.add_argument("--atol", type=float, default=1e-4,
+    o.add_argument("--atol", type=nonneg_number, default=1e-4,
                    help="largest allowed |onnx - torch| in m/s or rad/s (default 1e-4, 0.003 %% of the 3 m/s range: "
                         "the two runtimes' fp32 kernels sum in different orders, ~1e-5 on trained actors)")
     o.add_argument("--config", help="with --random: config file (TOML/YAML/JSON)")
     o.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="with --random: override a config field (repeatable)")
-    o.add_argument("--seed", type=int, default=0, help="with --random: torch seed of the untrained weights")
+    o.add_argument("--seed", type=_seed, default=0, help="with --random: torch seed of the untrained weights")
     i = sub.add_parser("inspect", help="print an exported model's contract (JSON)")
     i.add_argument("model", type=Path, help="ONNX file written by dprl-export onnx")
     return p

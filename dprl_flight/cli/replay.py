@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dprl_flight.cli import CliParser, positive_number
+
 PROG = "dprl-replay"
 
 
@@ -118,8 +120,7 @@ def _interpreted(flight: Path, fn, *args):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog=PROG, description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = CliParser(prog=PROG, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("flight", type=Path, help="the flight log (.mcap)")
     parser.add_argument("--world", type=Path, help="world file (JSON); default: the obstacles recorded in the log")
     parser.add_argument("--policy", type=Path, help="actor.onnx to re-run on the recorded observations")
@@ -127,7 +128,8 @@ def main(argv=None) -> int:
     parser.add_argument("--png", type=Path, help="draw the trajectory over the world (top view) into this PNG")
     parser.add_argument("--serve", nargs="?", const="8765", metavar="[HOST:]PORT",
                         help="play the log back live on a Foxglove WebSocket server (default 8765, loopback)")
-    parser.add_argument("--rate", type=float, default=1.0, help="--serve: playback speed, x real time (default 1)")
+    parser.add_argument("--rate", type=positive_number, default=1.0,
+                        help="--serve: playback speed, x real time (default 1)")
     parser.add_argument("--loop", action="store_true", help="--serve: start again at the end")
     parser.add_argument("--no-wait", action="store_true", help="--serve: play at once, not when a viewer subscribes")
     args = parser.parse_args(argv)
@@ -137,8 +139,6 @@ def main(argv=None) -> int:
     else:
         if args.world or args.policy or args.json_out or args.png:
             parser.error("--serve plays the log back; --world, --policy, --json and --png are for its metrics")
-        if not (args.rate > 0 and math.isfinite(args.rate)):
-            parser.error(f"--rate must be a positive number, got {args.rate}")
         return serve(args.flight, args.serve, rate=args.rate, loop=args.loop, wait=not args.no_wait)
 
     from dprl_flight.flightlog.reader import read_flight_log

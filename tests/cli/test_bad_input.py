@@ -114,6 +114,27 @@ ARGPARSE_CASES = [
     ("train", ["--out", "run", "--total-steps", "1e3"], "dprl-train: error: --total-steps: '1e3' is not an integer"),
     ("train", ["bench", "--updates", "0"], "dprl-train bench: error: --updates: expected an integer >= 1, got 0"),
     ("demo", ["--seed", "-1"], "dprl-demo: error: --seed: expected an integer >= 0, got -1"),
+    ("replay", ["f.mcap", "--serve", "--rate", "abc"], "dprl-replay: error: --rate: 'abc' is not a number"),
+    ("replay", ["f.mcap", "--serve", "--rate", "0"], "dprl-replay: error: --rate: expected a number > 0, got 0"),
+    ("replay", ["f.mcap", "--serve", "--rate", "inf"], "dprl-replay: error: --rate: expected a finite number, got "
+                                                        "'inf'"),
+    ("replay", ["f.mcap", "--rate", "2"], "dprl-replay: error: --rate, --loop and --no-wait go with --serve"),
+    ("replay", ["f.mcap", "--serve", "--png", "x.png"], "dprl-replay: error: --serve plays the log back; --world, "
+                                                         "--policy, --json and --png are for its metrics"),
+    ("replay", [], "dprl-replay: error: the following arguments are required: flight"),
+    ("export", ["onnx", "--random", "--out", "a.onnx", "--opset", "x"],
+     "dprl-export onnx: error: --opset: 'x' is not an integer"),
+    ("export", ["onnx", "--random", "--out", "a.onnx", "--observations", "0"],
+     "dprl-export onnx: error: --observations: expected an integer >= 1, got 0"),
+    ("export", ["onnx", "--random", "--out", "a.onnx", "--atol", "nan"],
+     "dprl-export onnx: error: --atol: expected a finite number, got 'nan'"),
+    ("export", ["onnx", "--random", "--out", "a.onnx", "--atol", "-1"],
+     "dprl-export onnx: error: --atol: expected a number >= 0, got -1"),
+    ("export", ["onnx", "--random", "--out", "a.onnx", "--seed", "1.5"],
+     "dprl-export onnx: error: --seed: '1.5' is not an integer"),
+    ("export", ["onnx", "--random", "--out", "a.onnx", "--seed", str(2**64)],
+     "dprl-export onnx: error: --seed: expected an integer below 2**64, got 18446744073709551616"),
+    ("export", ["onnx", "--random"], "dprl-export onnx: error: the following arguments are required: --out"),
 ]
 
 
