@@ -843,6 +843,33 @@ def _check_fly(f: FlyConfig) -> None:
 # ------------------------------------------------------------------------------------------ file I/O
 
 
+class _YamlAlias(Exception):
+    """An anchor or alias in a YAML config file (see _load_yaml); its text is the ConfigError's, after the path."""
+
+
+def _load_yaml(text: str) -> Any:
+    """yaml.safe_load, refusing every anchor (&name) and alias (*name, merge keys included). safe_load runs no code,
+    but it expands aliases: a few hundred bytes of nested aliases ("billion laughs") stand for billions of values,
+    which the config walk (and an error message showing the value) never finishes. A config file needs none."""
+    import yaml
+
+    class _NoAliasLoader(yaml.SafeLoader):
+        def compose_node(self, parent, index):
+            event = self.peek_event()
+            if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+                what = f"alias *{event.anchor}" if isinstance(event, yaml.AliasEvent) else f"anchor &{event.anchor}"
+                raise _YamlAlias(f"YAML anchors and aliases are not allowed in a config file (an {what} at line "
+                                 f"{event.start_mark.line + 1}, column {event.start_mark.column + 1}); write the "
+                                 f"values out")
+            return super().compose_node(parent, index)
+
+    loader = _NoAliasLoader(text)
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
 def _read_mapping(path: Path) -> dict:
     try:
         text = path.read_text()
@@ -853,15 +880,15 @@ def _read_mapping(path: Path) -> dict:
         if suffix == ".toml":
             data = tomllib.loads(text)
         elif suffix in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text) or {}
+            data = _load_yaml(text) or {}
         elif suffix == ".json":
             data = json.loads(text)
         else:
             raise ConfigError(f"{path}: unknown config format {suffix!r} (use .toml, .yaml or .json)")
     except ConfigError:
         raise
+    except _YamlAlias as exc:
+        raise ConfigError(f"{path}: {exc}") from None
     except Exception as exc:  # parser errors differ per format; all are the user's file
         raise ConfigError(f"{path}: not valid {suffix[1:].upper()}: {exc}") from None
     if not isinstance(data, dict):

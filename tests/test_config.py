@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import pytest
 
@@ -434,3 +435,40 @@ def test_bad_actor_average_rate_names_the_field(value):
 def test_bad_final_learning_rate_fraction_names_the_field(value):
     with pytest.raises(ConfigError, match=r"train\.learning_rate_final"):
         load_config(overrides=[f"train.learning_rate_final={value}"])
+
+
+# ------------------------------------------------------------------------------------------ YAML aliases
+
+
+def _laughs(levels: int, width: int = 9) -> str:
+    """A "billion laughs" document: a config value whose each level is a list of `width` aliases of the one before,
+    width**levels leaves in a few hundred bytes."""
+    parts = ["&l0 [lol]"] + [f"&l{i} [{', '.join([f'*l{i - 1}'] * width)}]" for i in range(1, levels + 1)]
+    return "seed: 1\nreward:\n  eta_o: [" + ", ".join(parts) + "]\n"
+
+
+@pytest.mark.parametrize("text, line", [
+    (_laughs(3), 3),  # 729 leaves: small enough to have been loaded (then refused as no number)
+    (_laughs(9), 3),  # 387 million leaves: refused as fast
+    ("reward: &r {eta_o: 2.0}\n", 1),  # an anchor alone
+    ("base: &b\n  eta_o: 2.0\nreward:\n  <<: *b\n", 1),  # a merge key is an alias too
+])
+def test_yaml_anchors_and_aliases_are_refused_naming_the_file(tmp_path, text, line):
+    """yaml.safe_load runs no code but expands aliases, so a few hundred bytes can stand for a structure the config
+    walk never finishes; config files need no aliases, so the loader refuses every anchor and alias."""
+    p = tmp_path / "laughs.yaml"
+    p.write_text(text)
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError) as exc:
+        load_config(p)
+    assert time.perf_counter() - t0 < 1.0
+    msg = str(exc.value)
+    assert msg.startswith(f"{p}: ") and "anchors and aliases" in msg and f"line {line}" in msg, msg
+    assert "\n" not in msg
+
+
+def test_yaml_without_aliases_still_loads_with_ampersands_and_stars_in_strings(tmp_path):
+    p = tmp_path / "c.yml"
+    p.write_text("seed: 4  # &not an anchor, *not an alias\ncamera:\n  render: 'resize'\nreward:\n  eta_o: 2.0\n")
+    cfg = load_config(p)
+    assert cfg.seed == 4 and cfg.reward.eta_o == 2.0 and cfg.camera.render == "resize"
