@@ -469,14 +469,17 @@ class Bridge:
             self._stream_hold()
         self._record()
 
-    def _record(self) -> None:
+    def _record(self, final: bool = False) -> None:
         """Outside ALIGN and FLY, whose ticks log themselves with their setpoints: the vehicle state, its pose and the
         depth source's newest frame at most fly.rate_hz, from the first position to the disarm, so that the record
         covers connecting, take-off and landing too. A state the safety layer finds implausible is logged with its
-        verdict, and left out of /pose (and so of the flight's metrics)."""
+        verdict, and left out of /pose (and so of the flight's metrics). `final`: the state the flight ends in (the
+        disarm), whatever the phase and the rate."""
         st, now = self.link.state, self.clock.monotonic()
-        if (self.log is None or self.phase in (Phase.ALIGN, Phase.FLY) or not st.t_position
-                or st.t_position == self._recorded_t or now - self._last_record < 1.0 / self.fly.rate_hz):
+        if self.log is None or not st.t_position:
+            return
+        if not final and (self.phase in (Phase.ALIGN, Phase.FLY) or st.t_position == self._recorded_t
+                          or now - self._last_record < 1.0 / self.fly.rate_hz):
             return
         self._recorded_t, self._last_record = st.t_position, now
         problem = self.safety.state_problem(st.position, st.velocity, st.yaw, st.yaw_rate, position_t=st.t_position)
@@ -706,6 +709,7 @@ class Bridge:
                 link.set_mode(link.dialect.land_mode)
                 link.wait(lambda: link.state.mode == link.dialect.land_mode, 1.0)
             self.event("ground", "disarmed" if not link.state.armed else f"still armed, mode {link.state.mode}")
+        self._record(final=True)
         return code, reason
 
     def _commanded_world(self, action, st) -> list[float]:
@@ -726,6 +730,7 @@ class Bridge:
         timeout = self.fly.land_timeout + float(np.linalg.norm(link.state.position[:2] - home[:2]))  # 1 m/s or more
         landed = link.wait(lambda: not link.state.armed, timeout)
         self.event("landing", "home, landed and disarmed" if landed else f"no touchdown within {timeout:.0f} s of RTL")
+        self._record(final=True)
         return landed
 
     def _land(self, why: str) -> bool:
@@ -735,6 +740,7 @@ class Bridge:
         link.dialect.land(self)
         landed = link.wait(lambda: not link.state.armed, self.fly.land_timeout)
         self.event("landing", "landed and disarmed" if landed else "no touchdown within the land timeout")
+        self._record(final=True)
         return landed
 
 

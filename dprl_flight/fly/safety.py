@@ -6,15 +6,15 @@ layer's clock) and the vehicle state, and returns what to send:
     heartbeat lost > heartbeat_timeout     -> STOP: send nothing more; the autopilot's own failsafe acts
                                               (GUID_TIMEOUT / COM_OF_LOSS_T, parameters in deploy/)
     vehicle state not finite or implausible -> BRAKE: zero velocity, hold; the policy is not fed with it
-    position inconsistent with the velocity
-    (further than max_position_jump)        -> JUMP: zero velocity, hold; not fed (a glitch or corrupt report)
     armed in flight, height below the take-off
     point by more than below_ground_margin -> BELOW_GROUND: zero velocity, hold; not fed
+    position inconsistent with the velocity
+    (further than max_position_jump)        -> JUMP: zero velocity, hold; not fed (a glitch or corrupt report)
     outside the geofence                   -> LAND: brake (zero velocity) and land
-    depth older than depth_max_age, or
-    vehicle state older than state_max_age -> BRAKE: zero velocity, hold
     roll or pitch beyond max_tilt_deg for
     longer than max_tilt_time              -> TILT: zero velocity, hold; not fed
+    depth older than depth_max_age, or
+    vehicle state older than state_max_age -> BRAKE: zero velocity, hold
     NaN or inf in the action               -> BRAKE: zero velocity, hold
     more than below_floor_margin under the
     floor                                  -> BELOW_FLOOR: no horizontal motion or yaw, climb back to the floor
@@ -144,13 +144,15 @@ class SafetyLayer:
         if distance > lim.max_plausible_distance:
             return Decision(Verdict.BRAKE, zero, f"implausible vehicle position, {distance:.0f} m from the origin "
                                                  f"(> {lim.max_plausible_distance} m)")
-        jump = self._position_jump(p, v, position_t)
-        if jump is not None:
-            return Decision(Verdict.JUMP, zero, jump)
+        # before the jump rule: a report under the ground never becomes the jump rule's reference, so the vehicle's
+        # true position is plausible again the moment it is reported again
         depth = lim.ground_z - float(p[2])
         if flying and depth > lim.below_ground_margin:
             return Decision(Verdict.BELOW_GROUND, zero, f"reported height {-depth:.2f} m is below the take-off point "
                                                         f"by more than {lim.below_ground_margin} m")
+        jump = self._position_jump(p, v, position_t)
+        if jump is not None:
+            return Decision(Verdict.JUMP, zero, jump)
         tilt = self._tilt(roll, pitch)
         if tilt is not None:
             return Decision(Verdict.TILT, zero, tilt)
@@ -214,14 +216,14 @@ class SafetyLayer:
         if ((p < lim.fence[:, 0]) | (p > lim.fence[:, 1])).any():
             return Decision(Verdict.LAND, zero, f"geofence: position {np.round(p, 2).tolist()} outside "
                                                 f"{lim.fence.tolist()}")
+        if problem is not None:  # a tilt: the cause, before the stale depth it leads to (no frame is taken then)
+            return problem
         depth_age = _age(now, depth_t)
         if depth_age > lim.depth_max_age:
             return Decision(Verdict.BRAKE, zero, f"depth is {depth_age:.2f} s old (> {lim.depth_max_age} s)")
         state_age = _age(now, state_t)
         if state_age > lim.state_max_age:
             return Decision(Verdict.BRAKE, zero, f"vehicle state is {state_age:.2f} s old (> {lim.state_max_age} s)")
-        if problem is not None:
-            return problem
         try:
             a = np.asarray(action, dtype=float)
         except (TypeError, ValueError):

@@ -188,6 +188,14 @@ def test_end_to_end_cli_flight_log_and_replay(autopilot, sitl_factory, actor_onn
     in_texts = [m["fields"].get("text", "") for _, m in log.messages("/mavlink/in") if m["type"] == "STATUSTEXT"]
     assert "Landed" in in_texts, in_texts[-10:]
     assert "disarmed (landed)" in s.output()
+    # the record spans the whole flight: the vehicle's state and pose from before the take-off to the disarm
+    states = [st for _, st in log.messages("/vehicle/state")]
+    assert {"TAKEOFF", "FLY", "LAND"} <= {st["phase"] for st in states}
+    assert states[-1]["phase"] == "LAND" and not states[-1]["armed"] and states[-1]["position_enu"][2] < 0.5
+    takeoff_t = next(e["t_ns"] for e in log.events("phase") if e["phase"] == "TAKEOFF")
+    pose_t = [t for t, _ in log.messages("/pose")]
+    assert pose_t[0] < takeoff_t and pose_t[-1] > land_t
+    assert all(st["plausible"] for st in states)  # a clean flight: no report judged implausible
 
     r = subprocess.run([sys.executable, "-m", "dprl_flight.cli.replay", str(log_path), "--policy", str(actor_onnx)],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)

@@ -31,44 +31,69 @@ def _fly_args(mavlink, policy, world, log, *extra):
             "--takeoff-alt", "2", "--setup-timeout", "30", *extra]
 
 
-def test_nan_velocity_in_the_autopilots_telemetry_brakes_and_the_flight_goes_on(
+def test_the_autopilots_own_bad_reports_brake_and_the_flight_goes_on(
         sitl_factory, udp_proxy, fly_factory, actor_onnx, empty_world, tmp_path):
-    """Observed: a LOCAL_POSITION_NED with a NaN velocity made runtime.step raise; dprl-fly exited 1 with a
-    traceback and left the vehicle armed in GUIDED at 4.9 m. Now each such tick brakes, and the flight ends under
-    control (max time, landed)."""
+    """The proxy rewrites the autopilot's LOCAL_POSITION_NED in three windows of one flight, each a case seen:
+    a NaN velocity (dprl-fly exited 1 with a traceback and left the vehicle armed at 4.9 m), a 50 m jump and back
+    (fed to the policy; a 116 m path for a vehicle that moved under 1 m) and 3 m under the ground for 1.5 s (no
+    verdict). Now each brakes under its own verdict, and the flight ends under control (max time, landed)."""
     sitl = sitl_factory("ardupilot", speedup=2.0, max_time=90.0, world=empty_world)
     proxy = udp_proxy(sitl.port)
     parser = MAV.MAVLink(None)
     parser.robust_parsing = True
     window = {}
+    # seconds after window["from"]: (start, end, what the report becomes)
+    cases = [(0.0, 1.0, "nan velocity"), (1.6, 1.8, "jump"), (2.6, 4.1, "underground")]
+
+    def rewrite(msg, case):
+        x, z, vx = msg.x, msg.z, msg.vx
+        if case == "nan velocity":
+            vx = float("nan")
+        elif case == "jump":
+            x += 50.0
+        else:
+            z = 3.0  # NED: 3 m under the local origin, the take-off point
+        enc = MAV.MAVLink(None, srcSystem=msg.get_srcSystem(), srcComponent=msg.get_srcComponent())
+        return enc.local_position_ned_encode(msg.time_boot_ms, x, msg.y, z, vx, msg.vy, msg.vz).pack(enc)
 
     def to_bridge(data):
-        if "from" not in window or not (window["from"] <= time.monotonic() < window["from"] + 2.0):
+        t = time.monotonic() - window["from"] if "from" in window else -1.0
+        case = next((what for a, b, what in cases if a <= t < b), None)
+        if case is None:
             return [data]
         out = []
         for msg in parser.parse_buffer(data) or []:
             if msg.get_type() != "LOCAL_POSITION_NED":
                 out.append(bytes(msg.get_msgbuf()))
                 continue
-            enc = MAV.MAVLink(None, srcSystem=msg.get_srcSystem(), srcComponent=msg.get_srcComponent())
-            window["sent"] = window.get("sent", 0) + 1
-            out.append(enc.local_position_ned_encode(msg.time_boot_ms, msg.x, msg.y, msg.z, float("nan"), msg.vy,
-                                                     msg.vz).pack(enc))
+            window[case] = window.get(case, 0) + 1
+            out.append(rewrite(msg, case))
         return out
 
     proxy.to_bridge = to_bridge
-    log_path = tmp_path / "nan.mcap"
-    fly = fly_factory(_fly_args(proxy.mavlink, actor_onnx, empty_world, log_path, "--max-time", "5", "--no-align"))
+    log_path = tmp_path / "bad-reports.mcap"
+    fly = fly_factory(_fly_args(proxy.mavlink, actor_onnx, empty_world, log_path, "--max-time", "6", "--no-align"))
     assert fly.wait_for("-> FLY", 60), fly.output() + sitl.output()[-2000:]
     window["from"] = time.monotonic() + 0.5
     rc = fly.wait(60)
     out = fly.output()
-    assert window.get("sent", 0) >= 10, out
+    assert window.get("nan velocity", 0) >= 10 and window.get("jump", 0) >= 2 and window.get("underground", 0) >= 15, \
+        (window, out)
     assert rc == 0, out + sitl.output()[-2000:]
     assert "Traceback" not in out and "velocity not finite" in out
     log = read_flight_log(log_path)
     brakes = [e for e in log.events("safety") if "velocity not finite" in e["text"]]
     assert len(brakes) >= 5, len(brakes)
+    jumps = [e for e in log.events("safety") if e.get("verdict") == "jump"]
+    assert jumps and "position jump: 50" in jumps[0]["text"], jumps
+    below = [e for e in log.events("safety") if e.get("verdict") == "below_ground"]
+    assert len(below) == 1 and "-3.00 m is below the take-off point" in below[0]["text"], below
+    assert not log.events("ground")  # a report under the ground is no ground contact
+    # the jump is in /vehicle/state (marked) but not in /pose: the replay's path has no 100 m detour
+    from dprl_flight.flightlog.replay import flight_metrics
+
+    assert flight_metrics(log)["path_length_m"] < 30.0
+    assert any(not s["plausible"] for _, s in log.messages("/vehicle/state"))
     assert any(e["kind"] == "landing" and "landed" in e["text"] for e in log.events())
 
 

@@ -100,6 +100,106 @@ def test_an_implausible_vehicle_state_brakes(actor_onnx, tmp_path, speed):
     assert _safety(log, "brake") and all("implausible" in e["text"] for e in _safety(log, "brake"))
 
 
+def _fly_samples(f, first: int, last: int, change):
+    """A tamper that applies change(state) to the FLY position samples first..last (20 Hz) and records when."""
+    seen, changed = [0], []
+
+    def tamper(state):
+        if f.bridge.phase is Phase.FLY:
+            seen[0] += 1
+            if first <= seen[0] <= last:
+                changed.append(f.clock.monotonic())
+                change(state)
+
+    return tamper, changed
+
+
+def test_a_position_jump_and_back_brakes_and_stays_out_of_the_record(actor_onnx, tmp_path):
+    """The probe: a 50 m jump and back was fed to the policy and made a 116 m path of a flight under 1 m."""
+    from dprl_flight.flightlog.replay import flight_metrics
+
+    f = LockstepFlight(actor_onnx, tmp_path)
+    jumped = []
+
+    def jump(state):
+        state.position = state.position + np.array([50.0, 0.0, 0.0])
+        jumped.append(state.position.copy())
+
+    f.link.tamper, changed = _fly_samples(f, 10, 11, jump)  # 0.1 s of 50 m east, then the truth again
+    summary, log = f.run()
+    assert len(changed) == 2 and summary.exit_code is ExitCode.OK, f.out.getvalue()
+    jumps = _safety(log, "jump")
+    assert len(jumps) == 1 and "position jump: 50.0 m" in jumps[0]["text"], jumps  # once per stretch
+    assert summary.interventions["jump"] in (1, 2)
+    # braked on it: zero velocity while the report was off
+    assert all(np.array_equal(cmd, np.zeros(4)) for t, _, cmd in f.link.setpoints if changed[0] <= t <= changed[-1])
+    # the path (the bridge's and the log's) has no 100 m detour in it; /vehicle/state keeps the report, marked
+    assert summary.path_length_m < 15.0
+    assert flight_metrics(log)["path_length_m"] < 25.0
+    poses = np.array([[p["pose"]["position"][k] for k in "xyz"] for _, p in log.messages("/pose")])
+    assert np.abs(poses[:, 0]).max() < 10.0
+    bad = [s for _, s in log.messages("/vehicle/state") if not s["plausible"]]
+    assert bad and all("position jump" in s["state_problem"] for s in bad)
+    assert all(s["position_enu"][0] > 40.0 for s in bad)
+
+
+def test_a_height_under_the_ground_brakes_as_below_ground_and_is_no_crash(actor_onnx, tmp_path):
+    """The probe: LOCAL_POSITION_NED z = +3 m for 1.5 s went to the policy with no verdict."""
+    f = LockstepFlight(actor_onnx, tmp_path, fly=FlyConfig(max_time=5.0, takeoff_alt=2.0, setup_timeout=30.0,
+                                                           land_timeout=30.0))
+
+    def underground(state):
+        state.position = np.array([state.position[0], state.position[1], -3.0])
+
+    f.link.tamper, changed = _fly_samples(f, 10, 39, underground)  # 1.5 s at 20 Hz
+    summary, log = f.run()
+    assert len(changed) == 30
+    assert summary.exit_code is ExitCode.OK and "max-time" in summary.reason, f.out.getvalue()  # not a crash
+    assert not log.events("ground")
+    below = _safety(log, "below_ground")
+    assert len(below) == 1 and "-3.00 m is below the take-off point" in below[0]["text"]
+    assert 13 <= summary.interventions["below_ground"] <= 16 and "jump" not in summary.interventions
+    # not fed to the policy: no policy tick while the report was under the ground
+    ticks = [t for t, _ in log.messages("/policy/tick")]
+    assert len(ticks) <= summary.ticks - 13
+
+
+def test_a_vehicle_tilted_past_the_limit_brakes_after_a_moment(actor_onnx, tmp_path):
+    f = LockstepFlight(actor_onnx, tmp_path)
+
+    def tilted(state):
+        state.roll = np.radians(75.0)
+
+    f.link.tamper, changed = _fly_samples(f, 10, 29, tilted)  # 1 s at 75 deg
+    summary, log = f.run()
+    assert summary.exit_code is ExitCode.OK, f.out.getvalue()
+    tilts = _safety(log, "tilt")
+    assert len(tilts) == 1 and "75 deg from level" in tilts[0]["text"]
+    assert 3 <= summary.interventions["tilt"] <= 6  # the 1 s less the 0.5 s tolerated
+
+
+def test_the_record_spans_the_whole_flight_from_the_first_position_to_the_disarm(actor_onnx, tmp_path):
+    """Lichtblick showed /pose and /vehicle/state only in FLY: take-off and landing were not in the record."""
+    f = LockstepFlight(actor_onnx, tmp_path)
+    summary, log = f.run()
+    assert summary.exit_code is ExitCode.OK
+    states = log.messages("/vehicle/state")
+    phases = [s["phase"] for _, s in states]
+    assert phases[0] in ("CONNECT", "WAIT_POSITION") and phases[-1] == "LAND"
+    assert {"TAKEOFF", "FLY", "LAND"} <= set(phases)  # (the fake reports a position at once, and faces the goal)
+    assert not states[-1][1]["armed"] and states[-1][1]["position_enu"][2] < 0.1  # down to the disarm
+    pose_t = [t for t, _ in log.messages("/pose")]
+    landing = [e["t_ns"] for e in log.events("phase") if e["phase"] == "LAND"][0]
+    takeoff = [e["t_ns"] for e in log.events("phase") if e["phase"] == "TAKEOFF"][0]
+    assert pose_t[0] <= takeoff and pose_t[-1] > landing
+    # outside ALIGN / FLY at most fly.rate_hz: one record per 0.1 s of the manual clock, not per poll
+    outside = [s for _, s in states if s["phase"] in ("TAKEOFF", "LAND")]
+    assert len(outside) < 25 * 10
+    # depth from the first position on (the sim source renders at every recorded pose)
+    depth_t = [t for t, _ in log.messages("/camera/depth")]
+    assert depth_t[0] <= takeoff and depth_t[-1] > landing
+
+
 class ExplodingDepth(DepthWrapper):
     """A depth source that fails with an unexpected error on its sixth frame (in FLY)."""
 

@@ -153,3 +153,90 @@ def test_floor_and_ceiling_switched_off():
     layer = SafetyLayer(limits, ManualClock(100.0))
     assert check(layer, action=(0.0, 0.0, -2.0, 0.0), pos=(0.0, 0.0, 0.3)).verdict is Verdict.POLICY
     assert check(layer, action=(0.0, 0.0, 2.0, 0.0), pos=(0.0, 0.0, 14.9)).verdict is Verdict.POLICY
+
+
+# --------------------------------------------------------------------- the vehicle's reports, checked for sense
+
+
+def sample(layer, t, pos, vel=(0.0, 0.0, 0.0), action=(1.0, 0.0, 0.0, 0.0), **kw):
+    """One tick on a position sample stamped t (the layer's clock set to it)."""
+    layer.clock.now = t
+    return layer.check(np.array(action, dtype=float), depth_t=t, state_t=t, heartbeat_t=t, position=np.array(pos, float),
+                       velocity=np.array(vel, dtype=float), position_t=t, **kw)
+
+
+def test_a_position_jump_and_back_brakes_on_the_jump_only(layer):
+    """The probe: a 50 m jump and back within 50 ms. Positions that follow the velocity pass; the jump is `jump`."""
+    t, x = 100.0, 0.0
+    for _ in range(5):  # 2 m/s east, consistent samples 0.1 s apart
+        assert sample(layer, t, (x, 0.0, 5.0), vel=(2.0, 0.0, 0.0)).verdict is Verdict.POLICY
+        t, x = t + 0.1, x + 0.2
+    d = sample(layer, t, (x + 50.0, 0.0, 5.0), vel=(2.0, 0.0, 0.0))
+    assert d.verdict is Verdict.JUMP and np.array_equal(d.action, np.zeros(4)) and "position jump: 50.0 m" in d.reason
+    # asked again about the same sample (the bridge asks state_problem, then check): the same answer
+    assert layer.state_problem((x + 50.0, 0.0, 5.0), (2.0, 0.0, 0.0), 0.0, 0.0, position_t=t).verdict is Verdict.JUMP
+    # 50 ms later the report is back where the velocity says: plausible against the last plausible sample
+    assert sample(layer, t + 0.05, (x + 0.1, 0.0, 5.0), vel=(2.0, 0.0, 0.0)).verdict is Verdict.POLICY
+
+
+def test_a_jump_that_persists_becomes_the_new_reference(layer):
+    """An estimator reset moves the position for good: braked for position_jump_reset_s, then accepted."""
+    assert layer.limits.position_jump_reset_s == 1.0 and layer.limits.max_position_jump == 1.5
+    assert sample(layer, 100.0, (0.0, 0.0, 5.0)).verdict is Verdict.POLICY
+    verdicts = [sample(layer, 100.0 + 0.1 * k, (20.0, 0.0, 5.0)).verdict for k in range(1, 14)]
+    assert verdicts[:10] == [Verdict.JUMP] * 10 and verdicts[-1] is Verdict.POLICY, verdicts
+    # a small disagreement (velocity noise, a late sample) is no jump
+    assert sample(layer, 102.0, (21.0, 0.0, 5.0), vel=(0.0, 0.0, 0.0)).verdict is Verdict.POLICY
+
+
+def test_without_sample_times_there_is_no_jump_rule(layer):
+    """check() without position_t (a caller that cannot tell samples apart) judges each state alone."""
+    assert check(layer, pos=(0.0, 0.0, 5.0)).verdict is Verdict.POLICY
+    assert check(layer, pos=(60.0, 0.0, 5.0)).verdict is Verdict.POLICY
+
+
+def test_a_height_under_the_ground_while_flying_is_below_ground(floored):
+    """The probe: LOCAL_POSITION_NED z = +3 m (3 m under the take-off point) while flying."""
+    floored.limits.ground_z = 0.0
+    d = sample(floored, 100.0, (0.0, 0.0, -3.0), flying=True)
+    assert d.verdict is Verdict.BELOW_GROUND and np.array_equal(d.action, np.zeros(4)) and "-3.00 m" in d.reason
+    # within the margin (an estimate that sags a little on the ground) it is no verdict of its own; not flying: none
+    assert sample(floored, 100.1, (0.0, 0.0, -0.9), flying=True).verdict is not Verdict.BELOW_GROUND
+    assert floored.state_problem((0.0, 0.0, -3.0), (0.0, 0.0, 0.0), 0.0, 0.0, flying=False) is None
+
+
+def test_under_the_floor_the_vehicle_climbs_back_and_stops_moving_sideways(floored):
+    floored.limits.ground_z = 0.0
+    d = sample(floored, 100.0, (0.0, 0.0, 0.6), action=(3.0, 1.0, -2.0, 0.3), flying=True)
+    assert d.verdict is Verdict.BELOW_FLOOR and "0.40 m under the floor" in d.reason
+    assert np.allclose(d.action, [0.0, 0.0, 0.2, 0.0])  # (1.0 - 0.6) / 2 s = 0.2 m/s, the minimum climb
+    d = sample(floored, 100.1, (0.0, 0.0, -0.5), action=(0.0, 0.0, 0.0, 0.0), flying=True)
+    assert d.verdict is Verdict.BELOW_FLOOR and np.isclose(d.action[2], 0.75)
+    # within below_floor_margin the floor rule alone acts: no descent, the rest as the policy says
+    d = sample(floored, 100.2, (0.0, 0.0, 0.8), action=(1.0, 0.0, -1.0, 0.0), flying=True)
+    assert d.verdict is Verdict.FLOOR and np.allclose(d.action, [1.0, 0.0, 0.0, 0.0])
+
+
+def test_a_tilt_beyond_the_limit_for_longer_than_a_moment_brakes(layer):
+    steep, level = np.radians(70.0), 0.02
+    for k in range(6):  # 70 deg of roll for 0.5 s: tolerated (a gust, a flip being corrected)
+        assert sample(layer, 100.0 + 0.1 * k, INSIDE, roll=steep, pitch=level).verdict is Verdict.POLICY, k
+    d = sample(layer, 100.6, INSIDE, roll=level, pitch=-steep)
+    assert d.verdict is Verdict.TILT and np.array_equal(d.action, np.zeros(4)) and "70 deg" in d.reason
+    assert sample(layer, 100.7, INSIDE, roll=level, pitch=level).verdict is Verdict.POLICY  # level again
+    # the fence outranks a tilt (no sample time: no jump rule)
+    for t in (101.0, 101.6):
+        layer.clock.now = t
+        d = layer.check(np.zeros(4), depth_t=t, state_t=t, heartbeat_t=t, position=np.array([90.0, 0.0, 5.0]),
+                        velocity=np.zeros(3), roll=steep, pitch=level)
+    assert d.verdict is Verdict.LAND
+
+
+@pytest.mark.parametrize("key, value", [("max_position_jump", 0.0), ("position_jump_reset_s", -1.0),
+                                        ("max_tilt_deg", 0.0), ("max_tilt_time", 0.0),
+                                        ("below_ground_margin", -0.1), ("below_floor_margin", -1.0)])
+def test_the_consistency_rules_config_is_checked(key, value):
+    from dprl_flight.config import ConfigError, FlightConfig
+
+    with pytest.raises(ConfigError, match=f"fly.{key}"):
+        FlightConfig(fly=FlyConfig(**{key: value})).validate()
