@@ -57,6 +57,17 @@ LEARNERS = {
     "preact-1e-2": ["train.actor_preact_penalty=0.01"],
     # prioritised replay: the failing seeds have not found the goal's reward; PER replays its rare transitions more
     "per": ["train.replay_alpha=0.6", "train.replay_beta=0.4"],
+    # the map-building planner as a teacher (issue 33): 8 demonstration episodes (~300 transitions, < 1 s), half of
+    # each batch from them (RLPD's symmetric sampling) ...
+    "demo": ["train.demonstrations=8"],
+    # ... with TD3+BC's behaviour-cloning term (alpha 2.5) on those rows, annealed away over the run
+    "demo-bc": ["train.demonstrations=8", "train.bc_weight=0.4", "train.bc_decay_steps=2000"],
+    # ... and learning from the start (RLPD: demonstrations replace the random warm-up)
+    "demo-early": ["train.demonstrations=8", "train.learning_starts=100"],
+    "demo-bc-early": ["train.demonstrations=8", "train.bc_weight=0.4", "train.bc_decay_steps=2000",
+                      "train.learning_starts=100"],
+    # exploration alone: a longer random warm-up, or a noisier one
+    "warmup-1000": ["train.learning_starts=1000"],
 }
 
 

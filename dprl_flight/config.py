@@ -391,6 +391,23 @@ class TrainConfig:
     replay_beta: float = 0.4
     """Exponent of the importance-sampling weights (N P(i))^-beta at the start of a run, annealed linearly to 1 at
     `total_steps` (with replay_alpha > 0)."""
+    demonstrations: int = 0
+    """Episodes flown by the map-building planner (`dprl-eval planner`: the actor's own noisy depth and state, plus
+    the goal) in the training worlds before learning starts, on the run's envs, with everything the buffer stores
+    recorded (the actor's noisy observations, the critic's privileged ones): ordinary transitions, kept in a buffer of
+    their own (the run folder's demonstrations.npz, which a resumed run reloads). 0: none. Their collection time counts
+    in the run's wall clock. Needs observation.state_layout = paper8, action_frame heading and a level camera (what
+    the planner reads)."""
+    demo_ratio: float = 0.5
+    """With demonstrations: the fraction of each batch drawn from them, the rest from the online buffer (RLPD's
+    symmetric sampling, Ball et al. 2023: 0.5)."""
+    bc_weight: float = 0.0
+    """With demonstrations: a behaviour-cloning term on the batch's demonstration rows added to the actor's loss,
+    bc_weight * mean|Q| * mean ||pi(s) - a||^2 on normalised actions (TD3+BC, Fujimoto & Gu 2021, with its
+    alpha = 1 / bc_weight: 0.4 is its 2.5); 0: none."""
+    bc_decay_steps: int = 0
+    """The BC weight falls linearly from bc_weight to 0 over this many env steps after learning_starts (0: constant),
+    so the critic, not the teacher, has the last word."""
     gamma: float = 0.99
     """Discount factor."""
     n_step: int = 1
@@ -814,6 +831,15 @@ def _check_values(cfg: Config) -> None:
     need(t.actor_preact_penalty >= 0, "train.actor_preact_penalty", "must be >= 0")
     need(0 <= t.replay_alpha <= 1, "train.replay_alpha", "must be in [0, 1] (0: uniform replay)")
     need(0 <= t.replay_beta <= 1, "train.replay_beta", "must be in [0, 1]")
+    need(t.demonstrations >= 0 and t.bc_decay_steps >= 0, "train.demonstrations/bc_decay_steps", "must be >= 0")
+    need(0 <= t.demo_ratio < 1, "train.demo_ratio", "must be in [0, 1) (the online buffer keeps a share)")
+    need(t.bc_weight >= 0, "train.bc_weight", "must be >= 0")
+    need(t.demonstrations == 0 or t.replay_alpha == 0, "train.demonstrations",
+         "prioritised replay (train.replay_alpha > 0) and demonstrations do not go together")
+    need(t.demonstrations == 0 or (cfg.observation.state_layout == "paper8" and cfg.dynamics.action_frame == "heading"
+                                   and cfg.camera.mount == "level" and cfg.camera.mount_pitch_deg == 0.0),
+         "train.demonstrations", "the planner needs observation.state_layout = paper8, dynamics.action_frame = "
+                                 "heading and a level camera (camera.mount = level, mount_pitch_deg = 0)")
     need(len(t.curriculum_levels) >= 1 and all(n >= 0 for n in t.curriculum_levels), "train.curriculum_levels",
          "need at least one level, counts >= 0")
     need(0 < t.curriculum_success <= 1, "train.curriculum_success", "must be in (0, 1]")

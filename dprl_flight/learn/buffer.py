@@ -58,9 +58,28 @@ class Batch:
     """(N,) the sampled slots."""
     weight: np.ndarray | None = None
     """(N,) float32 importance-sampling weights of a prioritised sample (max 1 in the batch); None: uniform."""
+    demo: np.ndarray | None = None
+    """(N,) bool: the rows drawn from the demonstrations (train.demonstrations); None: none are."""
 
     def __len__(self) -> int:
         return len(self.reward)
+
+    @staticmethod
+    def mixed(online: "Batch", demo: "Batch") -> "Batch":
+        """One batch of an online and a demonstration sample (uniform ones), `demo` marking the latter's rows;
+        `index` is the online sample's slots followed by the demonstrations' (slots of another buffer)."""
+        if online.weight is not None or demo.weight is not None:
+            raise ValueError("a prioritised sample cannot be mixed with demonstrations")
+        cat = lambda a, b: np.concatenate([a, b])
+        fields = lambda a, b: {k: cat(a[k], b[k]) for k in a}
+        if (online.discount is None) != (demo.discount is None):
+            raise ValueError("both samples need their discounts (ReplayBuffer.sample gives them), or neither")
+        discount = None if online.discount is None else cat(online.discount, demo.discount)
+        return Batch(obs=fields(online.obs, demo.obs), next_obs=fields(online.next_obs, demo.next_obs),
+                     action=cat(online.action, demo.action), reward=cat(online.reward, demo.reward),
+                     terminated=cat(online.terminated, demo.terminated), discount=discount,
+                     index=cat(online.index, demo.index) if online.index is not None else None,
+                     demo=cat(np.zeros(len(online), bool), np.ones(len(demo), bool)))
 
 
 class ReplayBuffer:

@@ -114,14 +114,15 @@ class RolloutWorker:
         return policy_actions(self.actor, obs["depth"], obs["state"], self.scale, self.cfg.train.exploration_noise,
                               self.rng)
 
-    def run(self, steps: int, random: bool) -> Chunk:
+    def run(self, steps: int, random: bool, act=None) -> Chunk:
+        """`steps` steps of every env; `act(obs, privileged) -> physical actions` (a teacher) in place of the actor."""
         chunk = Chunk(self.offset)
         if self.obs is None:
             self.obs, info = self.env.reset()
             self.priv = info["privileged"]
             chunk.begins.append((0, np.arange(self.env.num_envs), transition_fields(self.obs, self.priv, self.cfg)))
         for t in range(steps):
-            action = self._policy(self.obs, random)
+            action = self._policy(self.obs, random) if act is None else np.asarray(act(self.obs, self.priv))
             obs, reward, term, trunc, info = self.env.step(action)
             done = term | trunc
             if done.any():

@@ -154,6 +154,7 @@ class TD3:
                           else nullcontext)
         self.last = {}
         self.td_error = np.zeros(0, np.float32)
+        self.bc_weight = 0.0  # the behaviour-cloning term's weight on demonstration rows (the trainer schedules it)
 
     # ------------------------------------------------------------------------------------------- acting
 
@@ -227,7 +228,14 @@ class TD3:
         out = {"critic_loss": critic_loss.item(), "q": q1.detach().float().mean().item()}
 
         if self.updates % t.policy_delay == 0:
-            actor_loss = self.actor_step((obs["depth"], obs["state"]), {k: obs[k] for k in self.critic_fields})
+            bc = None
+            if self.bc_weight > 0 and batch.demo is not None and batch.demo.any():
+                mask = torch.from_numpy(batch.demo).to(self.device)
+                taught = torch.from_numpy(self.scale.to_normalized(batch.action[batch.demo])).to(self.device)
+                bc = (mask, taught)
+            actor_loss = self.actor_step((obs["depth"], obs["state"]), {k: obs[k] for k in self.critic_fields}, bc)
+            if bc is not None:
+                out["bc_loss"] = self.last_bc_loss
             soft_update(self.actor_target, self.actor, t.tau)
             soft_update(self.critic_target, self.critic, t.tau)
             if self.actor_ema is not None:
@@ -237,10 +245,13 @@ class TD3:
         self.last.update(out)
         return out
 
-    def actor_gradients(self, actor_in: tuple[torch.Tensor, torch.Tensor],
-                        critic_in: dict[str, torch.Tensor]) -> tuple[torch.Tensor, list[torch.Tensor | None]]:
+    def actor_gradients(self, actor_in: tuple[torch.Tensor, torch.Tensor], critic_in: dict[str, torch.Tensor],
+                        bc: tuple[torch.Tensor, torch.Tensor] | None = None,
+                        ) -> tuple[torch.Tensor, list[torch.Tensor | None]]:
         """TD3's actor loss -Q1(s, pi(s)) (+ train.actor_preact_penalty * mean(u^2) on the pre-tanh outputs u) and its
-        gradient for each actor parameter, nothing else.
+        gradient for each actor parameter, nothing else. With `bc` = (demonstration row mask, their normalised
+        actions): + bc_weight * mean|Q1| * mean (pi(s) - a)^2 over those rows (TD3+BC: the Q term's scale set by
+        |Q| so that bc_weight means the same whatever the rewards' size; |Q| is not differentiated).
 
         autograd.grad on the actor's parameters (rather than loss.backward()) leaves out what the step does not
         use: the critic's weight gradients and, for a CNN critic, the whole backward pass of its encoder, whose
@@ -249,16 +260,22 @@ class TD3:
         penalty = self.cfg.train.actor_preact_penalty
         with self._autocast():
             u = self.actor.preactivation(*actor_in).float()
-            actor_loss = -self.critic.q1(critic_in, torch.tanh(u)).float().mean()
+            q = self.critic.q1(critic_in, torch.tanh(u)).float()
+            actor_loss = -q.mean()
             if penalty > 0:
                 actor_loss = actor_loss + penalty * u.pow(2).mean()
+            if bc is not None:
+                mask, taught = bc
+                bc_loss = (torch.tanh(u[mask]) - taught).pow(2).mean()
+                self.last_bc_loss = float(bc_loss.detach())
+                actor_loss = actor_loss + self.bc_weight * q.abs().mean().detach() * bc_loss
         grads = torch.autograd.grad(actor_loss, self._actor_params, allow_unused=True)
         return actor_loss, list(grads)
 
-    def actor_step(self, actor_in: tuple[torch.Tensor, torch.Tensor],
-                   critic_in: dict[str, torch.Tensor]) -> torch.Tensor:
-        """One Adam step of the actor on its loss; returns the loss."""
-        actor_loss, grads = self.actor_gradients(actor_in, critic_in)
+    def actor_step(self, actor_in: tuple[torch.Tensor, torch.Tensor], critic_in: dict[str, torch.Tensor],
+                   bc: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """One Adam step of the actor on its loss (with `bc`, the behaviour-cloning term); returns the loss."""
+        actor_loss, grads = self.actor_gradients(actor_in, critic_in, bc)
         for p, g in zip(self._actor_params, grads):
             p.grad = g
         self.actor_opt.step()

@@ -13,6 +13,8 @@ A run folder holds:
                        which actor and when. TD3's deterministic SR swings between evaluations and can decline late
                        in a run, so this selection, made without the held-out worlds, is the policy the run hands
                        over: dprl-export onnx RUN_FOLDER
+    demonstrations.npz with train.demonstrations: the planner's episodes (learn/demonstrations.py), collected once
+                       before learning, reloaded on --resume
     buffer.npz         the replay buffer, only with train.save_buffer (otherwise a resumed run refills it with
                        `learning_starts` transitions from the current policy before updating again)
     summary.json       final figures
@@ -41,7 +43,8 @@ import torch
 from dprl_flight import __version__
 from dprl_flight.config import Config, ConfigError, config_hash, from_dict, save_config, to_dict
 from dprl_flight.eval.metrics import evaluate_policy
-from dprl_flight.learn.buffer import ReplayBuffer
+from dprl_flight.learn import demonstrations
+from dprl_flight.learn.buffer import Batch, ReplayBuffer
 from dprl_flight.learn.collectors import CollectorLost, make_collector, training_worlds
 from dprl_flight.learn.features import buffer_fields
 from dprl_flight.learn.precision import annotate_config
@@ -300,6 +303,8 @@ class Trainer:
         self.curriculum_level = 0
         self.best = None  # {"step", "sr", "aer", "on"} of the evaluation behind best.pt
         self.collector = None
+        self.demos: ReplayBuffer | None = None  # train.demonstrations, once collected or reloaded
+        self.demo_info: dict | None = None
         if state is not None:
             self._restore(state)
         self.progress = progress
@@ -324,6 +329,11 @@ class Trainer:
                 raise CheckpointError(f"{exc}; delete it to resume with a refilled buffer") from None
         else:
             self.refill_until = self.env_steps + self.cfg.train.learning_starts
+        if self.cfg.train.demonstrations:
+            try:
+                self.demos = demonstrations.load(self.cfg, self.out, seed=self.cfg.seed)
+            except ValueError as exc:
+                raise CheckpointError(f"{exc}; delete it to resume with demonstrations flown again") from None
 
     def _restore_state(self, state: dict) -> None:
         self.agent.load_state_dict(state["agent"])
@@ -417,6 +427,8 @@ class Trainer:
             self._bar = bar = tqdm(total=t.total_steps, initial=self.env_steps, unit="step", dynamic_ncols=True,
                                    smoothing=0.05)
         self._t0 = time.perf_counter()
+        if t.demonstrations and self.demos is None:
+            self._collect_demonstrations()  # in the run's wall clock: every time-to-threshold figure pays for it
         owed = 0.0
         self._speed_mark = (time.perf_counter(), self.env_steps, self.agent.updates)
         status = "finished"
@@ -477,6 +489,7 @@ class Trainer:
         summary = {"status": status, "env_steps": self.env_steps, "updates": self.agent.updates,
                    "episodes": self.episodes, "wall_s": round(self.wall_s, 1), "checkpoint": str(path),
                    "final_eval": final, "best": self.best, "signal": self.stop_signal,
+                   "demonstrations": self.demo_info,
                    "precision": self.agent.precision.record()}
         if lost is not None:
             summary["error"] = str(lost)
@@ -491,15 +504,46 @@ class Trainer:
             raise err
         return summary
 
-    def _update(self) -> None:
-        """One TD3 update on a fresh sample; with prioritised replay (train.replay_alpha > 0) the sample is drawn by
-        priority, beta annealed from train.replay_beta to 1 over the run, and its TD errors become its priorities."""
+    def _collect_demonstrations(self) -> None:
         t = self.cfg.train
+        print(f"dprl-train: flying {t.demonstrations} demonstrations with the map-building planner")
+        self.demos, self.demo_info = demonstrations.collect_demonstrations(self.cfg, seed=self.cfg.seed + 4242,
+                                                                           progress=self.progress)
+        demonstrations.save(self.demos, self.out)
+        (self.out / "demonstrations.json").write_text(json.dumps(self.demo_info, indent=2) + "\n")
+        i = self.demo_info
+        print(f"dprl-train: demonstrations: {i['episodes']} episodes, {i['transitions']} transitions, SR "
+              f"{100 * i['success_rate']:.0f} %, {i['seconds']:.1f} s")
+
+    def bc_weight_at(self, env_steps: int) -> float:
+        """The behaviour-cloning weight: train.bc_weight until learning_starts, then linear to 0 over bc_decay_steps
+        (constant with bc_decay_steps = 0)."""
+        t = self.cfg.train
+        if t.bc_decay_steps == 0:
+            return t.bc_weight
+        return t.bc_weight * max(0.0, 1.0 - max(0, env_steps - t.learning_starts) / t.bc_decay_steps)
+
+    def sample(self) -> Batch:
+        """A training batch: with demonstrations, round(batch_size * demo_ratio) of its rows from them (marked in
+        `demo`) and the rest from the online buffer; otherwise all online (by priority with train.replay_alpha)."""
+        t = self.cfg.train
+        k = int(round(t.batch_size * t.demo_ratio)) if self.demos is not None else 0
+        if k:
+            return Batch.mixed(self.buffer.sample(t.batch_size - k, t.n_step, t.gamma),
+                               self.demos.sample(k, t.n_step, t.gamma))
         done = min(self.env_steps / t.total_steps, 1.0)
         beta = None if t.replay_alpha == 0 else t.replay_beta + done * (1.0 - t.replay_beta)
-        batch = self.buffer.sample(t.batch_size, t.n_step, t.gamma, priority_beta=beta)
+        return self.buffer.sample(t.batch_size, t.n_step, t.gamma, priority_beta=beta)
+
+    def _update(self) -> None:
+        """One TD3 update on a fresh sample (`sample`); with prioritised replay (train.replay_alpha > 0) the sample is
+        drawn by priority, beta annealed from train.replay_beta to 1 over the run, and its TD errors become its
+        priorities."""
+        t = self.cfg.train
+        batch = self.sample()
+        self.agent.bc_weight = self.bc_weight_at(self.env_steps) if batch.demo is not None else 0.0
         self.agent.update(batch)
-        if beta is not None:
+        if batch.weight is not None:  # a prioritised sample: its TD errors become its priorities
             self.buffer.update_priorities(batch.index, self.agent.td_error, t.replay_alpha)
 
     def _progress_row(self) -> None:
@@ -514,6 +558,8 @@ class Trainer:
                **{k: self.agent.last.get(k, float("nan")) for k in ("critic_loss", "actor_loss", "q")},
                "curriculum_level": getattr(self.collector, "level", None),
                "learning_rate": self.agent.actor_opt.param_groups[0]["lr"]}
+        if self.cfg.train.demonstrations:
+            row.update(bc_weight=self.bc_weight_at(self.env_steps), bc_loss=self.agent.last.get("bc_loss", float("nan")))
         self._speed_mark = (now, self.env_steps, self.agent.updates)
         self._logger.row("progress", row, self.env_steps)
         if self._bar is not None:
