@@ -115,7 +115,7 @@ def record(autopilot: str, out: Path) -> None:
         proc.stop()
     flight = read_flight_log(log_path)
     fly_from = next(e["t_ns"] for e in flight.events("phase") if e["phase"] == "FLY")
-    states = [(t, s) for t, s in flight.messages("/vehicle/state") if t >= fly_from]
+    states = [(t, s) for t, s in flight.messages("/vehicle/state") if t >= fly_from and s.get("phase", "FLY") == "FLY"]
     t = np.array([(ts - states[0][0]) / 1e9 for ts, _ in states])
     v = np.array([s["velocity_enu"] for _, s in states])
     r = np.array([s["yaw_rate"] for _, s in states])

@@ -91,11 +91,11 @@ def phases(log):
 
 
 def heights_in_fly(log):
-    """(t_s, height above the take-off point) of /vehicle/state in FLY."""
+    """(t_s, height above the take-off point) of /vehicle/state in FLY (the record goes on through the landing)."""
     fly_from = next(e["t_ns"] for e in log.events("phase") if e["phase"] == "FLY")
     ground = log.events("position")[0]["take_off_point"][2]
     return np.array([((t - fly_from) / 1e9, s["position_enu"][2] - ground)
-                     for t, s in log.messages("/vehicle/state") if t >= fly_from])
+                     for t, s in log.messages("/vehicle/state") if s["phase"] == "FLY"])
 
 
 def check_sequence(code, text, log):
