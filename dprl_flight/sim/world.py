@@ -1,13 +1,20 @@
-"""Obstacle worlds: vertical cylinders in a bounded flight area, their JSON files, and their generators.
+"""Obstacle worlds: solids in a bounded flight area, their JSON files, and their generators.
 
-A world file is one JSON object (docs/conventions.md, "World files")::
+A world file is one JSON object (docs/conventions.md, "World files"; the solid kinds in docs/worlds.md)::
 
-    {"cylinders": [[x, y, radius, height], ...],
+    {"cylinders": [[x, y, radius, height], [x, y, radius, height, base], ...],
+     "boxes": [[x, y, sx, sy, yaw_deg, z0, z1], ...],
+     "ellipsoids": [[x, y, z, rx, ry, rz], ...],
      "bounds": {"x": [lo, hi], "y": [lo, hi], "z": [lo, hi]},
      "start": [x, y, z], "goal": [x, y, z] or null, "name": "optional"}
 
-Every number is finite and at most MAX_COORDINATE (1e6 m) in magnitude (radius and height: positive and at most
-that): a world is a flight area, and the bound keeps the geometry's squares and sums far from float overflow.
+Cylinders are vertical, solid for z in [base, height] (base 0 when left out: standing on the ground, as they always
+were); boxes are oriented (centre x, y; size sx, sy along their own axes, turned by yaw_deg counter-clockwise from
++x; solid for z in [z0, z1]); ellipsoids have axes along x, y, z (a sphere: rx = ry = rz). "boxes" and
+"ellipsoids" are optional and written only when non-empty, so a cylinder world's file is unchanged.
+
+Every number is finite and at most MAX_COORDINATE (1e6 m) in magnitude (radii, sizes and heights: positive and at
+most that): a world is a flight area, and the bound keeps the geometry's squares and sums far from float overflow.
 Every error is a WorldError whose message names the source (file path or "<memory>") and the entry.
 """
 
@@ -43,9 +50,13 @@ __all__ = [
 
 GENERATORS = ("paper", "random")
 
-_TOP_KEYS = ("name", "cylinders", "bounds", "start", "goal")
+_TOP_KEYS = ("name", "cylinders", "boxes", "ellipsoids", "bounds", "start", "goal")
 _AXES = ("x", "y", "z")
 _CYL_FIELDS = ("x", "y", "radius", "height")
+_CYL_FIELDS5 = _CYL_FIELDS + ("base",)
+_BOX_FIELDS = ("x", "y", "sx", "sy", "yaw_deg", "z0", "z1")
+_ELL_FIELDS = ("x", "y", "z", "rx", "ry", "rz")
+_KINDS = ("cylinders", "boxes", "ellipsoids")  # the order of World.nearest_obstacle's solid index
 # Candidates drawn per cylinder before giving up; the paper's forest fills ~25 % of its disc, so this is ample.
 _BATCH = 128
 _MAX_TRIES_PER_CYLINDER = 80 * _BATCH
@@ -61,23 +72,57 @@ class WorldError(ValueError):
 
 @dataclass(eq=False)  # arrays make the generated __eq__ ambiguous; ours compares values exactly
 class World:
-    """Vertical cylinders standing on z=0, the flight-area box, the start and an optional fixed goal."""
+    """Solids (module docstring), the flight-area box, the start and an optional fixed goal.
+
+    cylinders (K, 4) [x, y, radius, height] with cylinder_base (K,) (the bottom's z, default 0: on the ground);
+    boxes (B, 7) [x, y, sx, sy, yaw_deg, z0, z1]; ellipsoids (E, 6) [x, y, z, rx, ry, rz]. `cylinders` keeps its
+    (K, 4) shape so that code reading only it still sees every cylinder (a raised one as if it stood on the
+    ground: conservative for a map, wrong for a picture); `has_extra_solids` says whether anything beyond ground
+    standing cylinders is there."""
 
     cylinders: np.ndarray
     bounds: np.ndarray
     start: np.ndarray
     goal: np.ndarray | None = None
     name: str = ""
+    boxes: np.ndarray | None = None
+    ellipsoids: np.ndarray | None = None
+    cylinder_base: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         # Copies, so a World never aliases the caller's (or another World's) arrays.
         self.cylinders = np.array(self.cylinders, dtype=np.float64)
         if self.cylinders.size == 0:
             self.cylinders = self.cylinders.reshape(0, 4)
+        self.boxes = _rows(self.boxes, len(_BOX_FIELDS))
+        self.ellipsoids = _rows(self.ellipsoids, len(_ELL_FIELDS))
+        if self.cylinder_base is None:
+            self.cylinder_base = np.zeros(len(self.cylinders) if self.cylinders.ndim == 2 else 0)
+        else:
+            self.cylinder_base = np.array(self.cylinder_base, dtype=np.float64)
         self.bounds = np.array(self.bounds, dtype=np.float64)
         self.start = np.array(self.start, dtype=np.float64)
         if self.goal is not None:
             self.goal = np.array(self.goal, dtype=np.float64)
+
+    @property
+    def has_extra_solids(self) -> bool:
+        """True when the world holds boxes, ellipsoids or a cylinder above the ground (base > 0)."""
+        return bool(len(self.boxes) or len(self.ellipsoids) or np.any(np.asarray(self.cylinder_base) != 0.0))
+
+    def solid_name(self, index: int) -> str:
+        """The entry ("cylinders[3]", "boxes[0]", ...) of a nearest_obstacle index (kinds in that order)."""
+        index = int(index)
+        for kind in _KINDS:
+            n = len(getattr(self, kind))
+            if index < n:
+                return f"{kind}[{index}]"
+            index -= n
+        raise IndexError(f"solid index beyond the world's {self.num_solids} solids")
+
+    @property
+    def num_solids(self) -> int:
+        return sum(len(getattr(self, kind)) for kind in _KINDS)
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, World):
@@ -87,6 +132,9 @@ class World:
         return (
             self.name == other.name
             and np.array_equal(self.cylinders, other.cylinders)
+            and np.array_equal(self.cylinder_base, other.cylinder_base)
+            and np.array_equal(self.boxes, other.boxes)
+            and np.array_equal(self.ellipsoids, other.ellipsoids)
             and np.array_equal(self.bounds, other.bounds)
             and np.array_equal(self.start, other.start)
             and (self.goal is None or np.array_equal(self.goal, other.goal))
@@ -95,17 +143,30 @@ class World:
     __hash__ = None  # mutable arrays
 
     def nearest_obstacle(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distance (N,) from each point (N, 3) to the nearest solid cylinder, and its index (N,); -1/inf if none."""
+        """Distance (N,) from each point (N, 3) to the nearest solid (0 inside one), and its index (N,); -1/inf if
+        none. The index counts the cylinders, then the boxes, then the ellipsoids (`solid_name` names it); in a
+        cylinder-only world it is the cylinder's row, as it always was. Every distance is the exact Euclidean one
+        (the ellipsoid's by bisection on its closest-point equation, to ~1e-9 m)."""
         pts = _as_points(points)
         n = pts.shape[0]
-        if len(self.cylinders) == 0:
+        if self.num_solids == 0:
             return np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
-        dist = _solid_distance(pts, self.cylinders)  # (N, K)
+        parts = []
+        if len(self.cylinders):
+            base = np.asarray(self.cylinder_base, dtype=np.float64)
+            parts.append(_solid_distance(pts, self.cylinders) if not np.any(base != 0.0)
+                         else _solid_distance(pts, self.cylinders, base))
+        if len(self.boxes):
+            parts.append(_box_distance(pts, self.boxes))
+        if len(self.ellipsoids):
+            parts.append(_ellipsoid_distance(pts, self.ellipsoids))
+        dist = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)  # (N, solids)
         index = np.argmin(dist, axis=1)
         return dist[np.arange(n), index], index.astype(np.int64)
 
     def contains(self, points: np.ndarray) -> np.ndarray:
-        """Bool (N,): each point (N, 3) lies inside the bounds box, boundary included."""
+        """Bool (N,): each point (N, 3) lies inside the bounds box, boundary included (the flight area; whether a
+        point is inside a solid is nearest_obstacle's distance <= 0)."""
         pts = _as_points(points)
         return np.all((pts >= self.bounds[:, 0]) & (pts <= self.bounds[:, 1]), axis=1)
 
@@ -117,14 +178,66 @@ def _as_points(points: Any) -> np.ndarray:
     return pts
 
 
-def _solid_distance(pts: np.ndarray, cyl: np.ndarray) -> np.ndarray:
-    """(N, K) Euclidean distance from points to the finite solid cylinders [x, y, r, h] on the ground."""
+def _rows(value: Any, width: int) -> np.ndarray:
+    """A (M, width) float64 copy of `value` (None or empty: (0, width)); another shape is kept for validate_world
+    to name."""
+    if value is None:
+        return np.zeros((0, width))
+    out = np.array(value, dtype=np.float64)
+    return out.reshape(0, width) if out.size == 0 else out
+
+
+def _solid_distance(pts: np.ndarray, cyl: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
+    """(N, K) Euclidean distance from points to the finite solid cylinders [x, y, r, h], solid for z in [base, h]
+    (base None: on the ground, z in [0, h], computed as it always was)."""
     dxy = np.hypot(pts[:, None, 0] - cyl[None, :, 0], pts[:, None, 1] - cyl[None, :, 1])
     radial = np.maximum(dxy - cyl[None, :, 2], 0.0)
     z = pts[:, None, 2]
     above = np.maximum(z - cyl[None, :, 3], 0.0)
-    below = np.maximum(-z, 0.0)  # the solid is z in [0, h]; the ground itself is not an obstacle here
+    if base is None:
+        below = np.maximum(-z, 0.0)  # the solid is z in [0, h]; the ground itself is not an obstacle here
+    else:
+        below = np.maximum(base[None, :] - z, 0.0)
     return np.sqrt(radial**2 + above**2 + below**2)
+
+
+def _box_distance(pts: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(N, B) exact Euclidean distance from points to the solid oriented boxes [x, y, sx, sy, yaw_deg, z0, z1]."""
+    yaw = np.radians(boxes[:, 4])
+    c, s = np.cos(yaw), np.sin(yaw)
+    dx = pts[:, None, 0] - boxes[None, :, 0]
+    dy = pts[:, None, 1] - boxes[None, :, 1]
+    lx = c * dx + s * dy  # the point in the box's own axes
+    ly = -s * dx + c * dy
+    qx = np.maximum(np.abs(lx) - 0.5 * boxes[None, :, 2], 0.0)
+    qy = np.maximum(np.abs(ly) - 0.5 * boxes[None, :, 3], 0.0)
+    z = pts[:, None, 2]
+    qz = np.maximum(boxes[None, :, 5] - z, 0.0) + np.maximum(z - boxes[None, :, 6], 0.0)
+    return np.sqrt(qx**2 + qy**2 + qz**2)
+
+
+def _ellipsoid_distance(pts: np.ndarray, ell: np.ndarray, iterations: int = 80) -> np.ndarray:
+    """(N, E) Euclidean distance from points to the solid axis-aligned ellipsoids [x, y, z, rx, ry, rz].
+
+    Outside, the closest surface point is x_i = r_i^2 y_i / (t + r_i^2) (y: the point relative to the centre)
+    with the one root t > 0 of F(t) = sum (r_i y_i / (t + r_i^2))^2 - 1, which decreases monotonically from
+    F(0) > 0 to F(r_max |y|) <= 0: bisection on that bracket converges to float precision (Eberly, "Distance from a
+    point to an ellipse, an ellipsoid, or a hyperellipsoid"). Inside (F(0) <= 0): 0."""
+    y = np.abs(pts[:, None, :] - ell[None, :, :3])  # (N, E, 3); the distance is symmetric in each axis
+    r = np.broadcast_to(ell[None, :, 3:6], y.shape)
+    r2 = r * r
+    outside = np.sum((y / r) ** 2, axis=2) > 1.0
+    lo = np.zeros(y.shape[:2])
+    hi = np.max(r, axis=2) * np.linalg.norm(y, axis=2)
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        f = np.sum((r * y / (mid[..., None] + r2)) ** 2, axis=2) - 1.0
+        pos = f > 0.0
+        lo = np.where(pos, mid, lo)
+        hi = np.where(pos, hi, mid)
+    t = 0.5 * (lo + hi)
+    closest = r2 * y / (t[..., None] + r2)
+    return np.where(outside, np.linalg.norm(y - closest, axis=2), 0.0)
 
 
 # ------------------------------------------------------------------------------------------ validation
@@ -176,12 +289,16 @@ def world_from_dict(data: dict, source: str = "<memory>") -> World:
     raw_cyl = data.get("cylinders", [])
     if not isinstance(raw_cyl, list):
         raise _fail(source, "cylinders", f"expected a list of [x, y, radius, height], got {raw_cyl!r}")
-    rows = []
+    rows, bases = [], []
     for i, row in enumerate(raw_cyl):
         entry = f"cylinders[{i}]"
-        if not isinstance(row, (list, tuple)) or len(row) != 4:
-            raise _fail(source, entry, f"expected [x, y, radius, height], got {row!r}")
-        rows.append([_number(v, source, f"{entry}.{f}") for f, v in zip(_CYL_FIELDS, row)])
+        if not isinstance(row, (list, tuple)) or len(row) not in (4, 5):
+            raise _fail(source, entry, f"expected [x, y, radius, height] or [x, y, radius, height, base], got {row!r}")
+        values = [_number(v, source, f"{entry}.{f}") for f, v in zip(_CYL_FIELDS5, row)]
+        rows.append(values[:4])
+        bases.append(values[4] if len(values) == 5 else 0.0)
+    boxes = _kind_rows(data, "boxes", _BOX_FIELDS, source)
+    ellipsoids = _kind_rows(data, "ellipsoids", _ELL_FIELDS, source)
 
     if "bounds" not in data:
         raise _fail(source, "bounds", 'missing (expected {"x": [lo, hi], "y": [lo, hi], "z": [lo, hi]})')
@@ -210,31 +327,77 @@ def world_from_dict(data: dict, source: str = "<memory>") -> World:
         start=np.array(start),
         goal=None if goal is None else np.array(goal),
         name=name,
+        boxes=boxes,
+        ellipsoids=ellipsoids,
+        cylinder_base=np.array(bases, dtype=np.float64),
     )
     return validate_world(world, source)
+
+
+def _kind_rows(data: dict, kind: str, fields: tuple[str, ...], source: str) -> np.ndarray:
+    """The optional list `kind` of rows of len(fields) numbers, each named in an error."""
+    form = "[" + ", ".join(fields) + "]"
+    raw = data.get(kind, [])
+    if not isinstance(raw, list):
+        raise _fail(source, kind, f"expected a list of {form}, got {_short(raw)}")
+    rows = []
+    for i, row in enumerate(raw):
+        entry = f"{kind}[{i}]"
+        if not isinstance(row, (list, tuple)) or len(row) != len(fields):
+            raise _fail(source, entry, f"expected {form}, got {_short(row)}")
+        rows.append([_number(v, source, f"{entry}.{f}") for f, v in zip(fields, row)])
+    return np.array(rows, dtype=np.float64).reshape(-1, len(fields))
+
+
+def _check_rows(arr: Any, kind: str, fields: tuple[str, ...], source: str) -> np.ndarray:
+    """Shape (M, len(fields)), every value finite and within MAX_COORDINATE; errors name kind[i] and the field."""
+    arr = np.asarray(arr)
+    if arr.ndim != 2 or arr.shape[1] != len(fields):
+        raise _fail(source, kind, f"expected shape (K, {len(fields)}), got {arr.shape}")
+    for j, field in enumerate(fields):
+        bad = np.flatnonzero(~np.isfinite(arr[:, j]))
+        if bad.size:
+            i = int(bad[0])
+            raise _fail(source, f"{kind}[{i}]", f"{field} must be finite, got {arr[i, j]!r}")
+        bad = np.flatnonzero(np.abs(arr[:, j]) > MAX_COORDINATE)
+        if bad.size:
+            i = int(bad[0])
+            raise _fail(source, f"{kind}[{i}]", f"{field} {float(arr[i, j]):g} m is beyond the limit of "
+                                                f"{MAX_COORDINATE:g} m in magnitude")
+    return arr
+
+
+def _check_positive(arr: np.ndarray, kind: str, fields: tuple[str, ...], names: tuple[str, ...], source: str) -> None:
+    for name in names:
+        j = fields.index(name)
+        bad = np.flatnonzero(arr[:, j] <= 0)
+        if bad.size:
+            i = int(bad[0])
+            raise _fail(source, f"{kind}[{i}]", f"{name} must be > 0, got {float(arr[i, j])!r}")
 
 
 def validate_world(world: World, source: str = "<memory>") -> World:
     """Check shapes, finiteness, magnitudes (MAX_COORDINATE) and geometry; return `world` unchanged or raise
     WorldError."""
-    cyl = np.asarray(world.cylinders)
-    if cyl.ndim != 2 or cyl.shape[1] != 4:
-        raise _fail(source, "cylinders", f"expected shape (K, 4), got {cyl.shape}")
-    for j, field in enumerate(_CYL_FIELDS):
-        bad = np.flatnonzero(~np.isfinite(cyl[:, j]))
-        if bad.size:
-            i = int(bad[0])
-            raise _fail(source, f"cylinders[{i}]", f"{field} must be finite, got {cyl[i, j]!r}")
-        bad = np.flatnonzero(np.abs(cyl[:, j]) > MAX_COORDINATE)
-        if bad.size:
-            i = int(bad[0])
-            raise _fail(source, f"cylinders[{i}]", f"{field} {float(cyl[i, j]):g} m is beyond the limit of "
-                                                   f"{MAX_COORDINATE:g} m in magnitude")
-    for j, field in ((2, "radius"), (3, "height")):
-        bad = np.flatnonzero(cyl[:, j] <= 0)
-        if bad.size:
-            i = int(bad[0])
-            raise _fail(source, f"cylinders[{i}]", f"{field} must be > 0, got {float(cyl[i, j])!r}")
+    cyl = _check_rows(world.cylinders, "cylinders", _CYL_FIELDS, source)
+    _check_positive(cyl, "cylinders", _CYL_FIELDS, ("radius", "height"), source)
+    base = np.asarray(world.cylinder_base)
+    if base.shape != (len(cyl),):
+        raise _fail(source, "cylinder_base", f"expected shape ({len(cyl)},) (one per cylinder), got {base.shape}")
+    _check_rows(base[:, None], "cylinders", ("base",), source)
+    bad = np.flatnonzero((base < 0.0) | (base >= cyl[:, 3]))
+    if bad.size:
+        i = int(bad[0])
+        raise _fail(source, f"cylinders[{i}]", f"base must be in [0, height) (the bottom below the top), got base "
+                                               f"{float(base[i])!r} with height {float(cyl[i, 3])!r}")
+    boxes = _check_rows(world.boxes, "boxes", _BOX_FIELDS, source)
+    _check_positive(boxes, "boxes", _BOX_FIELDS, ("sx", "sy"), source)
+    bad = np.flatnonzero(boxes[:, 5] >= boxes[:, 6])
+    if bad.size:
+        i = int(bad[0])
+        raise _fail(source, f"boxes[{i}]", f"need z0 < z1, got [{float(boxes[i, 5])!r}, {float(boxes[i, 6])!r}]")
+    ell = _check_rows(world.ellipsoids, "ellipsoids", _ELL_FIELDS, source)
+    _check_positive(ell, "ellipsoids", _ELL_FIELDS, ("rx", "ry", "rz"), source)
 
     b = np.asarray(world.bounds)
     if b.shape != (3, 2):
@@ -263,7 +426,12 @@ def validate_world(world: World, source: str = "<memory>") -> World:
             raise _fail(source, entry, f"{p.tolist()} lies outside the bounds {b.tolist()}")
         dist, idx = world.nearest_obstacle(p)
         if dist[0] <= 0:
-            raise _fail(source, entry, f"{p.tolist()} lies inside cylinders[{int(idx[0])}] {cyl[idx[0]].tolist()}")
+            name = world.solid_name(int(idx[0]))
+            kind, i = name.split("[")[0], int(name.split("[")[1][:-1])
+            row = getattr(world, kind)[i].tolist()
+            if kind == "cylinders" and base[i] != 0.0:
+                row = row + [float(base[i])]
+            raise _fail(source, entry, f"{p.tolist()} lies inside {name} {row}")
     if not isinstance(world.name, str):
         raise _fail(source, "name", f"expected a string, got {world.name!r}")
     return world
@@ -277,7 +445,13 @@ def world_to_dict(world: World) -> dict:
     out: dict[str, Any] = {}
     if world.name:
         out["name"] = world.name
-    out["cylinders"] = [[float(v) for v in row] for row in np.asarray(world.cylinders).reshape(-1, 4)]
+    base = np.asarray(world.cylinder_base, dtype=np.float64).reshape(-1)
+    out["cylinders"] = [[float(v) for v in row] + ([float(b)] if b != 0.0 else [])
+                        for row, b in zip(np.asarray(world.cylinders).reshape(-1, 4), base)]
+    for kind, width in (("boxes", len(_BOX_FIELDS)), ("ellipsoids", len(_ELL_FIELDS))):
+        rows = np.asarray(getattr(world, kind)).reshape(-1, width)
+        if len(rows):  # written only when present: a cylinder world's file is what it always was
+            out[kind] = [[float(v) for v in row] for row in rows]
     out["bounds"] = {axis: [float(v) for v in row] for axis, row in zip(_AXES, np.asarray(world.bounds))}
     out["start"] = [float(v) for v in world.start]
     out["goal"] = None if world.goal is None else [float(v) for v in world.goal]
@@ -292,9 +466,9 @@ def _dumps(data: dict) -> str:
 
     parts = []
     for key, value in data.items():
-        if key == "cylinders" and value:
+        if key in _KINDS and value:
             rows = ",\n".join("    " + dump(row) for row in value)
-            parts.append(f'  "cylinders": [\n{rows}\n  ]')
+            parts.append(f'  {dump(key)}: [\n{rows}\n  ]')
         elif key == "bounds":
             axes = ",\n".join(f"    {dump(a)}: {dump(v)}" for a, v in value.items())
             parts.append(f'  "bounds": {{\n{axes}\n  }}')

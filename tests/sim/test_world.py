@@ -138,7 +138,7 @@ BAD = [
     (_set(["goal"], "north"), "goal"),
     (_set(["goal"], [0.0, 11.0, 2.0]), "goal: [0.0, 11.0, 2.0] lies outside"),
     (_set(["goal"], [0.0, 5.0, 3.0]), "goal: [0.0, 5.0, 3.0] lies inside cylinders[2]"),
-    (_set(["boxes"], []), "boxes: unknown key"),
+    (_set(["trees"], []), "trees: unknown key"),  # "boxes" became a solid kind (docs/worlds.md)
     (_set(["name"], 3), "name"),
     # magnitudes beyond MAX_COORDINATE (1e308 passed once, with a numpy overflow warning) and non-finite values
     (_set(["cylinders", 1, 0], 1e308), "cylinders[1].x: 1e+308 m is beyond the limit of 1e+06 m"),
