@@ -213,3 +213,133 @@ def distance_to_cylinders(point, cylinders) -> float:
     radial = np.maximum(np.hypot(x - cyl[:, 0], y - cyl[:, 1]) - cyl[:, 2], 0.0)
     vertical = np.maximum(z - cyl[:, 3], 0.0) + np.maximum(-z, 0.0)
     return float(np.min(np.hypot(radial, vertical)))
+
+
+# ------------------------------------------------------------------------- the other solid kinds
+#
+# Boxes, ellipsoids and raised cylinders (docs/worlds.md), written from the world-file contract and not from the
+# renderer: a cylinder [x, y, r, height] with a base is solid for base <= z <= height (side wall, top cap and
+# bottom cap); a box [x, y, sx, sy, yaw_deg, z0, z1] is intersected face by face (each of its six faces a plane
+# crossing checked against the face's rectangle, in the box's own axes); an ellipsoid [x, y, z, rx, ry, rz] by
+# scaling it to the unit sphere and solving the textbook quadratic. The functions take arrays of rays (any
+# shape, numpy broadcasting), so one ray is the same code as a whole image.
+
+
+def world_kinds(world):
+    """(cylinders (K, 5) [x, y, r, height, base], boxes (B, 7), ellipsoids (E, 6)) of a World or a (K, 4) array."""
+    if not hasattr(world, "cylinders"):
+        cyl = np.asarray(world, dtype=np.float64).reshape(-1, 4)
+        return np.column_stack([cyl, np.zeros(len(cyl))]), np.zeros((0, 7)), np.zeros((0, 6))
+    cyl = np.asarray(world.cylinders, dtype=np.float64).reshape(-1, 4)
+    base = getattr(world, "cylinder_base", None)
+    base = np.zeros(len(cyl)) if base is None else np.asarray(base, dtype=np.float64).reshape(-1)
+    boxes = getattr(world, "boxes", None)
+    ell = getattr(world, "ellipsoids", None)
+    return (np.column_stack([cyl, base]),
+            np.zeros((0, 7)) if boxes is None else np.asarray(boxes, dtype=np.float64).reshape(-1, 7),
+            np.zeros((0, 6)) if ell is None else np.asarray(ell, dtype=np.float64).reshape(-1, 6))
+
+
+def solid_hits(ox, oy, oz, dx, dy, dz, world, ground: bool = True) -> np.ndarray:
+    """Smallest t > 0 at which origin + t * d meets the ground (if `ground`) or any solid of `world`; inf if none.
+    o* floats, d* arrays of one shape (the rays)."""
+    dx, dy, dz = (np.asarray(a, dtype=np.float64) for a in (dx, dy, dz))
+    best = np.full(np.broadcast(dx, dy, dz).shape, np.inf)
+
+    def take(t, ok):
+        np.minimum(best, np.where(ok & (t > 0.0), t, np.inf), out=best)
+
+    cyl, boxes, ell = world_kinds(world)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        if ground:
+            take(-oz / dz, dz < 0.0)
+        a = dx * dx + dy * dy
+        for cx, cy, r, h, base in cyl:
+            px, py = ox - cx, oy - cy
+            b = 2.0 * (px * dx + py * dy)
+            c = px * px + py * py - r * r
+            disc = b * b - 4.0 * a * c
+            has = (disc >= 0.0) & (a > 0.0)
+            sq = np.sqrt(np.where(has, disc, 0.0))
+            for t in ((-b - sq) / (2.0 * a), (-b + sq) / (2.0 * a)):
+                zh = oz + t * dz
+                take(t, has & (zh >= base) & (zh <= h))
+            for cap in (h, base):  # top and bottom caps
+                t = (cap - oz) / dz
+                hx, hy = px + t * dx, py + t * dy
+                take(t, (dz != 0.0) & (hx * hx + hy * hy <= r * r))
+        for cx, cy, sx, sy, yaw_deg, z0, z1 in boxes:
+            yaw = math.radians(yaw_deg)
+            c, s = math.cos(yaw), math.sin(yaw)
+            # origin and direction in the box's axes (e1 = (c, s), e2 = (-s, c)), the centre at 0
+            lx, ly = c * (ox - cx) + s * (oy - cy), -s * (ox - cx) + c * (oy - cy)
+            ux, uy = c * dx + s * dy, -s * dx + c * dy
+            hx, hy = sx / 2.0, sy / 2.0
+            for face in (-hx, hx):  # the two faces across the box's x axis
+                t = (face - lx) / ux
+                take(t, (ux != 0.0) & (np.abs(ly + t * uy) <= hy) & (oz + t * dz >= z0) & (oz + t * dz <= z1))
+            for face in (-hy, hy):
+                t = (face - ly) / uy
+                take(t, (uy != 0.0) & (np.abs(lx + t * ux) <= hx) & (oz + t * dz >= z0) & (oz + t * dz <= z1))
+            for face in (z0, z1):
+                t = (face - oz) / dz
+                take(t, (dz != 0.0) & (np.abs(lx + t * ux) <= hx) & (np.abs(ly + t * uy) <= hy))
+        for cx, cy, cz, rx, ry, rz in ell:
+            px, py, pz = (ox - cx) / rx, (oy - cy) / ry, (oz - cz) / rz
+            ex, ey, ez = dx / rx, dy / ry, dz / rz
+            qa = ex * ex + ey * ey + ez * ez
+            qb = 2.0 * (px * ex + py * ey + pz * ez)
+            qc = px * px + py * py + pz * pz - 1.0
+            disc = qb * qb - 4.0 * qa * qc
+            has = disc >= 0.0
+            sq = np.sqrt(np.where(has, disc, 0.0))
+            for t in ((-qb - sq) / (2.0 * qa), (-qb + sq) / (2.0 * qa)):
+                take(t, has)
+    return best
+
+
+def ray_depth_world(origin, d, world, max_range: float) -> float:
+    """One ray: `ray_depth_scalar` for a World of any solid kinds."""
+    t = float(solid_hits(*(float(a) for a in origin), *(float(a) for a in d), world))
+    return max_range if t > max_range else t
+
+
+def render_reference_world_image(world, pose, width: int, height: int, hfov_deg: float, vfov_deg: float,
+                                 max_range: float, attitude=None, mount_pitch: float = 0.0) -> np.ndarray:
+    """`render_reference_image` for a World of any solid kinds (or a (K, 4) cylinder array). float64."""
+    x, y, z, yaw = (float(a) for a in pose)
+    fx, fy = intrinsics(width, height, hfov_deg, vfov_deg)
+    u, v = pixel_offsets(width, height)
+    roll, pitch = (0.0, 0.0) if attitude is None else (float(attitude[0]), float(attitude[1]))
+    fwd, left, up = camera_axes(yaw, roll, pitch, mount_pitch)
+    dx, dy, dz = (fwd[k] - u / fx * left[k] - v / fy * up[k] for k in range(3))
+    if attitude is None and mount_pitch == 0.0:
+        dz = -v / fy  # exactly level
+    best = solid_hits(x, y, z, dx, dy, dz, world)
+    return np.where(best > max_range, max_range, best)
+
+
+def render_reference_world(world, pose, cfg, attitude=None) -> np.ndarray:
+    """`render_reference` for a World of any solid kinds: float32 (cfg.height, cfg.width), direct and resize."""
+    mount = math.radians(getattr(cfg, "mount_pitch_deg", 0.0))
+    if getattr(cfg, "mount", "level") != "body":
+        attitude = None
+    if cfg.render == "direct":
+        return render_reference_world_image(world, pose, cfg.width, cfg.height, cfg.hfov_deg, cfg.vfov_deg,
+                                            cfg.max_range, attitude, mount).astype(np.float32)
+    import cv2
+
+    big = render_reference_world_image(world, pose, cfg.capture_width, cfg.capture_height, cfg.hfov_deg,
+                                       cfg.vfov_deg, cfg.max_range, attitude, mount)
+    return cv2.resize(big, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+def range_profile_world(world, pose, width: int, hfov_deg: float, max_range: float) -> np.ndarray:
+    """The level ray's planar depth per column at the camera height, solids only (no ground), clipped: the
+    reference for BatchCamera.profile."""
+    x, y, z, yaw = (float(a) for a in pose)
+    fx = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
+    u = np.arange(width) + 0.5 - width / 2.0
+    dx, dy = heading_to_world(np.ones(width), -u / fx, yaw)
+    best = solid_hits(x, y, z, dx, dy, np.zeros(width), world, ground=False)
+    return np.minimum(best, max_range)
