@@ -642,7 +642,9 @@ def _cast_extra(vcyl, nv, box, nbox, ell, nell, x, y, z, yaw, fx, fy, max_range,
 def _cast_body_extra(vcyl, nv, box, nbox, ell, nell, x, y, z, rot, fx, fy, max_range, out):
     """The per-pixel caster's overlay for the packed kinds (after `_cast_body` has drawn the ground and the
     cylinders into out). Per frame the solids behind the image plane or out of reach are culled (bounding circle
-    and z range); per pixel a solid whose footprint lies horizontally beyond the pixel's current hit is skipped."""
+    and z range) and the rest sorted by their horizontal distance; each pixel stops at the first solid whose
+    footprint lies horizontally beyond its current hit, and skips those wholly below a rising ray or above a
+    descending one."""
     height, width = out.shape
     f0, f1, f2 = rot[0, 0], rot[1, 0], rot[2, 0]
     a_edge = (width / 2) / fx
@@ -653,6 +655,8 @@ def _cast_body_extra(vcyl, nv, box, nbox, ell, nell, x, y, z, rot, fx, fy, max_r
     kind = np.empty(ntot, dtype=np.int64)
     row = np.empty(ntot, dtype=np.int64)
     dlow = np.empty(ntot)
+    zlo = np.empty(ntot)
+    zhi = np.empty(ntot)
     m = 0
     for k in range(ntot):
         if k < nv:
@@ -680,9 +684,20 @@ def _cast_body_extra(vcyl, nv, box, nbox, ell, nell, x, y, z, rot, fx, fy, max_r
         dist = math.sqrt(dx * dx + dy * dy) - rh
         if front <= 0.0 or dist >= reach:
             continue
-        kind[m] = kk
-        row[m] = q
-        dlow[m] = max(dist, 0.0)
+        d = max(dist, 0.0)
+        p = m  # insertion sort by the horizontal lower bound d, so that each pixel stops at the first too far
+        while p > 0 and dlow[p - 1] > d:
+            kind[p] = kind[p - 1]
+            row[p] = row[p - 1]
+            dlow[p] = dlow[p - 1]
+            zlo[p] = zlo[p - 1]
+            zhi[p] = zhi[p - 1]
+            p -= 1
+        kind[p] = kk
+        row[p] = q
+        dlow[p] = d
+        zlo[p] = z0
+        zhi[p] = z1
         m += 1
     for i in range(height):
         bv = -(i + 0.5 - height / 2) / fy
@@ -696,7 +711,9 @@ def _cast_body_extra(vcyl, nv, box, nbox, ell, nell, x, y, z, rot, fx, fy, max_r
             hn = math.sqrt(hn2)
             for p in range(m):
                 if dlow[p] > best * hn:
-                    continue
+                    break  # this and every farther solid lie horizontally beyond the current hit
+                if (ddz >= 0.0 and zhi[p] < z) or (ddz <= 0.0 and zlo[p] > z):
+                    continue  # entirely below a rising (or level) ray, or above a descending one
                 q = row[p]
                 th = math.inf
                 if kind[p] == 0:
