@@ -125,10 +125,34 @@ def summarize(paths: list[str]) -> dict:
     return {"table": table, "runs": runs}
 
 
+def markdown(paths: list[str], threshold: float = 0.8) -> str:
+    """A table per (variant, n_step) of each learner: how many seeds reach `threshold` held-out at an evaluation
+    within the budget ("learned"), how many end there, the median env step of the first such evaluation, the seeds
+    that never get there, and the mean wall clock (demonstrations included)."""
+    runs = [json.loads(line) for path in paths for line in open(path) if line.strip()]
+    groups: dict = {}
+    for r in runs:
+        if not r.get("check"):
+            groups.setdefault((r["variant"], r["n_step"], r.get("learner", "base")), []).append(r)
+    lines = [f"| task | learner | seeds | learned (>= {threshold:.0%} at an evaluation) | final >= {threshold:.0%} | "
+             "median first step | never | wall s |", "|---|---|---|---|---|---|---|---|"]
+    for (variant, n_step, learner), rs in sorted(groups.items()):
+        firsts = [min((int(t) for t, x in r["heldout_sr"].items() if x >= threshold), default=None) for r in rs]
+        final = [r["heldout_sr"][max(r["heldout_sr"], key=int)] >= threshold for r in rs]
+        reached = sorted(f for f in firsts if f is not None)
+        never = sorted(r["seed"] for r, f in zip(rs, firsts) if f is None)
+        median = reached[len(reached) // 2] if reached else "-"
+        wall = sum(r["wall_s"] for r in rs) / len(rs)
+        lines.append(f"| {variant} n={n_step} | {learner} | {len(rs)} | {len(reached)} | {sum(final)} | {median} | "
+                     f"{' '.join(map(str, never)) or '-'} | {wall:.1f} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--out", required=True)
+    p.add_argument("--out")
     p.add_argument("--summarize", nargs="+", metavar="JSONL", help="write the summary of these runs to --out")
+    p.add_argument("--markdown", nargs="+", metavar="JSONL", help="print a table per learner of these runs")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS))
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(6)))
     p.add_argument("--n-steps", type=int, nargs="+", default=[1, 3])
@@ -137,6 +161,11 @@ def main() -> None:
     p.add_argument("--learners", nargs="+", default=["base"], choices=list(LEARNERS), help="learner changes")
     p.add_argument("--check", action="store_true", help="also the test's exact 2 400-step runs at seed 0")
     args = p.parse_args()
+    if args.markdown:
+        print(markdown(args.markdown))
+        return
+    if not args.out:
+        p.error("--out is required (except with --markdown)")
     if args.summarize:
         with open(args.out, "w") as f:
             json.dump(summarize(args.summarize), f, indent=1)

@@ -37,9 +37,10 @@ def _share(cfg: Config) -> int:
 
 def empty_buffer(cfg: Config, seed: int = 0) -> ReplayBuffer:
     """The demonstration buffer a run of `cfg` fills: per stream, room for its share of episodes at their longest
-    (each step's observation and each episode's final one), so that nothing is overwritten."""
+    (an episode of L steps takes L + 1 slots, its first observation to its final one) and the first observation of
+    the episode after its last, so that nothing is overwritten."""
     t = cfg.train
-    ring = 2 * _share(cfg) * (cfg.episode.max_steps + 1) + 2
+    ring = _share(cfg) * (cfg.episode.max_steps + 1) + 2
     return ReplayBuffer(ring * t.num_envs, t.num_envs, buffer_fields(cfg), action_dim(cfg), seed=seed)
 
 

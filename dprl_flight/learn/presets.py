@@ -77,6 +77,10 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
                   "pitch (-5 to +5 deg), the depth noise (level 0.5-2x, blur 1/3/5 px) and the sensor model (half "
                   "of the episodes a stereo camera: OAK-D Pro W parameters on the paper camera's geometry)",
                   ["train.privileged=compact", *_FAST, *_VIEW_PENALTY, *_REAL]),
+    "fast-teacher": ("`fast` with the map-building planner as a teacher (issue 33): 40 demonstration episodes flown "
+                     "before learning (a few minutes), half of every batch drawn from them (RLPD's symmetric "
+                     "sampling); on the tiny task this learned on 32 of 32 seeds and kept it (docs/results.md)",
+                     ["train.privileged=compact", *_FAST, *_VIEW_PENALTY, "train.demonstrations=40"]),
     "smoke": ("a one-minute run for tests and the demo (compact critic, 2 000 steps)",
               ["train.privileged=compact", "train.num_envs=4", "train.updates_per_step=1", "train.total_steps=2000",
                "train.learning_starts=500", "train.batch_size=64", "train.eval_interval=2000",
