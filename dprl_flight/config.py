@@ -31,8 +31,9 @@ class ConfigError(ValueError):
 class WorldConfig:
     """Obstacle world and task geometry (paper: 70 cylinders r 2.5 m h 15 m inside a 60 m circle)."""
 
-    generator: Literal["paper", "random"] = "paper"
-    """World generator used when no world file is given: `paper` (the paper's forest) or `random`."""
+    generator: Literal["paper", "random", "forest", "urban", "mixed"] = "paper"
+    """World generator used when no world file is given: `paper` (the paper's forest), `random`, or one of every
+    solid kind: `forest`, `urban`, `mixed` (docs/worlds.md, "Generators")."""
     num_obstacles: int = 70
     """Number of vertical cylinders."""
     radius: tuple[float, float] = (2.5, 2.5)
@@ -368,7 +369,7 @@ class TrainConfig:
     random whole number of pixels up to this many in each direction (edge pixels repeated); 0: none."""
     num_envs: int = 3
     """Environments (obstacle layouts and seeds) feeding the one buffer; 1 vs 3 is the paper's distributed ablation."""
-    world_generator: Literal["paper", "random"] = "paper"
+    world_generator: Literal["paper", "random", "forest", "urban", "mixed"] = "paper"
     """Generator of the training layouts; env i uses world seed `world_seed + i`."""
     world_variants: tuple[str, ...] = ()
     """A mix of training layouts: env i's layout comes from entry i % len, each `GENERATOR` or `GENERATOR; KEY=VALUE;
@@ -721,8 +722,9 @@ def to_dict(obj: Any) -> dict:
 def world_variant(cfg: Config, entry: str) -> tuple[str, WorldConfig]:
     """(generator, world config) of one train.world_variants entry; a ConfigError names the entry."""
     generator, *fields = [part.strip() for part in str(entry).split(";")]
-    if generator not in ("paper", "random"):
-        raise ConfigError(f"train.world_variants: {entry!r}: the generator must be paper or random, got {generator!r}")
+    if generator not in ("paper", "random", "forest", "urban", "mixed"):
+        raise ConfigError(f"train.world_variants: {entry!r}: the generator must be paper, random, forest, urban or "
+                          f"mixed, got {generator!r}")
     try:
         varied = apply_overrides(cfg, ["train.world_variants=[]", *(f"world.{f}" for f in fields if f)])
     except ConfigError as exc:

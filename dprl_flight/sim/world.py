@@ -48,7 +48,10 @@ __all__ = [
     "MAX_COORDINATE",
 ]
 
-GENERATORS = ("paper", "random")
+GENERATORS = ("paper", "random", "forest", "urban", "mixed")
+"""World families: `paper` and `random` make ground-standing cylinders; `forest`, `urban` and `mixed` build
+structures of every solid kind (docs/worlds.md, "Generators")."""
+_STRUCTURE_GENERATORS = ("forest", "urban", "mixed")
 
 _TOP_KEYS = ("name", "cylinders", "boxes", "ellipsoids", "bounds", "start", "goal")
 _AXES = ("x", "y", "z")
@@ -548,7 +551,8 @@ def sample_goal(
 
 
 def generate_world(generator: str, seed: int, cfg: WorldConfig) -> World:
-    """A seeded cylinder forest: "paper" (centres in a disc) or "random" (centres in a square); goal None."""
+    """A seeded world, goal None: "paper" (cylinder centres in a disc), "random" (cylinder centres in a square), or
+    the structure families "forest", "urban" and "mixed" (every solid kind; `_generate_structures`)."""
     if generator not in GENERATORS:
         raise WorldError(f"generator: unknown {generator!r} (choices: {', '.join(GENERATORS)})")
     name = f"{generator}-seed{seed}"
@@ -560,6 +564,9 @@ def generate_world(generator: str, seed: int, cfg: WorldConfig) -> World:
     for key, (lo, hi) in (("radius", cfg.radius), ("height", cfg.height)):
         if not 0 < lo <= hi:
             raise _fail(name, key, f"need 0 < min <= max, got ({lo}, {hi})")
+
+    if generator in _STRUCTURE_GENERATORS:
+        return _generate_structures(generator, seed, cfg, name)
 
     rng = np.random.default_rng(seed)
     a = float(cfg.area_radius)
@@ -594,6 +601,262 @@ def generate_world(generator: str, seed: int, cfg: WorldConfig) -> World:
             )
     world = World(
         cylinders=placed,
+        bounds=np.array([cfg.bounds_x, cfg.bounds_y, cfg.bounds_z], dtype=np.float64),
+        start=start,
+        goal=None,
+        name=name,
+    )
+    return validate_world(world, source=name)
+
+
+# ------------------------------------------------------------------------------- structure generators
+#
+# forest, urban and mixed place whole structures (a tree: trunk, crown and maybe a branch; a wall with its openings;
+# a bridge: pillars and deck) with the paper's rules applied to each structure's footprint: the footprint is covered
+# by discs (a cylinder or an ellipsoid: its own circle; a box: discs along its long axis that together contain it),
+# every disc lies inside the `area_radius` disc (so the goal circle, `goal_circle_radius` > `area_radius`, stays
+# clear), no disc comes within `start_keepout` of the start (horizontally, so the 3-D distance is at least that), and
+# the discs of two structures keep `min_spacing` between them. The covering over-estimates a box's footprint, so the
+# real gaps are at least `min_spacing`. Inside one structure the flyable gaps (a wall's openings, the space under a
+# bridge) are at least max(3 m, min_spacing) wide.
+
+_MAX_TRIES_PER_STRUCTURE = 4000
+_URBAN = ("bridge", "building", "wall", "pole")  # the order structures are placed in: the largest first
+_MIXED = ("bridge", "building", "wall", "tree", "cylinder", "pole")
+_PLACE_ORDER = {kind: i for i, kind in enumerate(("bridge", "building", "wall", "tree", "cylinder", "pole", "bush"))}
+
+
+class _Parts:
+    """The solids of one structure, in world coordinates, and the discs (x, y, r) covering its footprint."""
+
+    def __init__(self) -> None:
+        self.cylinders: list[list[float]] = []
+        self.bases: list[float] = []
+        self.boxes: list[list[float]] = []
+        self.ellipsoids: list[list[float]] = []
+        self.discs: list[list[float]] = []
+
+    def cylinder(self, x: float, y: float, r: float, top: float, base: float = 0.0) -> None:
+        self.cylinders.append([x, y, r, top])
+        self.bases.append(base)
+        self.discs.append([x, y, r])
+
+    def box(self, x: float, y: float, sx: float, sy: float, yaw: float, z0: float, z1: float) -> None:
+        """yaw in radians here (stored in degrees, as in the file)."""
+        self.boxes.append([x, y, sx, sy, math.degrees(yaw), z0, z1])
+        along = (math.cos(yaw), math.sin(yaw)) if sx >= sy else (-math.sin(yaw), math.cos(yaw))
+        long, short = max(sx, sy), min(sx, sy)
+        n = max(1, math.ceil(long / max(short, 1.0)))
+        radius = math.hypot(0.5 * short, 0.5 * long / n)  # the half-diagonal of each of the n pieces
+        for k in range(n):
+            u = -0.5 * long + (k + 0.5) * long / n
+            self.discs.append([x + u * along[0], y + u * along[1], radius])
+
+    def ellipsoid(self, x: float, y: float, z: float, rx: float, ry: float, rz: float) -> None:
+        self.ellipsoids.append([x, y, z, rx, ry, rz])
+        self.discs.append([x, y, max(rx, ry)])
+
+
+@dataclass
+class _Site:
+    """What the structure builders need to know of the world: heights scale with the flight ceiling."""
+
+    rng: np.random.Generator
+    cfg: WorldConfig
+    ceiling: float  # bounds_z's top
+    flight: float  # the height the task flies at (the start's and the goals')
+    opening: float  # the narrowest flyable gap inside a structure
+
+    def u(self, lo: float, hi: float) -> float:
+        return float(self.rng.uniform(lo, hi))
+
+
+def _at(cx: float, cy: float, theta: float, u: float, v: float = 0.0) -> tuple[float, float]:
+    """The world (x, y) of the point (u, v) in a structure's frame (centre cx, cy; turned by theta)."""
+    c, s = math.cos(theta), math.sin(theta)
+    return cx + c * u - s * v, cy + s * u + c * v
+
+
+def _tree(site: _Site, cx: float, cy: float, branch: str | None) -> _Parts:
+    """A trunk of varied radius and height, an ellipsoid crown around its top and, for some, one low branch: a thin
+    horizontal box from the trunk, or a short raised cylinder hanging beside it ("box" / "cyl"; None: drawn)."""
+    p = _Parts()
+    r = site.u(0.25, 0.8)
+    top = site.u(0.5, 1.0) * site.ceiling
+    rz = site.u(0.1, 0.2) * site.ceiling
+    rx, ry = site.u(1.5, 3.0), site.u(1.5, 3.0)
+    zc = top - 0.5 * rz
+    p.cylinder(cx, cy, r, top)
+    p.ellipsoid(cx, cy, zc, rx, ry, rz)
+    if branch is None:
+        draw = site.u(0.0, 1.0)
+        branch = "box" if draw < 0.25 else "cyl" if draw < 0.5 else ""
+    lo = min(1.5, 0.1 * site.ceiling)
+    hi = max(lo + 0.5, zc - rz - 0.5)  # below the crown
+    phi = site.u(0.0, 2.0 * math.pi)
+    if branch == "box":
+        length, thick = site.u(1.5, 3.0), site.u(0.15, 0.3)
+        z0 = site.u(lo, hi)
+        x, y = _at(cx, cy, phi, r + 0.5 * length - 0.1)  # 0.1 m into the trunk
+        p.box(x, y, length, thick, phi, z0, z0 + thick)
+    elif branch == "cyl":
+        rb, base = site.u(0.1, 0.25), site.u(lo, hi)
+        x, y = _at(cx, cy, phi, r + site.u(0.6, 1.5))
+        p.cylinder(x, y, rb, base + site.u(1.0, 2.5), base)
+    return p
+
+
+def _bush(site: _Site, cx: float, cy: float, _: str | None = None) -> _Parts:
+    """Undergrowth: a small ellipsoid (a third of them spheres) sunk partly into the ground."""
+    p = _Parts()
+    r = site.u(0.5, 1.5)
+    if site.u(0.0, 1.0) < 1.0 / 3.0:
+        rx = ry = rz = 0.8 * r
+    else:
+        rx, ry, rz = r * site.u(0.8, 1.2), r * site.u(0.8, 1.2), site.u(0.4, 1.0)
+    p.ellipsoid(cx, cy, site.u(0.2, 0.6) * rz, rx, ry, rz)
+    return p
+
+
+def _building(site: _Site, cx: float, cy: float, _: str | None = None) -> _Parts:
+    """A box of 4-10 m by 4-10 m at any yaw, 0.4-1.3 times the ceiling tall (some cannot be flown over)."""
+    p = _Parts()
+    p.box(cx, cy, site.u(4.0, 10.0), site.u(4.0, 10.0), site.u(0.0, math.pi), 0.0, site.u(0.4, 1.3) * site.ceiling)
+    return p
+
+
+def _wall(site: _Site, cx: float, cy: float, _: str | None = None) -> _Parts:
+    """A thin wall 10-20 m long, 0.2-0.6 times the ceiling tall, with one or two openings: box segments with gaps
+    of at least `opening`; half the openings of a wall taller than the flight height have a lintel (a raised box
+    from 1-3 m above the flight height up to the wall's top): a doorway to fly through."""
+    p = _Parts()
+    theta = site.u(0.0, math.pi)
+    length, thick, top = site.u(10.0, 20.0), site.u(0.2, 0.4), site.u(0.2, 0.6) * site.ceiling
+    k = 1 if site.u(0.0, 1.0) < 0.5 else 2
+    gaps = [site.u(site.opening, site.opening + 1.5) for _ in range(k)]
+    length = max(length, sum(gaps) + (k + 1) * 1.0)
+    pieces = 1.0 + (length - sum(gaps) - (k + 1) * 1.0) * site.rng.dirichlet(np.ones(k + 1))
+    u = -0.5 * length
+    for j, piece in enumerate(pieces):
+        x, y = _at(cx, cy, theta, u + 0.5 * piece)
+        p.box(x, y, float(piece), thick, theta, 0.0, top)
+        u += float(piece)
+        if j < k:
+            door = site.u(site.flight + 1.0, site.flight + 3.0)
+            if site.u(0.0, 1.0) < 0.5 and top > door + 0.5:
+                x, y = _at(cx, cy, theta, u + 0.5 * gaps[j])
+                p.box(x, y, gaps[j], thick, theta, door, top)
+            u += gaps[j]
+    return p
+
+
+def _pole(site: _Site, cx: float, cy: float, _: str | None = None) -> _Parts:
+    """A thin cylinder (radius 0.1-0.3 m), 0.4-0.8 times the ceiling tall."""
+    p = _Parts()
+    p.cylinder(cx, cy, site.u(0.1, 0.3), site.u(0.4, 0.8) * site.ceiling)
+    return p
+
+
+def _bridge(site: _Site, cx: float, cy: float, _: str | None = None) -> _Parts:
+    """Something to fly under, its underside 1.5-4 m above the flight height (below the ceiling): half of them a
+    bridge (a raised deck box 3-5 m wide on two box pillars), half a gantry (a raised box beam on two poles); the
+    span between the supports is 8-14 m."""
+    p = _Parts()
+    theta = site.u(0.0, math.pi)
+    span = site.u(max(8.0, site.opening), max(14.0, site.opening + 6.0))
+    under = min(site.u(site.flight + 1.5, site.flight + 4.0), site.ceiling - 1.0)
+    thick = site.u(0.6, 1.0)
+    if site.u(0.0, 1.0) < 0.5:
+        width, pier = site.u(3.0, 5.0), site.u(0.8, 1.5)
+        p.box(cx, cy, span + 2.0 * pier, width, theta, under, under + thick)
+        for side in (-1.0, 1.0):
+            x, y = _at(cx, cy, theta, side * 0.5 * (span + pier))
+            p.box(x, y, pier, width, theta, 0.0, under)
+    else:
+        r = site.u(0.15, 0.3)
+        for side in (-1.0, 1.0):
+            x, y = _at(cx, cy, theta, side * (0.5 * span + r))
+            p.cylinder(x, y, r, under + thick)
+        p.box(cx, cy, span + 4.0 * r, site.u(0.3, 0.6), theta, under, under + thick)
+    return p
+
+
+def _cylinder(site: _Site, cx: float, cy: float, _: str | None = None) -> _Parts:
+    """The paper's obstacle: a cylinder of the config's radius and height ranges, on the ground."""
+    p = _Parts()
+    cfg = site.cfg
+    p.cylinder(cx, cy, site.u(cfg.radius[0], cfg.radius[1]), site.u(cfg.height[0], cfg.height[1]))
+    return p
+
+
+_BUILDERS = {"tree": _tree, "bush": _bush, "building": _building, "wall": _wall, "pole": _pole, "bridge": _bridge,
+             "cylinder": _cylinder}
+
+
+def _structure_plan(generator: str, n: int, rng: np.random.Generator) -> list[tuple[str, str | None]]:
+    """The structures to place, (kind, option), largest kinds first. `num_obstacles` counts the trees (forest) or
+    the structures (urban, mixed); the undergrowth comes on top (a third as many bushes in forest, a sixth in mixed).
+    The first structures are one of each kind the generator promises (so every world with enough of them holds
+    each solid kind), the rest drawn."""
+    if generator == "forest":
+        plan = [("tree", "cyl"), ("tree", "box")][:n] + [("tree", None)] * max(0, n - 2)
+        return plan + [("bush", None)] * (n // 3)
+    kinds, weights = (_URBAN, (0.1, 0.35, 0.25, 0.3)) if generator == "urban" else \
+        (_MIXED, (0.05, 0.15, 0.1, 0.3, 0.25, 0.15))
+    chosen = list(kinds[:n]) + [str(k) for k in rng.choice(kinds, size=max(0, n - len(kinds)), p=weights)]
+    chosen.sort(key=_PLACE_ORDER.__getitem__)
+    plan: list[tuple[str, str | None]] = []
+    for kind in chosen:
+        plan.append((kind, "cyl" if kind == "tree" and not any(k == "tree" for k, _ in plan) else None))
+    return plan + ([("bush", None)] * (n // 6) if generator == "mixed" else [])
+
+
+def _generate_structures(generator: str, seed: int, cfg: WorldConfig, name: str) -> World:
+    """forest, urban or mixed (docs/worlds.md, "Generators"): structures placed one by one, each redrawn (place,
+    size, yaw) until its footprint keeps the rules of the comment above."""
+    ceiling = float(cfg.bounds_z[1])
+    if ceiling < 4.0:
+        raise _fail(name, "bounds_z", f"the {generator} generator needs a flight ceiling of at least 4 m, got "
+                                      f"{ceiling:g}")
+    rng = np.random.default_rng(seed)
+    a = float(cfg.area_radius)
+    start = np.asarray(cfg.start, dtype=np.float64)
+    site = _Site(rng, cfg, ceiling, flight=max(float(start[2]), float(cfg.goal_height)),
+                 opening=max(3.0, float(cfg.min_spacing)))
+    plan = _structure_plan(generator, cfg.num_obstacles, rng)
+    placed = np.empty((0, 3))
+    parts: list[_Parts] = []
+    for i, (kind, option) in enumerate(plan):
+        for _ in range(_MAX_TRIES_PER_STRUCTURE):
+            rho, phi = a * math.sqrt(site.u(0.0, 1.0)), site.u(0.0, 2.0 * math.pi)
+            cand = _BUILDERS[kind](site, rho * math.cos(phi), rho * math.sin(phi), option)
+            d = np.array(cand.discs)
+            if np.any(np.hypot(d[:, 0], d[:, 1]) + d[:, 2] > a):
+                continue
+            if np.any(np.hypot(d[:, 0] - start[0], d[:, 1] - start[1]) - d[:, 2] < cfg.start_keepout):
+                continue
+            if len(placed):
+                gap = np.hypot(d[:, None, 0] - placed[None, :, 0], d[:, None, 1] - placed[None, :, 1])
+                if np.min(gap - d[:, None, 2] - placed[None, :, 2]) < cfg.min_spacing:
+                    continue
+            placed = np.vstack([placed, d])
+            parts.append(cand)
+            break
+        else:
+            raise WorldError(
+                f"{name}: could place only {i} of {len(plan)} structures: no free spot for the {kind} after "
+                f"{_MAX_TRIES_PER_STRUCTURE} tries (area_radius={a}, min_spacing={cfg.min_spacing}, "
+                f"start_keepout={cfg.start_keepout}, num_obstacles={cfg.num_obstacles})"
+            )
+
+    def rows(attr: str, width: int) -> np.ndarray:
+        return np.array([row for p in parts for row in getattr(p, attr)], dtype=np.float64).reshape(-1, width)
+
+    world = World(
+        cylinders=rows("cylinders", 4),
+        cylinder_base=np.array([b for p in parts for b in p.bases], dtype=np.float64),
+        boxes=rows("boxes", len(_BOX_FIELDS)),
+        ellipsoids=rows("ellipsoids", len(_ELL_FIELDS)),
         bounds=np.array([cfg.bounds_x, cfg.bounds_y, cfg.bounds_z], dtype=np.float64),
         start=start,
         goal=None,

@@ -317,8 +317,8 @@ def test_random_family_differs_from_paper():
 
 
 def test_generator_errors():
-    with pytest.raises(WorldError, match=r"'forest'.*paper, random"):
-        generate_world("forest", 0, WorldConfig())
+    with pytest.raises(WorldError, match=r"'desert'.*paper, random"):
+        generate_world("desert", 0, WorldConfig())
     with pytest.raises(WorldError, match=r"paper-seed0: could place only \d+ of 500 cylinders"):
         generate_world("paper", 0, WorldConfig(num_obstacles=500))
     with pytest.raises(WorldError, match="start"):
