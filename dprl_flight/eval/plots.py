@@ -1,7 +1,8 @@
 """Pictures for worlds, trajectories and depth images (matplotlib, Agg backend: no display needed).
 
-- ``plot_world``: a top-down map of a world (cylinders to scale, the flight area, start, goal or goal circle),
-  optionally with flown trajectories whose ends are marked by their outcome.
+- ``plot_world``: a top-down map of a world (every solid kind to scale, the flight area, start, goal or goal
+  circle), optionally with flown trajectories whose ends are marked by their outcome; a world with boxes,
+  ellipsoids or raised cylinders also gets a side view (x-z) with the heights and the raised parts.
 - ``save_depth_png`` / ``save_depth_pair_png``: a depth image in metres, colour-mapped (near = bright),
   nearest-neighbour upscaled so that an 80x100 image is readable, with a colourbar in metres.
 
@@ -23,7 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
-from matplotlib.patches import Circle, Patch, Rectangle  # noqa: E402
+from matplotlib.patches import Circle, Ellipse, Patch, Polygon, Rectangle  # noqa: E402
 
 __all__ = ["plot_world", "plot_evaluation", "save_depth_png", "save_depth_pair_png", "OUTCOME_MARKERS", "DEPTH_CMAP"]
 
@@ -65,6 +66,102 @@ def _split_trajectory(item: Any) -> tuple[np.ndarray, str | None]:
     return arr, label
 
 
+# The solid kinds' colours (top-down and side view); a raised solid (base above the ground: a branch, a lintel, a
+# deck) is drawn lighter and hatched, so that what can be flown under stands out.
+_CYL_FACE, _CYL_EDGE = "#5d6d7e", "#2c3e50"
+_BOX_FACE, _BOX_EDGE = "#a1887f", "#4e342e"
+_ELL_FACE, _ELL_EDGE = "#66bb6a", "#1b5e20"
+_RAISED = {"alpha": 0.55, "hatch": "////"}
+
+
+def _box_corners(box: np.ndarray) -> np.ndarray:
+    """(4, 2) footprint corners of a box row [x, y, sx, sy, yaw_deg, z0, z1]."""
+    x, y, sx, sy, yaw = box[:5]
+    c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
+    local = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]) * [sx, sy]
+    return np.column_stack([x + c * local[:, 0] - s * local[:, 1], y + s * local[:, 0] + c * local[:, 1]])
+
+
+def _solid_rows(world) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    cyl = np.asarray(world.cylinders, dtype=np.float64).reshape(-1, 4)
+    base = getattr(world, "cylinder_base", None)
+    base = np.zeros(len(cyl)) if base is None else np.asarray(base, dtype=np.float64).reshape(-1)
+    boxes = getattr(world, "boxes", None)
+    boxes = np.zeros((0, 7)) if boxes is None else np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    ell = getattr(world, "ellipsoids", None)
+    ell = np.zeros((0, 6)) if ell is None else np.asarray(ell, dtype=np.float64).reshape(-1, 6)
+    return cyl, base, boxes, ell
+
+
+def _collection(patches: list, face: str, edge: str, zorder: float, raised: bool = False) -> PatchCollection:
+    style = dict(_RAISED) if raised else {}
+    return PatchCollection(patches, facecolor=face, edgecolor=edge, linewidth=0.5, zorder=zorder, **style)
+
+
+def _draw_top(ax, world) -> list[Any]:
+    """The solids from above, to scale: ground cylinders as the plots always drew them, boxes as turned rectangles,
+    raised cylinders and boxes lighter and hatched, ellipsoids (crowns, bushes) as translucent ellipses on top.
+    Returns the legend handles (one per kind present; the cylinders' always)."""
+    cyl, base, boxes, ell = _solid_rows(world)
+    handles: list[Any] = []
+    ground = base == 0.0
+    if np.any(ground):
+        ax.add_collection(_collection([Circle((x, y), r) for x, y, r, _ in cyl[ground]], _CYL_FACE, _CYL_EDGE, 2))
+    handles.append(Patch(facecolor=_CYL_FACE, edgecolor=_CYL_EDGE, label=f"cylinders ({int(np.sum(ground))})"))
+    if len(boxes):
+        low = boxes[:, 5] == 0.0
+        for sel, raised, z, label in ((low, False, 2.1, "boxes"), (~low, True, 2.3, "raised boxes")):
+            if np.any(sel):
+                ax.add_collection(_collection([Polygon(_box_corners(b)) for b in boxes[sel]], _BOX_FACE, _BOX_EDGE,
+                                              z, raised))
+                handles.append(Patch(facecolor=_BOX_FACE, edgecolor=_BOX_EDGE, label=f"{label} ({int(np.sum(sel))})",
+                                     **(_RAISED if raised else {})))
+    if np.any(~ground):
+        ax.add_collection(_collection([Circle((x, y), r) for x, y, r, _ in cyl[~ground]], _CYL_FACE, _CYL_EDGE, 2.2,
+                                      raised=True))
+        handles.append(Patch(facecolor=_CYL_FACE, edgecolor=_CYL_EDGE, label=f"raised cylinders "
+                                                                              f"({int(np.sum(~ground))})", **_RAISED))
+    if len(ell):
+        ax.add_collection(PatchCollection([Ellipse((e[0], e[1]), 2 * e[3], 2 * e[4]) for e in ell],
+                                          facecolor=_ELL_FACE, edgecolor=_ELL_EDGE, linewidth=0.5, alpha=0.5,
+                                          zorder=2.4))
+        handles.append(Patch(facecolor=_ELL_FACE, edgecolor=_ELL_EDGE, alpha=0.5, label=f"ellipsoids ({len(ell)})"))
+    return handles
+
+
+def _draw_side(ax, world, start: np.ndarray, xlim: tuple[float, float]) -> None:
+    """The solids seen from the side (-y, looking along +y): x against z, every solid's x extent and z range, raised
+    parts lighter and hatched; the flight area's floor and ceiling dashed and the start marked."""
+    cyl, base, boxes, ell = _solid_rows(world)
+    bounds = np.asarray(world.bounds, dtype=np.float64)
+    for sel, raised, z in ((base == 0.0, False, 2), (base != 0.0, True, 2.2)):
+        if np.any(sel):
+            ax.add_collection(_collection([Rectangle((x - r, b), 2 * r, h - b) for (x, _, r, h), b
+                                           in zip(cyl[sel], base[sel])], _CYL_FACE, _CYL_EDGE, z, raised))
+    if len(boxes):
+        low = boxes[:, 5] == 0.0
+        for sel, raised, z in ((low, False, 2.1), (~low, True, 2.3)):
+            if np.any(sel):
+                spans = [(_box_corners(b)[:, 0].min(), _box_corners(b)[:, 0].max()) for b in boxes[sel]]
+                ax.add_collection(_collection([Rectangle((x0, b[5]), x1 - x0, b[6] - b[5]) for (x0, x1), b
+                                               in zip(spans, boxes[sel])], _BOX_FACE, _BOX_EDGE, z, raised))
+    if len(ell):
+        ax.add_collection(PatchCollection([Ellipse((e[0], e[2]), 2 * e[3], 2 * e[5]) for e in ell],
+                                          facecolor=_ELL_FACE, edgecolor=_ELL_EDGE, linewidth=0.5, alpha=0.5,
+                                          zorder=2.4))
+    for z in bounds[2]:
+        ax.axhline(z, color="black", linestyle="--", linewidth=0.8, zorder=1)
+    ax.plot(start[0], start[2], marker="^", color="tab:blue", markeredgecolor="black", markersize=8,
+            linestyle="none", zorder=5)
+    tops = [bounds[2, 1], start[2]] + list(cyl[:, 3]) + list(boxes[:, 6]) + list(ell[:, 2] + ell[:, 5])
+    ax.set_xlim(*xlim)
+    ax.set_ylim(0.0, 1.05 * max(tops))
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.grid(True, linewidth=0.3, alpha=0.5)
+    ax.set_title("side view (x-z; raised parts hatched; dashed: the flight area's floor and ceiling)", fontsize=8)
+
+
 def plot_world(
     world,
     path: str | os.PathLike,
@@ -72,12 +169,18 @@ def plot_world(
     goal: Sequence[float] | None = None,
     goal_circle_radius: float = 65.0,
     title: str | None = None,
+    side_view: bool | None = None,
 ) -> Path:
     """Draw `world` (a dprl_flight.sim.world.World) from above into the PNG `path`; returns the path.
 
-    Shown: the cylinders as filled circles to scale (equal aspect, metres), the flight-area bounds, the start
-    (a triangle), the goal circle (dashed, radius `goal_circle_radius`) when the world has no fixed goal, and a
-    star at the world's fixed goal or at `goal` (e.g. the goal sampled for one episode).
+    Shown: the solids to scale (equal aspect, metres): cylinders as filled circles, boxes as turned rectangles,
+    raised cylinders and boxes lighter and hatched, ellipsoids as translucent ellipses; the flight-area bounds, the
+    start (a triangle), the goal circle (dashed, radius `goal_circle_radius`) when the world has no fixed goal, and
+    a star at the world's fixed goal or at `goal` (e.g. the goal sampled for one episode). The legend counts each
+    kind.
+
+    `side_view`: also a panel below, x against z (heights, and what can be flown under); None (the default): only
+    for a world with boxes, ellipsoids or raised cylinders, so a cylinder world's picture is what it always was.
 
     `trajectories`: a list whose items are either an array (T, 3) of positions (x, y, z; only x, y are drawn) or a
     tuple (array, outcome) where outcome is "success", "crash", "out_of_area", "timeout" (or any other string,
@@ -85,18 +188,16 @@ def plot_world(
     and the legend counts the trajectories per outcome.
     """
     path = _prepare(path)
-    cyl = np.asarray(world.cylinders, dtype=np.float64).reshape(-1, 4)
     bounds = np.asarray(world.bounds, dtype=np.float64)
     start = np.asarray(world.start, dtype=np.float64)
+    if side_view is None:
+        side_view = bool(getattr(world, "has_extra_solids", False))
 
-    fig, ax = plt.subplots(figsize=(6.4, 6.4))
-    handles: list[Any] = []
-
-    if len(cyl):
-        patches = [Circle((x, y), r) for x, y, r, _ in cyl]
-        ax.add_collection(PatchCollection(patches, facecolor="#5d6d7e", edgecolor="#2c3e50", linewidth=0.5,
-                                          zorder=2))
-    handles.append(Patch(facecolor="#5d6d7e", edgecolor="#2c3e50", label=f"cylinders ({len(cyl)})"))
+    if side_view:
+        fig, (ax, side) = plt.subplots(2, 1, figsize=(6.4, 8.8), gridspec_kw={"height_ratios": [3.0, 1.0]})
+    else:
+        fig, ax = plt.subplots(figsize=(6.4, 6.4))
+    handles: list[Any] = _draw_top(ax, world)
 
     (x0, x1), (y0, y1) = bounds[0], bounds[1]
     ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, edgecolor="black", linewidth=1.2, zorder=1))
@@ -157,6 +258,8 @@ def plot_world(
     ax.grid(True, linewidth=0.3, alpha=0.5)
     ax.set_title(title if title is not None else (world.name or "world"))
     ax.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.9)
+    if side_view:
+        _draw_side(side, world, start, ax.get_xlim())
     fig.tight_layout()
     return _save(fig, path)
 
@@ -291,7 +394,9 @@ def plot_evaluation(worlds, episodes: list[dict], path: str | os.PathLike, title
     ax = fig.add_subplot(1, 2, 1)
     alt, spd = fig.add_subplot(2, 2, 2), fig.add_subplot(2, 2, 4)
     cyl = np.asarray(world.cylinders, dtype=np.float64).reshape(-1, 4)
-    if len(cyl):
+    if getattr(world, "has_extra_solids", False):
+        _draw_top(ax, world)  # boxes, ellipsoids, raised cylinders too (no legend: the outcomes' is kept)
+    elif len(cyl):
         ax.add_collection(PatchCollection([Circle((x, y), r) for x, y, r, _ in cyl], facecolor="#5d6d7e",
                                           edgecolor="#2c3e50", linewidth=0.5, zorder=2))
     b = np.asarray(world.bounds, dtype=np.float64)

@@ -49,6 +49,20 @@ def test_plot_world_with_trajectories_goal_and_fixed_goal(tmp_path, world):
     _png(plot_world(empty, tmp_path / "c.png"), 600, 600)
 
 
+def test_plot_world_every_kind_with_a_side_view(tmp_path, world):
+    mixed = World(np.array([[10.0, 0.0, 1.0, 8.0], [20.0, 5.0, 0.3, 6.0]]), world.bounds, world.start,
+                  cylinder_base=[0.0, 3.0],
+                  boxes=[[30.0, -10.0, 8.0, 4.0, 30.0, 0.0, 12.0], [-20.0, 10.0, 10.0, 3.0, -45.0, 6.0, 7.0]],
+                  ellipsoids=[[10.0, 0.0, 9.0, 3.0, 2.0, 2.0], [-30.0, -30.0, 0.5, 1.0, 1.0, 1.0]])
+    top_side = _png(plot_world(mixed, tmp_path / "m.png"), 600, 800)
+    assert top_side.shape[0] > 1.25 * top_side.shape[1]  # the x-z panel under the map
+    top = _png(plot_world(mixed, tmp_path / "t.png", side_view=False), 600, 600)
+    assert top.shape[0] == top.shape[1]
+    # a cylinder-only world: the picture it always was (no side view unless asked for)
+    assert cv2.imread(str(plot_world(world, tmp_path / "c.png"))).shape == top.shape
+    _png(plot_world(world, tmp_path / "cs.png", side_view=True), 600, 800)
+
+
 def test_plot_world_rejects_bad_trajectory(tmp_path, world):
     with pytest.raises(ValueError, match="shape"):
         plot_world(world, tmp_path / "x.png", trajectories=[np.zeros(5)])
