@@ -1,6 +1,7 @@
 """`dprl-sim`: make and inspect worlds, look through the depth camera, and benchmark the batch simulator.
 
     dprl-sim world  --generator paper --seed 3 --out sim/worlds/paper-3.json --png paper-3.png
+    dprl-sim world  --generator forest --seed 1 --out forest-1.json --png forest-1.png
     dprl-sim world  --show sim/worlds/paper-3.json --png paper-3.png
     dprl-sim render --world sim/worlds/paper-3.json --pose 0 0 5 0.3 --noisy --png view.png --npy view.npy
     dprl-sim bench  --envs 64 --steps 300
@@ -13,8 +14,9 @@ and exits with status 2; no traceback. Every command that writes files writes th
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import contextlib
+import copy
+import dataclasses
 import json
 import os
 import platform
@@ -76,8 +78,11 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 
 _WORLD_HELP = """
-Generate a seeded cylinder world and save it as JSON (and optionally a top-down PNG), or draw an existing world
-file with --show. The resolved config is written beside the JSON (or the PNG with --show) as <stem>.config.toml.
+Generate a seeded world and save it as JSON (and optionally a PNG: top-down, plus a side view when the world holds
+boxes, ellipsoids or raised cylinders), or draw an existing world file with --show. Generators: paper and random
+(cylinders), forest (trunks, crowns, low branches, undergrowth), urban (buildings, walls with openings, poles, a
+bridge or gantry to fly under) and mixed (a blend); docs/worlds.md describes them. The summary line counts each
+solid kind. The resolved config is written beside the JSON (or the PNG with --show) as <stem>.config.toml.
 """
 
 _RENDER_HELP = """
@@ -94,8 +99,11 @@ forward-biased actions. batch_step_ms is the mean over the timed steps (env_step
 instance for the same number of iterations and reported as per-call medians; 'rest' is batch_step_ms_median minus
 the parts (action checks, state building, observation copies, autoreset). Prints one JSON object on stdout.
 resets_per_1000_steps counts episode ends per 1000 drone steps; memory_per_drone_bytes sums the env's per-drone
-arrays (not the worlds' cylinders, reported as world_bytes_per_drone). On a shared or 2-core machine the numbers
-jitter by tens of percent between runs; --threads 1 is steadier.
+arrays (not the worlds' cylinders, reported as world_bytes_per_drone); solids_per_world counts each solid kind
+(the mean over the drones' worlds). --compare-generator GEN builds a second env on GEN's worlds and steps it
+interleaved with the first on the same actions, so that both see the same machine load; its figures (steps/s, render
+and nearest_obstacles medians, solids per kind) and the ratio to the first are under "compare". On a shared or
+2-core machine the numbers jitter by tens of percent between runs; --threads 1 is steadier.
 """
 
 
@@ -121,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
                "  dprl-sim world --generator paper --seed 3 --out worlds/paper-3.json\n"
                "  dprl-sim world --generator random --seed 7 --out worlds/r7.json --png r7.png "
                "--set world.num_obstacles=40\n"
+               "  dprl-sim world --generator urban --seed 2 --out worlds/u2.json --png u2.png\n"
                "  dprl-sim world --show worlds/paper-3.json --png paper-3.png",
     )
     w.add_argument("--generator", choices=GENERATORS, help="world family (default: the config's world.generator, "
@@ -129,7 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--out", metavar="FILE.json", help="where to write the generated world (required unless --show)")
     w.add_argument("--show", metavar="FILE.json", help="draw this existing world file instead of generating one "
                                                        "(needs --png)")
-    w.add_argument("--png", metavar="TOP.png", help="also draw the world from above into this PNG")
+    w.add_argument("--png", metavar="TOP.png", help="also draw the world into this PNG (from above; and from the side "
+                                                    "when it holds more than ground cylinders)")
     _add_config_args(w)
     w.set_defaults(func=cmd_world)
 
@@ -159,12 +169,16 @@ def build_parser() -> argparse.ArgumentParser:
         description=_wrap(_BENCH_HELP),
         epilog="examples:\n"
                "  dprl-sim bench --envs 64 --steps 300\n"
-               "  dprl-sim bench --envs 8 --steps 1000 --world-generator random --threads 2 --out bench.json",
+               "  dprl-sim bench --envs 8 --steps 1000 --world-generator random --threads 2 --out bench.json\n"
+               "  dprl-sim bench --envs 64 --steps 300 --compare-generator mixed",
     )
     b.add_argument("--envs", type=positive_int, default=64, help="number of drones stepped as one batch (default 64)")
     b.add_argument("--steps", type=positive_int, default=300, help="timed batch steps (default 300)")
     b.add_argument("--warmup", type=nonneg_int, default=20, help="untimed warm-up steps (default 20)")
     b.add_argument("--world-generator", choices=GENERATORS, help="world family (default: the config's)")
+    b.add_argument("--compare-generator", choices=GENERATORS, metavar="GEN",
+                   help="also bench GEN's worlds in the same run, interleaved step by step (choices: "
+                        + ", ".join(GENERATORS) + ")")
     b.add_argument("--threads", type=positive_int, help="numba threads (default: numba's, usually the core count)")
     b.add_argument("--out", metavar="FILE.json", help="also write the JSON result here")
     _add_config_args(b)
@@ -242,10 +256,22 @@ def cmd_world(args) -> int:
     return 0
 
 
+def _kind_counts(world) -> dict[str, int]:
+    """Solids per kind: every cylinder (raised ones too), the raised cylinders, boxes, raised boxes, ellipsoids."""
+    return {"cylinders": len(world.cylinders), "raised_cylinders": int(np.count_nonzero(world.cylinder_base > 0.0)),
+            "boxes": len(world.boxes), "raised_boxes": int(np.count_nonzero(world.boxes[:, 5] > 0.0)),
+            "ellipsoids": len(world.ellipsoids)}
+
+
 def _summary(world, cfg: Config) -> str:
     goal = (f"goal fixed at {[round(float(v), 2) for v in world.goal]}" if world.goal is not None
             else f"goal sampled on the {cfg.world.goal_circle_radius:g} m circle")
-    return f"{world.name or 'world'}: {len(world.cylinders)} cylinders, start {world.start.tolist()}, {goal}"
+    n = _kind_counts(world)
+    kinds = f"{n['cylinders']} cylinders"
+    if world.has_extra_solids:  # a cylinder world's line is what it always was
+        kinds += (f" ({n['raised_cylinders']} raised), {n['boxes']} boxes ({n['raised_boxes']} raised), "
+                  f"{n['ellipsoids']} ellipsoids, {world.num_solids} solids")
+    return f"{world.name or 'world'}: {kinds}, start {world.start.tolist()}, {goal}"
 
 
 def cmd_render(args) -> int:
@@ -264,9 +290,10 @@ def cmd_render(args) -> int:
     cfg = _config(args)
     world = load_world(args.world)
     x, y, z, yaw = args.pose
-    inside, _ = world.nearest_obstacle(np.array([x, y, z]))
+    inside, which = world.nearest_obstacle(np.array([x, y, z]))
     if inside[0] <= 0.0:
-        print(f"{PROG}: warning: the pose lies inside a cylinder; the image is all zero depth", file=sys.stderr)
+        solid = world.solid_name(int(which[0])) if world.has_extra_solids else "a cylinder"
+        print(f"{PROG}: warning: the pose lies inside {solid}; the image is all zero depth", file=sys.stderr)
     elif not world.contains(np.array([x, y, z]))[0]:
         print(f"{PROG}: warning: the pose lies outside the world's flight area", file=sys.stderr)
 
@@ -277,7 +304,8 @@ def cmd_render(args) -> int:
             raise UsageError(f"--attitude: expected finite numbers, got {' '.join(f'{v:g}' for v in args.attitude)}")
         cam = dataclasses.replace(cam, mount="body")  # an attitude means a camera that tilts with the vehicle
         attitude = tuple(args.attitude)
-    clean = render_depth(world.cylinders, (x, y, z, yaw), cam, attitude=attitude)
+    # every solid kind; a cylinder-only world through the cylinder kernels, as always
+    clean = render_depth(world if world.has_extra_solids else world.cylinders, (x, y, z, yaw), cam, attitude=attitude)
     image = clean
     noisy = None
     if args.noisy:
@@ -342,6 +370,11 @@ def _per_drone_bytes(env) -> tuple[int, int]:
     return total, int(env.camera.cyl.nbytes)
 
 
+def _mean_kinds(worlds) -> dict[str, float]:
+    counts = [_kind_counts(w) for w in worlds]
+    return {k: round(float(np.mean([c[k] for c in counts])), 2) for k in counts[0]}
+
+
 def cmd_bench(args) -> int:
     import numba
 
@@ -375,11 +408,21 @@ def cmd_bench(args) -> int:
 
     env = NavVectorEnv(cfg, num_envs=n)
     env.reset(seed=cfg.seed)
+    other = None
+    if args.compare_generator is not None:
+        other_cfg = copy.deepcopy(cfg)
+        other_cfg.world.generator = args.compare_generator
+        other = NavVectorEnv(other_cfg, num_envs=n)
+        other.reset(seed=cfg.seed)
     for _ in range(args.warmup):
-        env.step(actions())
+        a = actions()
+        env.step(a)
+        if other is not None:
+            other.step(a)
     batch = [actions() for _ in range(steps)]
-    resets = 0
+    resets = other_resets = 0
     step_s = np.empty(steps)
+    other_s = np.zeros(steps)
     clock = time.perf_counter
     t0 = clock()
     for k, a in enumerate(batch):
@@ -387,7 +430,12 @@ def cmd_bench(args) -> int:
         _, _, term, trunc, _ = env.step(a)
         step_s[k] = clock() - t1
         resets += int(np.count_nonzero(term | trunc))
-    total = clock() - t0
+        if other is not None:  # interleaved: both envs see the same machine load
+            t1 = clock()
+            _, _, term, trunc, _ = other.step(a)
+            other_s[k] = clock() - t1
+            other_resets += int(np.count_nonzero(term | trunc))
+    total = clock() - t0 - float(np.sum(other_s))
 
     # The parts, on a second instance so that the first one's episodes are not disturbed; interleaved per
     # iteration so that every part sees the same machine load, and reported as medians (robust to jitter).
@@ -415,14 +463,26 @@ def cmd_bench(args) -> int:
 
     fns = {"render": render, "noise": noise, "dynamics": dynamics, "reward_and_end": reward,
            "nearest_obstacles": nearest}
-    for fn in fns.values():
+    other_fns = {}
+    if other is not None:
+        other2 = NavVectorEnv(other.cfg, num_envs=n)
+        other2.reset(seed=cfg.seed + 1)
+        other_poses = np.concatenate([other2.model.position, other2.model.yaw[:, None]], axis=1)
+        other_fns = {"render": lambda: other2.camera.render(other_poses),
+                     "nearest_obstacles": other2._nearest_obstacles}
+    for fn in [*fns.values(), *other_fns.values()]:
         fn()  # compile / warm caches
     part_s = {name: np.empty(steps) for name in fns}
+    other_part_s = {name: np.empty(steps) for name in other_fns}
     for k in range(steps):
         for name, fn in fns.items():
             t1 = clock()
             fn()
             part_s[name][k] = clock() - t1
+        for name, fn in other_fns.items():
+            t1 = clock()
+            fn()
+            other_part_s[name][k] = clock() - t1
     parts = {name: float(np.median(v)) * 1e3 for name, v in part_s.items()}
     step_median_ms = float(np.median(step_s)) * 1e3
     parts["rest"] = step_median_ms - sum(parts.values())
@@ -440,12 +500,26 @@ def cmd_bench(args) -> int:
         "world_bytes_per_drone": int(round(worlds / n)),
         "numba_threads": int(numba.get_num_threads()),
         "world_generator": cfg.world.generator,
+        "solids_per_world": _mean_kinds(env.worlds),
         "render_mode": cfg.camera.render,
         "dynamics_backend": cfg.dynamics.backend,
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                     "cpu_count": os.cpu_count(), "python": platform.python_version(),
                     "numpy": np.__version__, "numba": numba.__version__},
     }
+    if other is not None:
+        other_rate = n * steps / float(np.sum(other_s))
+        other_parts = {name: float(np.median(v)) * 1e3 for name, v in other_part_s.items()}
+        result["compare"] = {
+            "world_generator": other.cfg.world.generator,
+            "env_steps_per_s": round(other_rate, 1),
+            "ratio_env_steps_per_s": round(other_rate / result["env_steps_per_s"], 3),
+            "batch_step_ms_median": round(float(np.median(other_s)) * 1e3, 4),
+            "parts_ms": {k: round(v, 4) for k, v in other_parts.items()},
+            "ratio_parts": {k: round(v / parts[k], 3) for k, v in other_parts.items()},
+            "resets_per_1000_steps": round(1000.0 * other_resets / (n * steps), 3),
+            "solids_per_world": _mean_kinds(other.worlds),
+        }
     text = json.dumps(result)
     if out is not None:
         with _writing(out):

@@ -183,10 +183,74 @@ def test_bad_pose_count(world_file, capsys):
 
 
 def test_unknown_generator(tmp_path, capsys):
-    assert main(["world", "--generator", "forest", "--out", str(tmp_path / "w.json")]) == 2
-    _one_line_error(capsys, "--generator", "forest", "paper")
-    assert main(["bench", "--world-generator", "forest"]) == 2
-    _one_line_error(capsys, "forest")
+    assert main(["world", "--generator", "desert", "--out", str(tmp_path / "w.json")]) == 2
+    _one_line_error(capsys, "--generator", "desert", "paper", "forest")
+    assert main(["bench", "--world-generator", "desert"]) == 2
+    _one_line_error(capsys, "desert")
+    assert main(["bench", "--compare-generator", "desert"]) == 2
+    _one_line_error(capsys, "desert")
+
+
+# ---------------------------------------------------------------------------- structure generators (issue 35)
+
+
+@pytest.mark.parametrize("generator", ["forest", "urban", "mixed"])
+def test_world_structure_generator_png_and_summary(generator, tmp_path, capsys):
+    out, png = tmp_path / f"{generator}.json", tmp_path / f"{generator}.png"
+    assert main(["world", "--generator", generator, "--seed", "2", "--out", str(out), "--png", str(png)]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    world = load_world(out)
+    assert world == generate_world(generator, 2, Config().world)
+    n_raised = int(np.sum(world.cylinder_base > 0))
+    assert line.startswith(f"{generator}-seed2: {len(world.cylinders)} cylinders ({n_raised} raised), "
+                           f"{len(world.boxes)} boxes ("), line
+    assert f"{len(world.ellipsoids)} ellipsoids, {world.num_solids} solids" in line
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[0] > 1.25 * img.shape[1]  # the side view under the map
+    assert img.std() > 5
+    # --show draws the same file again
+    shown = tmp_path / "shown.png"
+    assert main(["world", "--show", str(out), "--png", str(shown)]) == 0
+    assert cv2.imread(str(shown)).shape == img.shape
+
+
+def test_world_summary_of_a_cylinder_world_is_unchanged(world_file, tmp_path, capsys):
+    assert main(["world", "--show", str(world_file), "--png", str(tmp_path / "p.png")]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line == "paper-seed3: 70 cylinders, start [0.0, 0.0, 5.0], goal sampled on the 65 m circle"
+    img = cv2.imread(str(tmp_path / "p.png"))
+    assert img.shape[0] == img.shape[1]  # top-down only, as before
+
+
+def test_render_draws_every_kind(tmp_path, capsys):
+    out = tmp_path / "u.json"
+    assert main(["world", "--generator", "urban", "--seed", "1", "--out", str(out)]) == 0
+    world = load_world(out)
+    assert world.has_extra_solids
+    npy = tmp_path / "u.npy"
+    assert main(["render", "--world", str(out), "--pose", *POSE, "--npy", str(npy)]) == 0
+    pose = [float(v) for v in POSE]
+    expected = render_depth(world, pose, Config().camera)
+    np.testing.assert_array_equal(np.load(npy), expected)
+    assert not np.array_equal(expected, render_depth(world.cylinders, pose, Config().camera))  # boxes drawn
+    capsys.readouterr()
+    box = world.boxes[0]
+    inside = [str(box[0]), str(box[1]), str(0.5 * (box[5] + box[6])), "0"]
+    assert main(["render", "--world", str(out), "--pose", *inside]) == 0
+    assert "inside boxes[0]" in capsys.readouterr().err
+
+
+def test_bench_compares_a_generator_in_the_same_run(capsys):
+    assert main(["bench", "--envs", "2", "--steps", "5", "--warmup", "1", "--compare-generator", "mixed"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["world_generator"] == "paper"
+    assert result["solids_per_world"] == {"cylinders": 70, "raised_cylinders": 0, "boxes": 0, "raised_boxes": 0,
+                                          "ellipsoids": 0}
+    cmp = result["compare"]
+    assert cmp["world_generator"] == "mixed" and cmp["env_steps_per_s"] > 0
+    assert set(cmp["parts_ms"]) == set(cmp["ratio_parts"]) == {"render", "nearest_obstacles"}
+    assert all(cmp["solids_per_world"][k] > 0 for k in ("cylinders", "raised_cylinders", "boxes", "raised_boxes",
+                                                         "ellipsoids"))
 
 
 def test_other_mistakes(world_file, tmp_path, capsys):
