@@ -7,8 +7,10 @@ observation of its next episode, and the last observation of the ended one is in
 Actor observation (noisy): ``depth`` uint8 (N, 1, H, W), near = 255; ``state`` float32 (N, 8) in [-1, 1]
 (6 with the `planar6` layout; see dprl_flight.observation). Privileged observation (``infos["privileged"]``,
 noise-free): ``depth`` (clean uint8), ``state`` (clean), ``position``, ``velocity``, ``yaw``, ``yaw_rate``, ``goal``,
-``obstacle_distance`` (to the nearest cylinder surface, from the map), ``obstacle_bearing`` (heading frame,
-radians), ``range_profile`` (W, metres: the level ray per image column at the drone's height).
+``obstacle_distance`` (to the nearest solid's surface, from the map: every kind of docs/worlds.md, the exact
+distance of World.nearest_obstacle), ``obstacle_bearing`` (heading frame, radians: towards the nearest solid's
+closest point, or its centre's axis where that lies straight above, below or inside), ``range_profile`` (W,
+metres: the level ray per image column at the drone's height).
 
 Actions: (N, 4) [vx, vy, vz, yaw_rate] in physical units in the configured action frame, or (N, 3) [forward
 speed, vz, yaw_rate] with ``dynamics.action_space = "forward"``; out-of-range values are clipped
@@ -21,6 +23,7 @@ import math
 from typing import Sequence
 
 import gymnasium as gym
+import numba as nb
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
@@ -54,7 +57,8 @@ def action_space(cfg: Config) -> gym.spaces.Box:
 
 
 class NavVectorEnv(VectorEnv):
-    """N drones navigating cylinder forests; see the module docstring for observations, actions and infos."""
+    """N drones navigating obstacle worlds (cylinder forests, or every solid kind of docs/worlds.md); see the module
+    docstring for observations, actions and infos."""
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP}
 
@@ -80,7 +84,7 @@ class NavVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, n)
 
         cam = cfg.camera
-        self.camera = BatchCamera(cam, [w.cylinders for w in self.worlds])
+        self.camera = BatchCamera(cam, [_camera_world(w) for w in self.worlds])
         self.model = make_dynamics(cfg.dynamics, n)
         self._low, self._high = action_bounds(cfg)
         self.goal = np.zeros((n, 3))
@@ -193,7 +197,7 @@ class NavVectorEnv(VectorEnv):
             self.start[i] = world.start
             self.bounds[i] = world.bounds
         if swapped:
-            self.camera.set_worlds([w.cylinders for w in self.worlds])
+            self.camera.set_worlds([_camera_world(w) for w in self.worlds])
         for i in idx:
             rng = self._episode_rngs[i]
             self.goal[i] = sample_goal(self.worlds[i], rng, cfg.world.goal_circle_radius, cfg.world.goal_height,
@@ -229,9 +233,21 @@ class NavVectorEnv(VectorEnv):
         self.obstacle_distance[sel], self.obstacle_bearing[sel] = self._nearest_obstacles(sel)
 
     def _nearest_obstacles(self, sel=slice(None)) -> tuple[np.ndarray, np.ndarray]:
-        """Distance to the nearest cylinder surface (finite solids) and its bearing in the heading frame, for the
-        drones `sel` (an index array or a slice; default all)."""
-        cyl, ncyl = self.camera.cyl[sel], self.camera.ncyl[sel]
+        """Distance to the nearest solid's surface (finite solids; 0 inside) and its bearing in the heading frame, for
+        the drones `sel` (an index array or a slice; default all). Cylinder-only worlds: numpy over the camera's
+        padded cylinders, as always; worlds with boxes, ellipsoids or raised cylinders: `nearest_solids_kernel` over
+        the camera's packed kinds (the same exact distances as World.nearest_obstacle)."""
+        cam = self.camera
+        if cam.has_extra_solids:
+            index = np.ascontiguousarray(np.arange(self.num_envs)[sel], dtype=np.int64)
+            d = np.empty(len(index))
+            bearing = np.empty(len(index))
+            nearest_solids_kernel(cam.cyl, cam.ncyl, cam.vcyl, cam.nvcyl, cam.box, cam.nbox, cam.ell, cam.nell,
+                                  np.ascontiguousarray(self.model.position), np.ascontiguousarray(self.model.yaw),
+                                  index, d, bearing)
+            ok = np.isfinite(d)
+            return np.where(ok, d, self.cfg.camera.max_range), np.where(ok, bearing, 0.0)
+        cyl, ncyl = cam.cyl[sel], cam.ncyl[sel]
         pos = self.model.position[sel]
         dx = cyl[:, :, 0] - pos[:, None, 0]
         dy = cyl[:, :, 1] - pos[:, None, 1]
@@ -331,3 +347,109 @@ class NavVectorEnv(VectorEnv):
             "obstacle_bearing": self.obstacle_bearing[idx].copy(),
             "range_profile": self.camera.profile[idx].copy(),
         }
+
+
+def _camera_world(world: World):
+    """What the camera (and so `_nearest_obstacles`) gets for a world: its (K, 4) cylinder array when it holds only
+    cylinders on the ground (the cylinder kernels alone, bit for bit as they always were), else the World itself
+    (every kind packed by camera.pack_solids)."""
+    return world if world.has_extra_solids else world.cylinders
+
+
+# ------------------------------------------------------------------- nearest solid of every kind (numba)
+#
+# The packed kinds are those of BatchCamera (camera.pack_solids): cyl (K, 4) [x, y, r, h] on the ground, vcyl (M, 5)
+# [x, y, r, z0, z1], box (B, 8) [x, y, sx/2, sy/2, cos, sin, z0, z1], ell (E, 6) [x, y, z, rx, ry, rz], padded per
+# drone with counts. The formulas are World.nearest_obstacle's (dprl_flight/sim/world.py), one drone per outer
+# iteration and no fastmath, so the distances agree with it to rounding (the ellipsoid's bisection runs to the
+# float fixed point, where World's stops after 80 halvings: the same root).
+
+
+@nb.njit(cache=True, nogil=True)
+def _ellipsoid_distance(px, py, pz, e):
+    """(distance, closest point x, y) from a point to the solid axis-aligned ellipsoid e [x, y, z, rx, ry, rz]."""
+    cx, cy, cz = e[0], e[1], e[2]
+    y0, y1, y2 = abs(px - cx), abs(py - cy), abs(pz - cz)
+    r0, r1, r2 = e[3], e[4], e[5]
+    if (y0 / r0) ** 2 + (y1 / r1) ** 2 + (y2 / r2) ** 2 <= 1.0:
+        return 0.0, px, py
+    q0, q1, q2 = r0 * r0, r1 * r1, r2 * r2
+    lo = 0.0
+    hi = max(r0, max(r1, r2)) * math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid <= lo or mid >= hi:
+            break
+        f = (r0 * y0 / (mid + q0)) ** 2 + (r1 * y1 / (mid + q1)) ** 2 + (r2 * y2 / (mid + q2)) ** 2 - 1.0
+        if f > 0.0:
+            lo = mid
+        else:
+            hi = mid
+    t = 0.5 * (lo + hi)
+    x0, x1, x2 = q0 * y0 / (t + q0), q1 * y1 / (t + q1), q2 * y2 / (t + q2)
+    d = math.sqrt((y0 - x0) ** 2 + (y1 - x1) ** 2 + (y2 - x2) ** 2)
+    return d, cx + math.copysign(x0, px - cx), cy + math.copysign(x1, py - cy)
+
+
+@nb.njit(cache=True, nogil=True)
+def nearest_solids_kernel(cyl, ncyl, vcyl, nv, box, nbox, ell, nell, position, yaw, index, out_d, out_bearing):
+    """For each drone index[i]: out_d[i] the distance from position (N, 3) to its nearest solid of any kind (inf if
+    it has none), out_bearing[i] the heading-frame bearing (yaw (N,)) to that solid: towards its closest point, or
+    towards its centre where the closest point lies straight above, below or at the drone (as the cylinder path
+    does for every cylinder)."""
+    for i in range(len(index)):
+        n = index[i]
+        px, py, pz = position[n, 0], position[n, 1], position[n, 2]
+        best = math.inf
+        bx, by = 0.0, 0.0  # the horizontal direction to the nearest solid
+        for k in range(ncyl[n]):
+            c = cyl[n, k]
+            dx, dy = c[0] - px, c[1] - py
+            dxy = max(math.sqrt(dx * dx + dy * dy) - c[2], 0.0)
+            dz = max(pz - c[3], 0.0) + max(-pz, 0.0)
+            d = math.sqrt(dxy * dxy + dz * dz)
+            if d < best:
+                best, bx, by = d, dx, dy
+        for k in range(nv[n]):
+            c = vcyl[n, k]
+            dx, dy = c[0] - px, c[1] - py
+            dxy = max(math.sqrt(dx * dx + dy * dy) - c[2], 0.0)
+            dz = max(c[3] - pz, 0.0) + max(pz - c[4], 0.0)
+            d = math.sqrt(dxy * dxy + dz * dz)
+            if d < best:
+                best, bx, by = d, dx, dy
+        for k in range(nbox[n]):
+            b = box[n, k]
+            dx, dy = px - b[0], py - b[1]
+            cs, sn = b[4], b[5]
+            lx = cs * dx + sn * dy  # the drone in the box's own axes
+            ly = -sn * dx + cs * dy
+            qx = max(abs(lx) - b[2], 0.0)
+            qy = max(abs(ly) - b[3], 0.0)
+            qz = max(b[6] - pz, 0.0) + max(pz - b[7], 0.0)
+            d = math.sqrt(qx * qx + qy * qy + qz * qz)
+            if d < best:
+                best = d
+                ux = min(max(lx, -b[2]), b[2]) - lx  # to the closest point, in the box's axes
+                uy = min(max(ly, -b[3]), b[3]) - ly
+                if ux == 0.0 and uy == 0.0:  # above, below or inside the footprint: towards the centre
+                    bx, by = -dx, -dy
+                else:
+                    bx, by = cs * ux - sn * uy, sn * ux + cs * uy
+        for k in range(nell[n]):
+            e = ell[n, k]
+            ex, ey, ez = px - e[0], py - e[1], pz - e[2]
+            # the ellipsoid lies within the sphere of its largest radius: no closer than that sphere
+            if math.sqrt(ex * ex + ey * ey + ez * ez) - max(e[3], max(e[4], e[5])) >= best:
+                continue
+            d, qx, qy = _ellipsoid_distance(px, py, pz, e)
+            if d < best:
+                best = d
+                ux, uy = qx - px, qy - py
+                if abs(ux) <= 1e-12 and abs(uy) <= 1e-12:
+                    bx, by = -ex, -ey
+                else:
+                    bx, by = ux, uy
+        out_d[i] = best
+        b = math.atan2(by, bx) - yaw[n]
+        out_bearing[i] = (b + math.pi) % (2.0 * math.pi) - math.pi
