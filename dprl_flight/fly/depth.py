@@ -117,7 +117,8 @@ def rejects_line(rejected: dict[str, int], unit: str) -> str:
 
 class SimDepth:
     """Render the world at the reported pose (x, y, z, yaw ENU); with the policy's `camera.mount = "body"` also at
-    the reported roll and pitch (ATTITUDE), as a body-fixed camera would see (docs/camera.md)."""
+    the reported roll and pitch (ATTITUDE), as a body-fixed camera would see (docs/camera.md). Every solid kind of the
+    world is drawn (docs/worlds.md); a cylinder-only world renders through the cylinder kernels, as always."""
 
     def __init__(self, cfg: Config, world: World, noisy: bool = False, seed: int = 0, clock: Clock | None = None):
         self.cfg, self.world, self.noisy = cfg, world, noisy
@@ -136,7 +137,7 @@ class SimDepth:
         """A frame at `pose`; `attitude` (roll, pitch) rad or None (not reported yet: a body camera gives no frame)."""
         if pose is None or (self.uses_attitude and attitude is None):
             return None
-        depth = render_depth(self.world.cylinders, pose, self.cfg.camera, attitude=attitude)
+        depth = render_depth(self.world, pose, self.cfg.camera, attitude=attitude)
         if self.noise is not None:
             c = self.cfg.camera
             clean = np.empty((1, c.height, c.width), np.uint8)
@@ -158,7 +159,7 @@ class SimDepth:
 
     def warm_up(self) -> None:
         """Render once, so that the renderer's compilation (~0.5 s) happens before the bridge streams setpoints."""
-        render_depth(self.world.cylinders, (0.0, 0.0, 1.0, 0.0), self.cfg.camera)
+        render_depth(self.world, (0.0, 0.0, 1.0, 0.0), self.cfg.camera)
 
     def stats_line(self) -> str:
         return rejects_line(self.rejected, "frame")

@@ -331,6 +331,26 @@ def test_the_bridge_reports_out_of_order_frames_and_logs_the_convention(actor_on
     assert images and all(np.array_equal(img, expected) for img in images)
 
 
+def test_sim_draws_every_solid_kind_of_the_world(small_cfg):
+    """--depth sim renders the World (boxes, ellipsoids, raised cylinders; docs/worlds.md), not its cylinders only:
+    a wall ahead, a crown and a branch are in the frame as render_depth of the World draws them."""
+    from dprl_flight.fly.depth import SimDepth
+    from dprl_flight.sim.camera import render_depth
+    from dprl_flight.sim.world import World
+
+    world = World(cylinders=np.array([[6.0, 2.0, 0.3, 4.0]]), cylinder_base=np.array([2.0]),
+                  boxes=np.array([[8.0, -1.0, 0.3, 3.0, 20.0, 0.0, 3.0]]),
+                  ellipsoids=np.array([[10.0, 3.0, 3.0, 1.5, 1.5, 1.0]]),
+                  bounds=np.array([[-50.0, 50.0], [-50.0, 50.0], [0.0, 20.0]]), start=np.array([0.0, 0.0, 1.0]))
+    pose = (0.0, 0.0, 1.5, 0.0)
+    source = SimDepth(small_cfg, world, clock=ManualClock())
+    source.warm_up()
+    frame = source.latest(pose)
+    np.testing.assert_array_equal(frame.depth_m, render_depth(world, pose, small_cfg.camera))
+    assert not np.array_equal(frame.depth_m, render_depth(world.cylinders, pose, small_cfg.camera))
+    assert frame.depth_m.min() < 9.0  # the wall, near the image's middle
+
+
 def test_sim_a_surface_at_the_lens_reaches_the_policy_as_near_as_in_training(small_cfg):
     """The renderer's 0 m (the camera on the ground) and the paper noise's near value (uint8 255, decoded to 0 m)
     are surfaces, not missing data: delivered at SURFACE_AT_LENS_M they encode as the simulator encodes them (255),
