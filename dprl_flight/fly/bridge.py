@@ -118,12 +118,29 @@ def goal_problem(goal_enu, fly: FlyConfig, world=None) -> str | None:
         return f"{neu}: below the minimum goal height fly.min_goal_height = {fly.min_goal_height} m"
     if world is not None and len(world.cylinders):
         c = np.asarray(world.cylinders, dtype=float)
+        base = np.asarray(getattr(world, "cylinder_base", None) if getattr(world, "cylinder_base", None) is not None
+                          else np.zeros(len(c)), dtype=float)
         surface = np.hypot(c[:, 0] - g[0], c[:, 1] - g[1]) - c[:, 2]
         hit = (surface < fly.goal_clearance) & (g[2] < c[:, 3] + fly.goal_clearance)
+        hit &= (base == 0.0) | (g[2] > base - fly.goal_clearance)  # under a raised cylinder (a branch) is free
         if hit.any():
             i = int(np.flatnonzero(hit)[0])
+            raised = f", base {base[i]:g} m" if base[i] != 0.0 else ""
             return (f"{neu}: inside obstacle {i} of the world (cylinder at ENU ({c[i, 0]:g}, {c[i, 1]:g}), radius "
-                    f"{c[i, 2]:g} m, height {c[i, 3]:g} m; fly.goal_clearance = {fly.goal_clearance} m)")
+                    f"{c[i, 2]:g} m, height {c[i, 3]:g} m{raised}; fly.goal_clearance = {fly.goal_clearance} m)")
+    if world is not None and (len(getattr(world, "boxes", ())) or len(getattr(world, "ellipsoids", ()))):
+        # the other kinds (docs/worlds.md): the exact distance; a cylinder this near was named above (its test is
+        # wider than the distance), so a nearest solid within the clearance here is a box or an ellipsoid
+        d, idx = world.nearest_obstacle(g)
+        if d[0] < fly.goal_clearance:
+            name = world.solid_name(int(idx[0]))
+            kind, row = name.split("[")[0], int(name.split("[")[1][:-1])
+            r = getattr(world, kind)[row]
+            what = (f"box at ENU ({r[0]:g}, {r[1]:g}), size {r[2]:g} x {r[3]:g} m, yaw {r[4]:g} deg, z {r[5]:g} to "
+                    f"{r[6]:g} m" if kind == "boxes" else
+                    f"ellipsoid at ENU ({r[0]:g}, {r[1]:g}, {r[2]:g}), radii {r[3]:g}, {r[4]:g}, {r[5]:g} m")
+            return (f"{neu}: inside obstacle {name} of the world ({what}; {d[0]:.2f} m from it, fly.goal_clearance = "
+                    f"{fly.goal_clearance} m)")
     return None
 
 
