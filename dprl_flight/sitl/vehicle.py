@@ -154,7 +154,7 @@ class SitlVehicle:
         self.log(f"{self.rules.name} SITL sysid {self.sysid} on {connection_string or '<no link>'}; "
                  f"start ENU {self.position.round(2).tolist()} heading {heading_deg:g} deg; "
                  f"rate {self.rate:g} Hz, speedup {self.speedup:g}, EKF ready after {self.ekf_delay:g} s"
-                 + (f"; world {world.name!r} ({len(world.cylinders)} cylinders)" if world is not None else ""))
+                 + (f"; world {world.name!r} ({_solids_text(world)})" if world is not None else ""))
         self.log(f"state: {self.state_text()}")
 
     # ---------------------------------------------------------------------------------------------- views
@@ -474,10 +474,21 @@ class SitlVehicle:
         dist, idx = self.world.nearest_obstacle(p[None, :])
         b = self.world.bounds
         reason = None
-        if dist[0] < self.crash_distance:
-            c = self.world.cylinders[int(idx[0])]
-            reason = f"obstacle {int(idx[0])} at {dist[0]:.2f} m"
-            detail = f"cylinder {int(idx[0])} {c.tolist()} surface {dist[0]:.2f} m < {self.crash_distance:g} m"
+        if dist[0] < self.crash_distance:  # every solid kind (World.nearest_obstacle, docs/worlds.md)
+            i = int(idx[0])
+            name = self.world.solid_name(i)
+            kind, row = name.split("[")[0], int(name.split("[")[1][:-1])
+            if kind == "cylinders":  # a cylinder's index is its row, named as it always was
+                c = self.world.cylinders[row].tolist()
+                base = float(self.world.cylinder_base[row])
+                reason = f"obstacle {row} at {dist[0]:.2f} m"
+                detail = (f"cylinder {row} {c + ([base] if base != 0.0 else [])} surface {dist[0]:.2f} m < "
+                          f"{self.crash_distance:g} m")
+            else:
+                c = getattr(self.world, kind)[row].tolist()
+                reason = f"obstacle {name} at {dist[0]:.2f} m"
+                detail = (f"{'box' if kind == 'boxes' else 'ellipsoid'} {name} {c} surface {dist[0]:.2f} m < "
+                          f"{self.crash_distance:g} m")
         elif not (b[0, 0] <= p[0] <= b[0, 1] and b[1, 0] <= p[1] <= b[1, 1] and p[2] <= b[2, 1]):
             reason = "left the flight area"
             detail = f"bounds {b.tolist()}"
@@ -537,3 +548,12 @@ class SitlVehicle:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit("use `python -m dprl_flight.cli.sitl`")
+
+
+def _solids_text(world) -> str:
+    """"70 cylinders", or with the other kinds "12 cylinders, 4 boxes, 3 ellipsoids" (docs/worlds.md)."""
+    text = f"{len(world.cylinders)} cylinders"
+    boxes, ell = len(world.boxes), len(world.ellipsoids)
+    if boxes or ell:
+        text += f", {boxes} boxes, {ell} ellipsoids"
+    return text

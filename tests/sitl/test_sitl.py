@@ -509,3 +509,34 @@ def test_px4_stream_rule_and_loss_in_process():
     assert v.state.mode == "AUTO.LOITER" and v.state.failsafe
     texts = [m.text for m in v.sent if m.get_type() == "STATUSTEXT"]
     assert "Failsafe: offboard lost" in texts
+
+
+def test_crash_into_a_box_wall_names_the_solid_in_process():
+    """Collisions with every solid kind (docs/worlds.md): flying north into a wall (a box) crashes ~1 m before it,
+    and the crash names boxes[0] (World.solid_name), where indexing the cylinders failed."""
+    from dprl_flight.sim.world import World
+
+    world = World(cylinders=np.array([[15.0, 15.0, 0.5, 10.0]]),
+                  boxes=np.array([[0.0, 8.0, 10.0, 0.3, 0.0, 0.0, 15.0]]),
+                  ellipsoids=np.array([[-15.0, 15.0, 4.0, 2.0, 2.0, 2.0]]),
+                  bounds=np.array([[-20.0, 20.0], [-20.0, 20.0], [0.2, 15.0]]), start=np.array([0.0, 0.0, 1.0]))
+    lines = []
+    v = SitlVehicle(Config(), world, "ardupilot", None, ekf_delay=0.5, rate=50.0, out=lines.append)
+    assert "(1 cylinders, 1 boxes, 1 ellipsoids)" in lines[0]
+    mav = _mav()
+    _run(v, 0.6)
+    v.handle(mav.command_long_encode(1, 1, 176, 0, 1, 4, 0, 0, 0, 0, 0))
+    v.handle(mav.command_long_encode(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+    v.handle(mav.command_long_encode(1, 1, 22, 0, 0, 0, 0, 0, 0, 0, 3.0))
+    _run(v, 5.0)
+    assert not v.state.crashed
+    for _ in range(60):  # north (ENU +y) at 2 m/s, straight at the wall's face at y = 7.85
+        v.handle(mav.set_position_target_local_ned_encode(0, 1, 1, 1, 3527, 0, 0, 0, 2.0, 0, 0, 0, 0, 0, 0, 0))
+        _run(v, 0.1)
+        if v.state.crashed:
+            break
+    assert v.state.crashed
+    texts = [m.text for m in v.sent if m.get_type() == "STATUSTEXT"]
+    assert any(t.startswith("Crash: obstacle boxes[0] at 0.") for t in texts), texts
+    assert 6.5 < v.position[1] < 6.9  # ~1 m from the face
+    assert any("box boxes[0] [0.0, 8.0, 10.0, 0.3, 0.0, 0.0, 15.0] surface" in line for line in lines)
