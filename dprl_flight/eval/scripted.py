@@ -17,6 +17,10 @@ from dprl_flight.config import Config
 class MapPlanner:
     """A* on an occupancy grid of the known world (obstacles inflated by a clearance), then path following.
 
+    Every solid kind of docs/worlds.md is an obstacle of the map: cylinders on the ground by their footprint at any
+    height (as always), raised cylinders, boxes and ellipsoids where they come within the clearance of the heights
+    flown (`_grid`), so a beam or a crown high enough above the flight is passed under.
+
     The classical, map-based reference: it sees the whole map (privileged), so it bounds what a reactive policy
     can reach. `act(privileged)` plans once per new goal and follows the path with a look-ahead point.
     """
@@ -26,21 +30,64 @@ class MapPlanner:
         self.resolution, self.clearance, self.lookahead = resolution, clearance, lookahead
         self._paths: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
-    def _grid(self, world) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _grid(self, world, heights=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cell centres xs, ys and the occupied cells. Cylinders standing on the ground block their inflated
+        footprint at every height, as they always did. The other kinds (docs/worlds.md: raised cylinders, boxes,
+        ellipsoids) block a cell where their exact distance (World.nearest_obstacle) from the cell at one of the
+        flight `heights` (z, m) is below the clearance: a drone at those heights passes under a beam or a crown
+        that is high enough, and beside a wall only at the clearance. heights None: the world's start height."""
         b = world.bounds
         xs = np.arange(b[0, 0], b[0, 1] + 1e-9, self.resolution)
         ys = np.arange(b[1, 0], b[1, 1] + 1e-9, self.resolution)
         gx, gy = np.meshgrid(xs, ys, indexing="ij")
         occupied = np.zeros(gx.shape, dtype=bool)
-        for x, y, r, _ in world.cylinders:
+        base = getattr(world, "cylinder_base", None)
+        ground = np.ones(len(world.cylinders), dtype=bool) if base is None else np.asarray(base) == 0.0
+        for x, y, r, _ in world.cylinders[ground]:
             occupied |= np.hypot(gx - x, gy - y) < r + self.clearance
+        if getattr(world, "has_extra_solids", False):
+            heights = np.atleast_1d(np.asarray([world.start[2]] if heights is None else heights, dtype=np.float64))
+            occupied |= self._extra_occupied(world, ~ground, gx, gy, heights)
         return xs, ys, occupied
 
+    def _extra_occupied(self, world, raised, gx, gy, heights) -> np.ndarray:
+        """The cells within the clearance of a raised cylinder, a box or an ellipsoid at one of `heights`: only the
+        cells inside each solid's inflated horizontal bounding box are measured, by World.nearest_obstacle."""
+        from dprl_flight.sim.world import World
+
+        extra = World(cylinders=world.cylinders[raised], cylinder_base=world.cylinder_base[raised],
+                      boxes=world.boxes, ellipsoids=world.ellipsoids, bounds=world.bounds, start=world.start)
+        c = self.clearance
+        cyl, box, ell = extra.cylinders, extra.boxes, extra.ellipsoids
+        half_box = 0.5 * np.hypot(box[:, 2], box[:, 3])  # a box lies within the circle of its half diagonal
+        rects = ([(x - r, x + r, y - r, y + r) for x, y, r, _ in cyl]
+                 + [(x - h, x + h, y - h, y + h) for (x, y), h in zip(box[:, :2], half_box)]
+                 + [(x - rx, x + rx, y - ry, y + ry) for x, y, _, rx, ry, _ in ell])
+        near = np.zeros(gx.shape, dtype=bool)
+        for x0, x1, y0, y1 in rects:
+            near |= (gx > x0 - c) & (gx < x1 + c) & (gy > y0 - c) & (gy < y1 + c)
+        cells = np.flatnonzero(near)
+        out = np.zeros(gx.shape, dtype=bool)
+        if not cells.size:
+            return out
+        hit = np.zeros(cells.size, dtype=bool)
+        for z in heights:
+            pts = np.column_stack([gx.ravel()[cells], gy.ravel()[cells], np.full(cells.size, z)])
+            hit |= extra.nearest_obstacle(pts)[0] < c
+        out.ravel()[cells[hit]] = True
+        return out
+
     def plan(self, world, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """(M, 2) waypoints from start to goal (a straight line when no path exists)."""
+        """(M, 2) waypoints from start to goal (a straight line when no path exists). Solids other than ground
+        cylinders count at the heights the drone flies between start and goal (every clearance / 2 from the lower
+        to the higher, where both are given in 3-D)."""
         import heapq
 
-        xs, ys, occ = self._grid(world)
+        heights = None
+        if len(start) >= 3 and len(goal) >= 3:
+            lo, hi = sorted((float(start[2]), float(goal[2])))
+            heights = np.linspace(lo, hi, int(math.ceil((hi - lo) / (0.5 * self.clearance))) + 1)
+        xs, ys, occ = self._grid(world, heights)
         to_cell = lambda p: (int(np.argmin(np.abs(xs - p[0]))), int(np.argmin(np.abs(ys - p[1]))))
         s, g = to_cell(start), to_cell(goal)
         occ[s] = occ[g] = False
