@@ -1,6 +1,6 @@
 """dprl-eval: how good is a policy? Batched, paired evaluation episodes with the paper's metrics and a figure.
 
-    dprl-eval POLICY --worlds FILE.json|DIR|paper:SEEDS|random:SEEDS [--episodes N] [--seed S] --out DIR
+    dprl-eval POLICY --worlds FILE.json|DIR|GENERATOR:SEEDS [--episodes N] [--seed S] --out DIR
               [--averaged] [--set KEY=VALUE ...]
     dprl-eval compare NAME=POLICY [NAME=POLICY ...] [--train-world FILE.json] [--random-worlds SPEC]
               [--episodes N] [--seed S] --out DIR
@@ -79,7 +79,8 @@ def _eval_parser() -> argparse.ArgumentParser:
                   formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("policy", help="an .onnx file, a .pt checkpoint, a run folder (its selected policy), or "
                                   "pretrained | planner | map-planner")
-    p.add_argument("--worlds", required=True, help="FILE.json, a folder of them, paper:SEEDS or random:SEEDS")
+    p.add_argument("--worlds", required=True, help="FILE.json, a folder of them, or GENERATOR:SEEDS (paper, random, forest, urban, mixed; "
+                                                     "SEEDS like 0-9 or 3,5,8)")
     _common(p)
     p.add_argument("--live", metavar="[HOST:]PORT", help="serve the evaluation live to Foxglove (bare port: loopback)")
     p.add_argument("--live-episode", default="0:0", metavar="[W:]K",

@@ -6,8 +6,8 @@ model, models/pretrained.onnx), `planner` (the map-building planner: noisy depth
 (the full-map planner, privileged: the upper reference). A learned policy brings its config from its contract or
 checkpoint (camera, noise, action contract); overrides that would change that contract are refused.
 
-World sets (`load_world_set`): FILE.json, a DIR of them, `paper:SEEDS` or `random:SEEDS` (generated; SEEDS like
-`0-9`, `3,5,8` or `0-4,7`); `world_set_size` counts them without building them (dprl-eval's limits).
+World sets (`load_world_set`): FILE.json, a DIR of them, or GENERATOR:SEEDS for any of the world generators
+(`paper:`, `random:`, `forest:`, `urban:`, `mixed:`; generated; SEEDS like `0-9`, `3,5,8` or `0-4,7`); `world_set_size` counts them without building them (dprl-eval's limits).
 
 Episodes are paired: episode (world w, k) has the same goal and noise draws for every policy evaluated with the same
 worlds and seed (`run_episodes`), so two policies compare episode by episode (`paired_sr_difference`).
@@ -26,7 +26,7 @@ import numpy as np
 
 from dprl_flight.config import Config, ConfigError, apply_overrides
 from dprl_flight.eval.metrics import batch_layout, paired_difference, run_episodes, summarize, wilson_interval
-from dprl_flight.sim.world import World, generate_worlds, load_world
+from dprl_flight.sim.world import GENERATORS, World, generate_worlds, load_world
 
 NAMED = ("pretrained", "planner", "map-planner")
 # the paper's Table 3 (AER, ASSE, SR): training environment and random environments, 30 episodes each
@@ -71,7 +71,7 @@ def parse_seeds(text: str) -> list[int]:
 def world_set_size(spec: str) -> int:
     """How many worlds `spec` names, counted without generating or reading them (a limit is checked on this
     before anything is built); 0 for a spec that names none (load_world_set says why)."""
-    for generator in ("paper", "random"):
+    for generator in GENERATORS:
         if spec.startswith(generator + ":"):
             return sum(len(r) for r in _seed_ranges(spec[len(generator) + 1:]))
     path = Path(spec)
@@ -82,7 +82,7 @@ def world_set_size(spec: str) -> int:
 
 def load_world_set(spec: str, cfg: Config) -> list[World]:
     """The worlds a spec names (see the module docstring); a clear EvalError for a missing or bad one."""
-    for generator in ("paper", "random"):
+    for generator in GENERATORS:
         if spec.startswith(generator + ":"):
             return generate_worlds(generator, parse_seeds(spec[len(generator) + 1:]), cfg.world)
     path = Path(spec)
@@ -93,7 +93,8 @@ def load_world_set(spec: str, cfg: Config) -> list[World]:
     elif path.is_file():
         files = [path]
     else:
-        raise EvalError(f"--worlds: {spec!r} is neither a world file, a folder of them, paper:SEEDS nor random:SEEDS")
+        raise EvalError(f"--worlds: {spec!r} is neither a world file, a folder of them nor GENERATOR:SEEDS "
+                        f"({', '.join(GENERATORS)})")
     worlds = []
     for f in files:
         try:

@@ -11,6 +11,7 @@ import pytest
 from dprl_flight.cli.eval import main
 from dprl_flight.config import Config
 from dprl_flight.eval.evaluate import (EvalError, evaluate, load_policy, load_world_set, metrics, parse_seeds,
+                                      world_set_size,
                                        paired_sr_difference)
 from dprl_flight.eval.metrics import wilson_interval
 
@@ -35,6 +36,9 @@ def test_world_sets_by_file_folder_and_generator(tmp_path):
     paper = load_world_set("paper:3024-3026", cfg)
     assert len(paper) == 3 and len(paper[0].cylinders) == cfg.world.num_obstacles
     assert len(load_world_set("random:0,4", cfg)) == 2
+    for generator in ("forest", "urban", "mixed"):  # the structure generators (every solid kind), counted the same way
+        worlds = load_world_set(f"{generator}:0-1", cfg)
+        assert len(worlds) == 2 == world_set_size(f"{generator}:0-1") and len(worlds[0].boxes), generator
     with pytest.raises(EvalError, match="neither a world file"):
         load_world_set("nowhere.json", cfg)
     (tmp_path / "empty").mkdir()
