@@ -76,8 +76,10 @@ def flight_metrics(log: FlightLog, world: Any = None) -> dict:
     than two poses); path_length_m: the polyline through the /pose positions in measurement order;
     mean_speed_mps = path length / duration; max_speed_mps: the largest of `segment_speeds` (path length / time
     over spans of at least MIN_SPEED_SPAN_S); speed_clock: "autopilot" or "log"; min_obstacle_distance_m: the
-    closest approach to a solid cylinder along the recorded positions (World.nearest_obstacle), with `world` if
-    given, else the log's /world/obstacles (None when neither has obstacles); safety_interventions: /events of
+    closest approach to a solid of any kind along the recorded positions (World.nearest_obstacle), with `world` if
+    given, else the log's /world/obstacles (None when neither has obstacles); closest_obstacle: that solid's
+    nearest_obstacle index (cylinders, then boxes, then ellipsoids: in a cylinder world its row) and
+    closest_obstacle_name its entry ("cylinders[3]", "boxes[0]"); safety_interventions: /events of
     kind "safety"; complete / corrupt ([offset, what] of each damaged record) / chunks / chunks_skipped /
     bytes_skipped: as read (FlightLog).
     """
@@ -97,10 +99,12 @@ def flight_metrics(log: FlightLog, world: Any = None) -> dict:
         world = log.world()
     min_dist = None
     closest = None
-    if world is not None and len(pts) and len(np.asarray(world.cylinders).reshape(-1, 4)):
-        dist, idx = world.nearest_obstacle(pts)
+    closest_name = None
+    if world is not None and len(pts) and _num_solids(world):
+        dist, idx = world.nearest_obstacle(pts)  # every solid kind (docs/worlds.md)
         i = int(np.argmin(dist))
         min_dist, closest = float(dist[i]), int(idx[i])
+        closest_name = world.solid_name(closest) if hasattr(world, "solid_name") else f"cylinders[{closest}]"
     setpoints = log.messages("/mavlink/setpoint")
     return {
         "file": str(log.path),
@@ -121,12 +125,19 @@ def flight_metrics(log: FlightLog, world: Any = None) -> dict:
         "end_reason": end_reason(log),
         "min_obstacle_distance_m": min_dist,
         "closest_obstacle": closest,
+        "closest_obstacle_name": closest_name,
         "safety_interventions": len(log.events("safety")),
         "setpoints": len(setpoints),
         "safety_setpoints": sum(1 for _, m in setpoints if m.get("source") == "safety"),
         "align_setpoints": sum(1 for _, m in setpoints if m.get("source") == "align"),
         "events": len(log.messages("/events")),
     }
+
+
+def _num_solids(world: Any) -> int:
+    if hasattr(world, "num_solids"):
+        return int(world.num_solids)
+    return len(np.asarray(world.cylinders).reshape(-1, 4))
 
 
 def rerun_policy(log: FlightLog, policy: Any) -> dict:
