@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import base64
 import io
+import math
 import mmap
 import os
 import struct
@@ -107,20 +108,46 @@ class FlightLog:
         return [(t, m["data"]) for t, m in self.messages("/camera/depth")]
 
     def world(self):
-        """A dprl_flight.sim.world.World rebuilt from /world/obstacles, or None if the log has none."""
+        """A dprl_flight.sim.world.World rebuilt from /world/obstacles, or None if the log has none.
+
+        Cylinders from the CylinderPrimitives (a raised one's base below its centre by half its length), boxes
+        from the CubePrimitives (the yaw from the quaternion about z), ellipsoids from the SpherePrimitives (radii
+        half the size); where the entity's "solids" metadata holds the world-file rows (the writer's, for worlds
+        beyond ground cylinders) with the same counts, those exact rows instead."""
         msgs = self.messages("/world/obstacles")
         if not msgs:
             return None
         from dprl_flight.sim.world import World
 
-        cylinders, info = [], {}
+        cylinders, bases, boxes, ellipsoids, info = [], [], [], [], {}
         for entity in msgs[-1][1]["entities"]:
             if entity["id"] == "obstacles":
                 info = {kv["key"]: kv["value"] for kv in entity["metadata"]}
                 for c in entity["cylinders"]:
+                    z, length = c["pose"]["position"].get("z"), c["size"]["z"]
+                    if isinstance(z, bool) or not isinstance(z, (int, float)):
+                        z = 0.5 * length  # a foreign scene without it: on the ground
+                    base = z - 0.5 * length  # 0 exactly for a cylinder on the ground (centre 0.5 h, length h)
+                    raised = base > 0.0  # else on the ground, its length the height (as read always)
                     cylinders.append([c["pose"]["position"]["x"], c["pose"]["position"]["y"],
-                                      0.5 * c["size"]["x"], c["size"]["z"]])
+                                      0.5 * c["size"]["x"], z + 0.5 * length if raised else length])
+                    bases.append(base if raised else 0.0)
+                for c in entity.get("cubes", []):
+                    p, q, size = c["pose"]["position"], c["pose"]["orientation"], c["size"]
+                    yaw = math.degrees(2.0 * math.atan2(q["z"], q["w"]))
+                    yaw = yaw - 360.0 if yaw > 180.0 else yaw + 360.0 if yaw <= -180.0 else yaw
+                    boxes.append([p["x"], p["y"], size["x"], size["y"], yaw, p["z"] - 0.5 * size["z"],
+                                  p["z"] + 0.5 * size["z"]])
+                for c in entity.get("spheres", []):
+                    p, size = c["pose"]["position"], c["size"]
+                    ellipsoids.append([p["x"], p["y"], p["z"], 0.5 * size["x"], 0.5 * size["y"], 0.5 * size["z"]])
         cyl = np.array(cylinders, dtype=np.float64).reshape(-1, 4)
+        base = np.array(bases, dtype=np.float64).reshape(-1)
+        box = np.array(boxes, dtype=np.float64).reshape(-1, 7)
+        ell = np.array(ellipsoids, dtype=np.float64).reshape(-1, 6)
+        exact = _solid_rows_metadata(info.get("solids"), len(cyl), len(box), len(ell))
+        if exact is not None:
+            cyl, base, box, ell = exact
 
         def load(key):
             try:
@@ -131,7 +158,11 @@ class FlightLog:
         bounds, start, goal = load("bounds"), load("start"), load("goal")
         pts = self.poses()[:, 1:]
         if bounds is None:  # an old or foreign log: the box around everything known
-            parts = [pts, np.column_stack([cyl[:, 0], cyl[:, 1], cyl[:, 3]])]
+            half = 0.5 * np.hypot(box[:, 2], box[:, 3])
+            parts = [pts, np.column_stack([cyl[:, 0], cyl[:, 1], cyl[:, 3]]),
+                     np.column_stack([box[:, 0] - half, box[:, 1] - half, box[:, 6]]),
+                     np.column_stack([box[:, 0] + half, box[:, 1] + half, box[:, 6]]),
+                     ell[:, :3] - ell[:, 3:], ell[:, :3] + ell[:, 3:]]
             allp = np.vstack([p for p in parts if len(p)] or [np.zeros((1, 3))])
             bounds = np.column_stack([allp.min(axis=0) - 5.0, allp.max(axis=0) + 5.0])
         if start is None:
@@ -139,7 +170,7 @@ class FlightLog:
         return World(cylinders=cyl, bounds=np.asarray(bounds, dtype=np.float64),
                      start=np.asarray(start, dtype=np.float64),
                      goal=None if goal is None else np.asarray(goal, dtype=np.float64),
-                     name=info.get("name", ""))
+                     name=info.get("name", ""), cylinder_base=base, boxes=box, ellipsoids=ell)
 
     def goal(self) -> np.ndarray | None:
         """The goal recorded with the obstacles (the episode's goal, else the world's), or None."""
@@ -150,6 +181,37 @@ class FlightLog:
                     p = entity["spheres"][0]["pose"]["position"]
                     return np.array([p["x"], p["y"], p["z"]], dtype=np.float64)
         return None
+
+
+def _solid_rows_metadata(text: Any, ncyl: int, nbox: int, nell: int):
+    """(cylinders (K, 4), bases (K,), boxes (B, 7), ellipsoids (E, 6)) from the scene's "solids" metadata (the
+    world-file rows as JSON), or None where it is missing, not such rows of finite numbers, or counts other solids
+    than the primitives (a foreign or edited log: the primitives then)."""
+    if not isinstance(text, str):
+        return None
+    try:
+        data = jsontext.loads(text)
+    except ValueError:
+        return None
+    if not isinstance(data, dict):
+        return None
+
+    def rows(key, widths, count):
+        value = data.get(key, [])
+        if not isinstance(value, list) or len(value) != count:
+            return None
+        for row in value:
+            if not isinstance(row, list) or len(row) not in widths or not all(
+                    not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in row):
+                return None
+        return value
+
+    cyl, box, ell = rows("cylinders", (4, 5), ncyl), rows("boxes", (7,), nbox), rows("ellipsoids", (6,), nell)
+    if cyl is None or box is None or ell is None:
+        return None
+    base = np.array([row[4] if len(row) == 5 else 0.0 for row in cyl], dtype=np.float64)
+    return (np.array([row[:4] for row in cyl], dtype=np.float64).reshape(-1, 4), base,
+            np.array(box, dtype=np.float64).reshape(-1, 7), np.array(ell, dtype=np.float64).reshape(-1, 6))
 
 
 # ------------------------------------------------------------------------------------------- decoding
@@ -298,7 +360,12 @@ def _scene_shape(value: Any) -> None:
                 if not (isinstance(kv.get("key"), str) and isinstance(kv.get("value"), str)):
                     raise ValueError("its obstacles metadata is not key/value strings")
             for c in _list_of_objects(entity, "cylinders"):
-                _numbers(c, "pose.position.x", "pose.position.y", "size.x", "size.z")
+                _numbers(c, "pose.position.x", "pose.position.y", "size.x", "size.z")  # z: only a raised one's
+            for c in _list_of_objects(entity, "cubes") if "cubes" in entity else []:
+                _numbers(c, "pose.position.x", "pose.position.y", "pose.position.z", "pose.orientation.z",
+                         "pose.orientation.w", "size.x", "size.y", "size.z")
+            for c in _list_of_objects(entity, "spheres") if "spheres" in entity else []:
+                _numbers(c, "pose.position.x", "pose.position.y", "pose.position.z", "size.x", "size.y", "size.z")
         elif entity.get("id") == "goal":
             for sphere in _list_of_objects(entity, "spheres"):
                 _numbers(sphere, "pose.position.x", "pose.position.y", "pose.position.z")

@@ -21,8 +21,10 @@ every channel has a schema, docs/flight_logs.md lists them field by field):
     /trajectory/recent   foxglove.PosesInFrame    frame "world"; with every pose: the path from the last /trajectory
                                                   message's final pose to this one, so that the two drawn together
                                                   reach the vehicle at every instant for a bounded cost per pose
-    /world/obstacles     foxglove.SceneUpdate     one entity "obstacles" (a CylinderPrimitive per cylinder), one
-                                                  entity "goal" (a sphere) when the goal is known
+    /world/obstacles     foxglove.SceneUpdate     one entity "obstacles" (a CylinderPrimitive per cylinder, raised
+                                                  ones at their base; a CubePrimitive per box, turned by its yaw; a
+                                                  SpherePrimitive per ellipsoid, size 2 radii), one entity "goal" (a
+                                                  sphere) when the goal is known
     /vehicle/state       JSON dprl_flight.VehicleState  position/velocity (ENU and NED), speed, goal_distance,
                                                   commanded_velocity_enu, yaw, roll, pitch, mode, armed, ...
     /policy/tick         JSON dprl_flight.PolicyTick  the policy's exact inputs and output (base64 of the raw bytes)
@@ -79,6 +81,7 @@ from typing import Any, Mapping, Protocol
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
 from foxglove_schemas_protobuf.CylinderPrimitive_pb2 import CylinderPrimitive
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
@@ -414,6 +417,18 @@ def _attitude_quat(yaw: float, roll: float = 0.0, pitch: float = 0.0) -> tuple:
 
 def _quaternion(q: tuple) -> Quaternion:
     return Quaternion(x=q[0], y=q[1], z=q[2], w=q[3])
+
+
+def _quaternion_yaw(yaw: float) -> Quaternion:
+    """The rotation by `yaw` rad about +z (a box's turn in the world frame)."""
+    return Quaternion(x=0.0, y=0.0, z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw))
+
+
+def _solid_rows(value: Any, width: int) -> np.ndarray:
+    """A World's boxes / ellipsoids as a (M, width) float64 array ((0, width) when absent)."""
+    if value is None:
+        return np.zeros((0, width))
+    return np.asarray(value, dtype=np.float64).reshape(-1, width)
 
 
 # The optical frame "camera" (z forward along the optical axis, x right, y down: what foxglove.CameraCalibration and
@@ -779,25 +794,46 @@ class FlightLogWriter:
         self._write_proto(TOPICS["trajectory_recent"], t, msg)
 
     def obstacles(self, t_ns: int, world: Any, goal: Any = None, goal_radius: float = 2.0) -> None:
-        """/world/obstacles: one foxglove.SceneUpdate with the world's cylinders (and the goal sphere if known).
+        """/world/obstacles: one foxglove.SceneUpdate with the world's solids (and the goal sphere if known).
 
-        `world`: a dprl_flight.sim.world.World (cylinders (K, 4) [x, y, r, h], bounds, start, goal). `goal`
-        overrides world.goal (e.g. the goal sampled for this flight); `goal_radius` sizes the goal sphere (the
-        acceptance radius). The bounds, start, goal and name go into the entity metadata so that the reader can
-        rebuild the World. Call once per log.
+        `world`: a dprl_flight.sim.world.World (cylinders (K, 4) [x, y, r, h] with cylinder_base, boxes, ellipsoids,
+        bounds, start, goal; docs/worlds.md). Cylinders are CylinderPrimitives (a raised one from its base to its
+        top), boxes CubePrimitives (centred between z0 and z1, turned by the yaw about z), ellipsoids
+        SpherePrimitives (size 2 rx, 2 ry, 2 rz). `goal` overrides world.goal (e.g. the goal sampled for this
+        flight); `goal_radius` sizes the goal sphere (the acceptance radius). The bounds, start, goal and name go
+        into the entity metadata so that the reader can rebuild the World; with solids beyond ground cylinders also
+        "solids", their world-file rows as JSON, so that the rebuilt World is exact (a cylinder world's scene is
+        what it always was). Call once per log.
         """
         t = _ns(t_ns)
         cyl = np.asarray(world.cylinders, dtype=np.float64).reshape(-1, 4)
+        base = getattr(world, "cylinder_base", None)
+        base = np.zeros(len(cyl)) if base is None else np.asarray(base, dtype=np.float64).reshape(-1)
+        boxes = _solid_rows(getattr(world, "boxes", None), 7)
+        ellipsoids = _solid_rows(getattr(world, "ellipsoids", None), 6)
         explicit_goal = None if goal is None else np.asarray(goal, dtype=np.float64).reshape(3)
         goal = getattr(world, "goal", None) if goal is None else goal
         goal = None if goal is None else np.asarray(goal, dtype=np.float64).reshape(3)
         grey = Color(r=0.37, g=0.43, b=0.49, a=0.9)
+        level = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+        # base 0: centre 0.5 h and length h, as always
         cylinders = [
-            CylinderPrimitive(pose=Pose(position=Vector3(x=float(x), y=float(y), z=0.5 * float(h)),
-                                        orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)),
-                              size=Vector3(x=2.0 * float(r), y=2.0 * float(r), z=float(h)),
+            CylinderPrimitive(pose=Pose(position=Vector3(x=float(x), y=float(y), z=0.5 * (float(b) + float(h))),
+                                        orientation=level),
+                              size=Vector3(x=2.0 * float(r), y=2.0 * float(r), z=float(h) - float(b)),
                               bottom_scale=1.0, top_scale=1.0, color=grey)
-            for x, y, r, h in cyl]
+            for (x, y, r, h), b in zip(cyl, base)]
+        brown = Color(r=0.55, g=0.45, b=0.36, a=0.9)
+        cubes = [
+            CubePrimitive(pose=Pose(position=Vector3(x=float(x), y=float(y), z=0.5 * (float(z0) + float(z1))),
+                                    orientation=_quaternion_yaw(math.radians(float(yaw)))),
+                          size=Vector3(x=float(sx), y=float(sy), z=float(z1) - float(z0)), color=brown)
+            for x, y, sx, sy, yaw, z0, z1 in boxes]
+        green = Color(r=0.30, g=0.55, b=0.30, a=0.8)
+        spheres = [
+            SpherePrimitive(pose=Pose(position=Vector3(x=float(x), y=float(y), z=float(z)), orientation=level),
+                            size=Vector3(x=2.0 * float(rx), y=2.0 * float(ry), z=2.0 * float(rz)), color=green)
+            for x, y, z, rx, ry, rz in ellipsoids]
         info = {
             "name": str(getattr(world, "name", "") or ""),
             "bounds": json.dumps(_jsonable(np.asarray(world.bounds, dtype=np.float64))),
@@ -806,7 +842,14 @@ class FlightLogWriter:
             "world_goal": json.dumps(None if getattr(world, "goal", None) is None
                                      else _jsonable(np.asarray(world.goal, dtype=np.float64))),
         }
+        if len(boxes) or len(ellipsoids) or np.any(base != 0.0):
+            # the rows as in a world file (a raised cylinder with its base as a 5th number): exact floats, where the
+            # primitives hold sums and a quaternion
+            info["solids"] = json.dumps({
+                "cylinders": [[float(v) for v in row] + ([float(b)] if b != 0.0 else []) for row, b in zip(cyl, base)],
+                "boxes": _jsonable(boxes), "ellipsoids": _jsonable(ellipsoids)})
         entity = SceneEntity(frame_id=WORLD_FRAME, id="obstacles", frame_locked=False, cylinders=cylinders,
+                             cubes=cubes, spheres=spheres,
                              metadata=[KeyValuePair(key=k, value=v) for k, v in info.items()])
         self._timestamp(entity, t)
         entities = [entity]

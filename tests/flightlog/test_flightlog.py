@@ -641,3 +641,96 @@ def test_the_drawn_trajectory_reaches_the_vehicle_at_every_pose(flight):
         assert drawn == [tuple(p["pose"]["position"][k] for k in "xyz") for _, p in poses[:i + 1]], i
         assert tail["frame_id"] == "world" and tail["timestamp"] == t
         assert len(tail["poses"]) <= round(1e9 / DT_NS) + 1
+
+
+# ------------------------------------------------------------------------------ the other solid kinds (issue 35)
+
+
+def make_mixed_world() -> World:
+    """Every kind of docs/worlds.md, with numbers whose sums and yaws are not exact in binary: a pillar, a branch
+    (raised cylinder), a wall turned 37.3 deg, a beam, a crown and two bushes (one 1 m beside the flight)."""
+    return World(cylinders=[[9.0, 4.0, 2.5, 15.0], [12.0, -3.5, 0.15, 3.2]], cylinder_base=[0.0, 2.8],
+                 boxes=[[20.0, -6.0, 0.3, 10.0, 37.3, 0.0, 3.0], [20.0, 0.1, 0.5, 2.0, -120.0, 2.5, 3.1]],
+                 ellipsoids=[[12.0, 6.0, 5.0, 2.5, 2.5, 2.0], [30.0, -2.0, 0.7, 1.1, 0.9, 0.7],
+                             [6.0, 1.5, 5.0, 0.5, 0.5, 0.5]],
+                 bounds=[[-85, 85], [-85, 85], [0.2, 15]], start=[0.0, 0.0, 5.0], goal=[40.0, 0.0, 5.0],
+                 name="yard")
+
+
+@pytest.fixture(scope="module")
+def mixed_flight(tmp_path_factory):
+    path = tmp_path_factory.mktemp("mixed") / "mixed.mcap"
+    write_flight(path, make_mixed_world())
+    return path, read_flight_log(path)
+
+
+def test_a_mixed_world_round_trips_exactly(mixed_flight):
+    _, log = mixed_flight
+    world = log.world()
+    assert world == make_mixed_world()
+    np.testing.assert_array_equal(world.cylinder_base, [0.0, 2.8])
+
+
+def test_the_scene_draws_boxes_as_cubes_ellipsoids_as_spheres_and_raised_cylinders_at_their_base(mixed_flight):
+    _, log = mixed_flight
+    (entity,) = [e for e in log.messages("/world/obstacles")[0][1]["entities"] if e["id"] == "obstacles"]
+    w = make_mixed_world()
+    cyl = entity["cylinders"]
+    assert cyl[0]["pose"]["position"]["z"] == 7.5 and cyl[0]["size"]["z"] == 15.0  # on the ground, as always
+    assert cyl[1]["pose"]["position"]["z"] == pytest.approx(3.0) and cyl[1]["size"]["z"] == pytest.approx(0.4)
+    assert len(entity["cubes"]) == 2 and len(entity["spheres"]) == 3
+    for cube, (x, y, sx, sy, yaw, z0, z1) in zip(entity["cubes"], w.boxes):
+        p, q, size = cube["pose"]["position"], cube["pose"]["orientation"], cube["size"]
+        assert (p["x"], p["y"]) == (x, y) and p["z"] == pytest.approx(0.5 * (z0 + z1))
+        assert (size["x"], size["y"]) == (sx, sy) and size["z"] == pytest.approx(z1 - z0)
+        assert q["x"] == q["y"] == 0.0
+        assert q["z"] == pytest.approx(math.sin(math.radians(yaw) / 2)) and q["w"] == pytest.approx(
+            math.cos(math.radians(yaw) / 2))
+    for sphere, row in zip(entity["spheres"], w.ellipsoids):
+        p, size = sphere["pose"]["position"], sphere["size"]
+        assert [p["x"], p["y"], p["z"]] == list(row[:3])
+        assert [size["x"], size["y"], size["z"]] == list(2.0 * row[3:])
+
+
+def test_a_mixed_world_from_the_primitives_alone(tmp_path):
+    """A log without the "solids" metadata (a foreign or edited one): the World from the cubes, spheres and
+    cylinders, to rounding."""
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    path = tmp_path / "mixed.mcap"
+    write_flight(path, make_mixed_world())
+    log = read_flight_log(path)
+    t, scene = log.messages("/world/obstacles")[0]
+    entity = next(e for e in scene["entities"] if e["id"] == "obstacles")
+    entity["metadata"] = [kv for kv in entity["metadata"] if kv["key"] != "solids"]
+    got, want = log.world(), make_mixed_world()
+    np.testing.assert_allclose(got.cylinders, want.cylinders, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got.cylinder_base, want.cylinder_base, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got.boxes, want.boxes, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(got.ellipsoids, want.ellipsoids)  # centre and 2 r: exact
+    # solids metadata with other counts than the primitives is not used
+    entity["metadata"].append({"key": "solids", "value": json.dumps({"cylinders": [], "boxes": [], "ellipsoids": []})})
+    np.testing.assert_allclose(log.world().boxes, want.boxes, rtol=0, atol=1e-9)
+    assert SceneUpdate  # the schema the scene was written in
+
+
+def test_a_cylinder_world_scene_is_as_before(flight):
+    _, _, log = flight
+    (entity,) = [e for e in log.messages("/world/obstacles")[0][1]["entities"] if e["id"] == "obstacles"]
+    assert entity["cubes"] == [] and entity["spheres"] == []
+    assert [kv["key"] for kv in entity["metadata"]] == ["name", "bounds", "start", "goal", "world_goal"]
+    assert [(c["pose"]["position"]["z"], c["size"]["z"]) for c in entity["cylinders"]] == [(7.5, 15.0), (4.0, 8.0)]
+    world = log.world()
+    assert not world.has_extra_solids and world.boxes.shape == (0, 7) and world.ellipsoids.shape == (0, 6)
+
+
+def test_metrics_of_a_mixed_world_flight_name_the_closest_solid(mixed_flight):
+    _, log = mixed_flight
+    m = flight_metrics(log)
+    pts = log.poses()[:, 1:]
+    d, idx = make_mixed_world().nearest_obstacle(pts)
+    assert m["min_obstacle_distance_m"] == pytest.approx(float(d.min()))
+    assert m["closest_obstacle"] == int(idx[np.argmin(d)])
+    assert m["closest_obstacle_name"] == make_mixed_world().solid_name(m["closest_obstacle"])
+    # the bush 1 m beside the line y = 0, z = 5, nearer than the pillar (1.5 m)
+    assert m["closest_obstacle_name"] == "ellipsoids[2]" and m["min_obstacle_distance_m"] == pytest.approx(1.0)
