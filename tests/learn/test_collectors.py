@@ -188,7 +188,7 @@ def test_world_variants_mix_the_training_layouts_and_leave_the_held_out_worlds_a
     assert radii.min() >= 1.0 and radii.max() <= 2.0
     held, held_plain = eval_worlds(mixed)["heldout"], eval_worlds(base)["heldout"]
     assert all(np.array_equal(a.cylinders, b.cylinders) for a, b in zip(held, held_plain))
-    for bad, named in (('["forest"]', "generator"), ('["random; num_obstacles=-3"]', "num_obstacles"),
+    for bad, named in (('["desert"]', "generator"), ('["random; num_obstacles=-3"]', "num_obstacles"),
                        ('["random; no_such_field=1"]', "no_such_field")):
         with pytest.raises(ConfigError, match="train.world_variants") as err:
             load_config(None, [f"train.world_variants={bad}"])
