@@ -74,16 +74,22 @@ class Chunk:
     def transitions(self) -> int:
         return sum(len(a) for a in self.action)
 
-    def ingest(self, buffer) -> None:
+    def ingest(self, buffer, keep: np.ndarray | None = None) -> None:
+        """Into the buffer, in time order; `keep` (M,) bool: only those envs' episodes and steps (the rest unrecorded)."""
         begins = {}
         for t, idx, fields in self.begins:
-            begins.setdefault(t, []).append((idx, fields))
+            if keep is not None:
+                mine = keep[idx]
+                idx, fields = idx[mine], {k: v[mine] for k, v in fields.items()}
+            if len(idx):
+                begins.setdefault(t, []).append((idx, fields))
         for t in range(len(self.action)):
             for idx, fields in begins.get(t, []):
                 buffer.begin(self.offset + idx, fields)
-            m = len(self.action[t])
-            buffer.append(self.offset + np.arange(m), self.action[t], self.reward[t], self.terminated[t],
-                          self.truncated[t], self.next_fields[t])
+            envs = np.arange(len(self.action[t])) if keep is None else np.flatnonzero(keep)
+            if len(envs):
+                buffer.append(self.offset + envs, self.action[t][envs], self.reward[t][envs], self.terminated[t][envs],
+                              self.truncated[t][envs], {k: v[envs] for k, v in self.next_fields[t].items()})
         for idx, fields in begins.get(len(self.action), []):
             buffer.begin(self.offset + idx, fields)
 

@@ -68,7 +68,7 @@ def collect_demonstrations(cfg: Config, seed: int, progress: bool = False) -> tu
         recording = flown < share  # at this step's start: an env past its share steps on unrecorded
         chunk = worker.run(1, random=False, act=teacher)
         steps += 1
-        _ingest(chunk, buffer, recording)
+        chunk.ingest(buffer, keep=recording)
         for idx, record in _finished(chunk):
             if recording[idx]:
                 flown[idx] += 1
@@ -88,26 +88,8 @@ def collect_demonstrations(cfg: Config, seed: int, progress: bool = False) -> tu
 
 def _finished(chunk):
     """(env index, EpisodeRecord) of the episodes a one-step chunk finished, in env order."""
-    done = [np.flatnonzero(np.asarray(chunk.terminated[0]) | np.asarray(chunk.truncated[0]))]
-    return list(zip(done[0].tolist(), chunk.episodes))
-
-
-def _ingest(chunk, buffer: ReplayBuffer, recording: np.ndarray) -> None:
-    """A one-step chunk into the buffer, for the envs still recording (the envs' first observations included)."""
-    for t, idx, fields in chunk.begins:
-        if t == 0:
-            keep = recording[idx]
-            if keep.any():
-                buffer.begin(idx[keep], {k: v[keep] for k, v in fields.items()})
-    streams = np.flatnonzero(recording)
-    if streams.size:
-        buffer.append(streams, chunk.action[0][streams], chunk.reward[0][streams], chunk.terminated[0][streams],
-                      chunk.truncated[0][streams], {k: v[streams] for k, v in chunk.next_fields[0].items()})
-    for t, idx, fields in chunk.begins:
-        if t == 1:  # episodes that ended this step began again: their first observation, if the env records on
-            keep = recording[idx]
-            if keep.any():
-                buffer.begin(idx[keep], {k: v[keep] for k, v in fields.items()})
+    done = np.flatnonzero(np.asarray(chunk.terminated[0]) | np.asarray(chunk.truncated[0]))
+    return list(zip(done.tolist(), chunk.episodes))
 
 
 def save(buffer: ReplayBuffer, run_dir: Path) -> Path:
