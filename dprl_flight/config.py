@@ -574,6 +574,10 @@ class FlyConfig:
     """... for this many seconds is on the ground (for an autopilot that reports neither a landed state nor a crash):
     commanding ends, the vehicle is landed / disarmed, exit 3 CRASH. A landed state ON_GROUND (EXTENDED_SYS_STATE) or
     a crash / "Hit ground" STATUSTEXT ends the flight the same way at once."""
+    ground_impact_speed: float = 1.0
+    """... or at once when a descent at least this fast (m/s) stops to under ground_speed from one position sample
+    to the next down there: a touchdown (no autopilot brakes 1 m/s in a tenth of a second in the air), which ends
+    the flight without waiting ground_time; on a loaded machine a real-time simulator's estimate settles slowly."""
     max_position_jump: float = 1.5
     """A reported position further than this (metres, plus what 1 g could add over the gap) from where the last
     plausible position and the reported velocities put the vehicle is a jump (a glitch, a spoofed or corrupt report):
@@ -850,15 +854,13 @@ def _check_values(cfg: Config) -> None:
 
 def _check_fly(f: FlyConfig) -> None:
     for key in ("rate_hz", "max_time", "setup_timeout", "land_timeout", "align_timeout", "depth_max_age",
-                "state_max_age", "heartbeat_timeout", "max_plausible_speed", "max_plausible_distance"):
+                "state_max_age", "heartbeat_timeout", "max_plausible_speed", "max_plausible_distance",
+                "floor_approach_s", "ground_time", "ground_impact_speed", "max_position_jump", "position_jump_reset_s",
+                "max_tilt_deg", "max_tilt_time"):
         if not getattr(f, key) > 0:
             raise ConfigError(f"fly.{key}: must be positive, got {getattr(f, key)}")
-    for key in ("floor_approach_s", "ground_time", "max_position_jump", "position_jump_reset_s", "max_tilt_deg",
-                "max_tilt_time"):
-        if not getattr(f, key) > 0:
-            raise ConfigError(f"fly.{key}: must be positive, got {getattr(f, key)}")
-    for key in ("align_tolerance_deg", "min_goal_height", "min_height", "ceiling_margin", "goal_clearance", "depth_future_tolerance",
-                "ground_height", "ground_speed", "below_ground_margin", "below_floor_margin"):
+    for key in ("align_tolerance_deg", "min_goal_height", "min_height", "ceiling_margin", "goal_clearance",
+                "depth_future_tolerance", "ground_height", "ground_speed", "below_ground_margin", "below_floor_margin"):
         if getattr(f, key) < 0:
             raise ConfigError(f"fly.{key}: must be >= 0, got {getattr(f, key)}")
     if f.takeoff_alt is not None and f.takeoff_alt <= 0:

@@ -207,6 +207,7 @@ class Bridge:
         self._last_depth_faults = ""
         self.ground_z = np.nan  # ENU height of the take-off point (the floor and the ground rule are relative to it)
         self._low_since: float | None = None  # the ground rule: since when the vehicle is low and still
+        self._last_vz: tuple[float, float] = (-np.inf, 0.0)  # ... and the last position sample's (t, vertical speed)
         self._streaming = False  # inside streaming(True): every wait keeps a zero-velocity stream up
         self._recorded_t = 0.0  # outside ALIGN / FLY: the last position sample recorded, and when (bridge clock)
         self._last_record = -np.inf
@@ -687,7 +688,8 @@ class Bridge:
     def _ground_problem(self, st, new_texts, heartbeat_fresh: bool, now: float) -> tuple[ExitCode, str] | None:
         """Why the vehicle must no longer be commanded although it should be flying (ALIGN, FLY), or None: a crash or
         "Hit ground" text, the emergency state, disarmed (by whom the height tells), the landed state ON_GROUND, or
-        (for an autopilot that says nothing) low and vertically still for fly.ground_time."""
+        (for an autopilot that says nothing) low and a fast descent stopped at once (fly.ground_impact_speed), or low
+        and vertically still for fly.ground_time."""
         fly = self.fly
         hit = [t for _, _, t in new_texts if "crash" in t.lower() or "hit ground" in t.lower()]
         if hit:
@@ -704,8 +706,18 @@ class Bridge:
             return ExitCode.CRASH, f"the autopilot reports the vehicle on the ground ({height:.2f} m)"
         # vertically still, not still: PX4's SIH slides on the ground at ~0.5 m/s after a hard touchdown; a height
         # under the ground is a bad report (the below_ground verdict), not ground contact
-        climb = abs(float(st.velocity[2]))
-        if -fly.below_ground_margin <= height < fly.ground_height and climb < fly.ground_speed:
+        vz = float(st.velocity[2])
+        climb = abs(vz)
+        t_prev, vz_prev = self._last_vz
+        new_sample = st.t_position > t_prev
+        if new_sample:
+            self._last_vz = (st.t_position, vz)
+        low = -fly.below_ground_margin <= height < fly.ground_height
+        if low and climb < fly.ground_speed:
+            # a touchdown: a fast descent stopped from one sample to the next (within 0.5 s)
+            if new_sample and vz_prev <= -fly.ground_impact_speed and st.t_position - t_prev <= 0.5:
+                return ExitCode.CRASH, (f"touched down: {height:.2f} m above the take-off point, descending at "
+                                        f"{-vz_prev:.1f} m/s, then {climb:.2f} m/s")
             if self._low_since is None:
                 self._low_since = now
             elif now - self._low_since >= fly.ground_time:

@@ -144,6 +144,45 @@ def constant_action_onnx(actor_onnx: Path, action, out: Path) -> Path:
     return out
 
 
+def goal_seeking_onnx(actor_onnx: Path, speed: float, out: Path) -> Path:
+    """The random actor with its output replaced by `speed` m/s horizontally towards the goal (the state's goal_dx,
+    goal_dy: the heading frame, equal goal scales), level, no yaw rate: unlike a constant command it still reaches
+    the goal when the vehicle's heading drifts (PX4's SIH, a loaded machine)."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    model = onnx.load(actor_onnx)
+    g = model.graph
+    (producer,) = [n for n in g.node if "action" in n.output]
+    producer.output[list(producer.output).index("action")] = "action_policy"
+    ints = lambda name, v: helper.make_tensor(name, TensorProto.INT64, [len(v)], v)  # noqa: E731
+    g.initializer.extend([ints("gs_0", [0]), ints("gs_2", [2]), ints("gs_4", [4]), ints("gs_axis", [1]),
+                          helper.make_tensor("gs_eps", TensorProto.FLOAT, [], [1e-6]),
+                          helper.make_tensor("gs_speed", TensorProto.FLOAT, [], [float(speed)]),
+                          helper.make_tensor("gs_zero", TensorProto.FLOAT, [], [0.0])])
+    g.node.extend([
+        helper.make_node("Slice", ["state", "gs_0", "gs_2", "gs_axis"], ["gs_goal"]),  # (N, 2) goal_dx, goal_dy
+        helper.make_node("ReduceL2", ["gs_goal"], ["gs_norm"], axes=[1], keepdims=1),
+        helper.make_node("Max", ["gs_norm", "gs_eps"], ["gs_norm_safe"]),
+        helper.make_node("Div", ["gs_goal", "gs_norm_safe"], ["gs_dir"]),
+        helper.make_node("Mul", ["gs_dir", "gs_speed"], ["gs_vxy"]),
+        helper.make_node("Slice", ["state", "gs_2", "gs_4", "gs_axis"], ["gs_rest"]),
+        helper.make_node("Mul", ["gs_rest", "gs_zero"], ["gs_still"]),  # vz, yaw rate 0
+        helper.make_node("Concat", ["gs_vxy", "gs_still"], ["gs_action"], axis=1),
+        helper.make_node("Mul", ["action_policy", "gs_zero"], ["action_zeroed"]),
+        helper.make_node("Add", ["action_zeroed", "gs_action"], ["action"]),
+    ])
+    onnx.checker.check_model(model)
+    onnx.save(model, out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def toward_goal_onnx(actor_onnx, tmp_path_factory) -> Path:
+    """FORWARD_SPEED towards the goal, whatever the heading (goal_seeking_onnx)."""
+    return goal_seeking_onnx(actor_onnx, FORWARD_SPEED, tmp_path_factory.mktemp("policy") / "goal_seeking.onnx")
+
+
 @pytest.fixture(scope="session")
 def forward_onnx(actor_onnx, tmp_path_factory) -> Path:
     """[FORWARD_SPEED, 0, 0, 0] (heading frame: straight ahead, level, no yaw): after ALIGN it flies to a goal in

@@ -388,8 +388,10 @@ def test_a_dive_without_the_floor_ends_on_the_ground_with_a_crash(sitl_factory, 
     f = InProcessFlight(s, actor_onnx, tmp_path, max_time=30.0, wrap_runtime=DivePolicy, floor=False)
     summary, log = f.run()
     assert summary.exit_code is ExitCode.CRASH and int(summary.exit_code) == 3, f.text()
-    # ArduPilot's SITL says "SIM Hit ground"; PX4 says nothing, its landed state is ON_GROUND
-    assert ("Hit ground" if autopilot == "ardupilot" else "on the ground") in summary.reason, summary.reason
+    # ArduPilot's SITL says "SIM Hit ground"; PX4 says nothing: the 2 m/s descent stopping at once is a touchdown
+    # (its landed state ON_GROUND comes at 4 Hz, often later)
+    expected = ("Hit ground",) if autopilot == "ardupilot" else ("touched down", "on the ground")
+    assert any(e in summary.reason for e in expected), summary.reason
     (stop, *_) = log.events("ground")
     assert not [t for t, _ in _setpoints(log) if t > stop["t_ns"]]  # nothing commanded after the verdict
     assert not [t for t, m in log.messages("/mavlink/out") if m["type"] == SETPOINT and t > stop["t_ns"]]

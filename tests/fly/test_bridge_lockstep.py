@@ -18,7 +18,7 @@ from dprl_flight.policy.runtime import PolicyRuntime
 from dprl_flight.sim.world import load_world
 
 from .conftest import WORLD
-from .fake_link import DepthWrapper, DivePolicy, FakeLink
+from .fake_link import ConstantPolicy, DepthWrapper, DivePolicy, FakeLink
 
 GOAL_ENU = np.array([0.0, 16.0, 5.0])  # north, 3 m clear of the nearest obstacle
 
@@ -353,9 +353,17 @@ def test_the_floor_holds_a_diving_policy_above_the_ground(actor_onnx, tmp_path):
     assert not f.link.armed and f.link.mode == "LAND"
 
 
-def test_without_the_floor_the_ground_rule_ends_the_flight_with_a_crash(actor_onnx, tmp_path):
+class SinkPolicy(ConstantPolicy):
+    """A slow descent (0.5 m/s): its stop on the ground is no impact, the low-and-still rule has to find it."""
+
+    ACTION = np.array([0.0, 0.0, -0.5, 0.0])
+
+
+@pytest.mark.parametrize("policy, rule, after", [(DivePolicy, "touched down", (-0.1, 0.3)),
+                                                 (SinkPolicy, "on the ground", (0.9, 1.3))])
+def test_without_the_floor_the_ground_rule_ends_the_flight_with_a_crash(actor_onnx, tmp_path, policy, rule, after):
     f = LockstepFlight(actor_onnx, tmp_path, fly=FlyConfig(max_time=30.0, takeoff_alt=3.0, setup_timeout=30.0,
-                                                           land_timeout=30.0, floor=False), wrap_runtime=DivePolicy)
+                                                           land_timeout=30.0, floor=False), wrap_runtime=policy)
     touchdown = []
 
     def note_touchdown(state):
@@ -365,11 +373,12 @@ def test_without_the_floor_the_ground_rule_ends_the_flight_with_a_crash(actor_on
     f.link.tamper = note_touchdown
     summary, log = f.run()
     assert summary.exit_code is ExitCode.CRASH and int(summary.exit_code) == 3, f.out.getvalue()
-    assert "on the ground" in summary.reason and touchdown
-    # the fake autopilot says nothing: the height-and-speed rule fires fly.ground_time after the touchdown ...
+    assert rule in summary.reason and touchdown, summary.reason
+    # the fake autopilot says nothing: a 2 m/s dive stopping at once is a touchdown on the next sample; a slow
+    # sink is found by the height-and-speed rule fly.ground_time after the touchdown ...
     t_touch = touchdown[0]
     t_last_sp = max(t for t, _, _ in f.link.setpoints)
-    assert t_touch + 0.9 <= t_last_sp <= t_touch + 1.3, (t_touch, t_last_sp)
+    assert t_touch + after[0] <= t_last_sp <= t_touch + after[1], (t_touch, t_last_sp)
     # ... and nothing more is commanded: the vehicle is disarmed (unforced, on the ground), never put in LAND
     assert not f.link.armed and f.link.mode == "GUIDED"
     assert [e["phase"] for e in log.events("phase")][-1] == "FLY"

@@ -132,7 +132,9 @@ def check_ground_rule(code, text, log):
     low = h[h[:, 1] < 0.3]
     assert len(low), h[-10:]
     t_touch = fly_from + low[0, 0] * 1e9
-    assert (t_stop - t_touch) / 1e9 < 3.0, ((t_stop - t_touch) / 1e9, ground, end)
+    around = [((t - fly_from) / 1e9, s["position_enu"][2], s["velocity_enu"][2]) for t, s in
+              log.messages("/vehicle/state") if abs(t - t_touch) < 4e9]  # what the estimate said, for a failure
+    assert (t_stop - t_touch) / 1e9 < 3.0, ((t_stop - t_touch) / 1e9, ground, end, np.round(around, 2).tolist())
     return (t_stop - t_touch) / 1e9
 
 
@@ -328,8 +330,8 @@ def wait_disarmed_arducopter(arducopter, tcp_port: int, timeout: float = 60.0) -
 # ------------------------------------------------------------------------------------------------ PX4
 
 
-def test_px4_full_sequence_to_a_goal(px4, forward_onnx, empty_world, tmp_path):
-    code, text, log = fly(px4, forward_onnx, empty_world, tmp_path / "px4-seq.mcap", "--max-time", "40",
+def test_px4_full_sequence_to_a_goal(px4, toward_goal_onnx, empty_world, tmp_path):
+    code, text, log = fly(px4, toward_goal_onnx, empty_world, tmp_path / "px4-seq.mcap", "--max-time", "40",
                           goal=PX4_GOAL, alt=PX4_ALT)
     check_sequence(code, text, log)
 
