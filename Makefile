@@ -9,6 +9,11 @@ STAMP := $(VENV)/.installed
 .PHONY: demo test bench clean
 
 $(STAMP): pyproject.toml
+	# pyrealsense2 (the RealSense SDK) loads the system's libusb-1.0: installed here with apt when we are root
+	@ldconfig -p | grep -q 'libusb-1.0.so.0' || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+	    { apt-get install -y -qq libusb-1.0-0 || { apt-get update -qq && apt-get install -y -qq libusb-1.0-0; }; } \
+	    >/dev/null; } || \
+	    { echo "install libusb-1.0 first (Debian/Ubuntu: sudo apt-get install libusb-1.0-0), then run make again"; exit 1; }
 	$(PY) -m venv $(VENV)
 	# torch pinned to the CPU build on this machine's disk; an unpinned torch pulls a 5 GB CUDA build
 	$(BIN)/pip install -q torch==2.13.0
