@@ -599,16 +599,71 @@ class FlyConfig:
     max_tilt_time: float = 0.5
     """... for longer than this many seconds: verdict `tilt`, brake (the autopilot levels the vehicle), the policy not
     fed."""
+    recording_pace: Literal["recorded", "fast"] = "recorded"
+    """A recorded camera (`--depth realsense-file:`, `rosbag:`): its frames at their recorded intervals on the
+    bridge's clock ("recorded": a gap in the recording ages the frame and brakes, as a live camera's would), or one
+    new frame per request, as fast as the bridge asks ("fast")."""
+
+
+@dataclass
+class RealSenseConfig:
+    """An Intel RealSense camera as dprl-fly's depth source (`--depth realsense[:SERIAL]`, `realsense-file:`): the
+    live stream's mode and the SDK's post-processing filters, run in the order Intel recommends (threshold,
+    decimation, depth to disparity, spatial, temporal, disparity to depth, hole filling). The defaults keep the
+    depth closest to the policy's training sensor model (noise.model = "stereo"): measured by
+    benchmarks/realsense_filters.py, docs/results/cameras/realsense_filters.json."""
+
+    width: int = 848
+    """Live depth stream width, pixels (848 x 480 is the D4xx depth's native, most accurate mode)."""
+    height: int = 480
+    """Live depth stream height, pixels."""
+    fps: int = 30
+    """Live depth stream rate, frames per second."""
+    threshold: bool = True
+    """The threshold filter: depth outside [threshold_min, threshold_max] becomes no data (z16 0)."""
+    threshold_min: float = 0.1
+    """Metres; nearer is no data (below a D435's ~0.18 m minimum range a reading is a mismatch, not a surface)."""
+    threshold_max: float = 16.0
+    """Metres; further is no data (the policy reads both as far: beyond its camera.max_range everything is)."""
+    decimation: bool = False
+    """The decimation filter (median of magnitude x magnitude blocks; the intrinsics scale with it)."""
+    decimation_magnitude: int = 2
+    """Its block size, 2-8."""
+    spatial: bool = False
+    """The spatial edge-preserving filter (in disparity)."""
+    spatial_alpha: float = 0.5
+    """Its smoothing weight, (0.25, 1]: 1 is no filter."""
+    spatial_delta: int = 20
+    """Its edge threshold, disparity units x 32 (1-50): a step larger than this is an edge, not smoothed across."""
+    spatial_magnitude: int = 2
+    """Its iterations, 1-5."""
+    spatial_holes_fill: int = 0
+    """Its own hole filling, 0 (none) to 5 (unlimited), in pixels 0, 2, 4, 8, 16, unlimited."""
+    temporal: bool = False
+    """The temporal filter (in disparity): each pixel a running average over frames."""
+    temporal_alpha: float = 0.4
+    """Its weight of the newest frame, (0, 1]."""
+    temporal_delta: int = 20
+    """Its step threshold, disparity units x 32 (1-100): a larger change restarts the average."""
+    temporal_persistence: int = 3
+    """Its persistence mode, 0-8 (librealsense's: 0 off, 3 'valid in 2 of last 4', 8 always)."""
+    hole_filling: bool = False
+    """The hole-filling filter: every no-data pixel takes a neighbour's depth."""
+    hole_filling_mode: Literal["fill_from_left", "farthest_from_around", "nearest_from_around"] = "farthest_from_around"
+    """Which neighbour."""
 
 
 @dataclass
 class FlightConfig:
-    """Everything `dprl-fly --config/--set` sets: the `fly` group (the policy's own config comes from its model)."""
+    """Everything `dprl-fly --config/--set` sets: the `fly` group, and the `realsense` group for a RealSense camera
+    (the policy's own config comes from its model)."""
 
     fly: FlyConfig = field(default_factory=FlyConfig)
+    realsense: RealSenseConfig = field(default_factory=RealSenseConfig)
 
     def validate(self) -> "FlightConfig":
         _check_fly(self.fly)
+        _check_realsense(self.realsense)
         return self
 
 
@@ -868,6 +923,26 @@ def _check_fly(f: FlyConfig) -> None:
     g = f.geofence
     if g and (len(g) != 6 or not all(lo < hi for lo, hi in zip(g[::2], g[1::2]))):
         raise ConfigError(f"fly.geofence: need [xmin, xmax, ymin, ymax, zmin, zmax] with each min < max, got {list(g)}")
+
+
+def _check_realsense(r: RealSenseConfig) -> None:
+    def need(cond: bool, key: str, msg: str) -> None:
+        if not cond:
+            raise ConfigError(f"realsense.{key}: {msg}, got {getattr(r, key)}")
+
+    need(r.width > 0, "width", "must be positive")
+    need(r.height > 0, "height", "must be positive")
+    need(r.fps > 0, "fps", "must be positive")
+    need(r.threshold_min >= 0, "threshold_min", "must be >= 0")
+    need(r.threshold_max > r.threshold_min, "threshold_max", "must be above threshold_min")
+    need(2 <= r.decimation_magnitude <= 8, "decimation_magnitude", "must be in 2-8")
+    need(0.25 <= r.spatial_alpha <= 1, "spatial_alpha", "must be in [0.25, 1]")
+    need(1 <= r.spatial_delta <= 50, "spatial_delta", "must be in 1-50")
+    need(1 <= r.spatial_magnitude <= 5, "spatial_magnitude", "must be in 1-5")
+    need(0 <= r.spatial_holes_fill <= 5, "spatial_holes_fill", "must be in 0-5")
+    need(0 < r.temporal_alpha <= 1, "temporal_alpha", "must be in (0, 1]")
+    need(1 <= r.temporal_delta <= 100, "temporal_delta", "must be in 1-100")
+    need(0 <= r.temporal_persistence <= 8, "temporal_persistence", "must be in 0-8")
 
 
 # ------------------------------------------------------------------------------------------ file I/O
