@@ -293,8 +293,17 @@ class UdpDepth:
 
 
 def make_depth_source(spec: str, cfg: Config, world: World | None, noisy: bool = False, seed: int = 0,
-                      future_tolerance: float = 0.05, clock: Clock | None = None):
-    """`sim`, `replay:FILE.mcap` or `udp:HOST:PORT`."""
+                      future_tolerance: float = 0.05, clock: Clock | None = None, pace: str = "recorded",
+                      realsense=None):
+    """`sim`, `replay:FILE.mcap`, `udp:HOST:PORT`, or a camera (dprl_flight/cameras: `realsense[:SERIAL]`,
+    `realsense-file:FILE.db3|FILE.bag`, `rosbag:PATH[:TOPIC]`), reprojected into the policy's camera (`cfg.camera`).
+    `pace`: a recording's (fly.recording_pace); `realsense`: the RealSenseConfig (the SDK's filters; None: the
+    defaults). A source that cannot be opened is a ValueError with a one-line message (the camera SDK's own errors
+    and a camera that cannot cover the policy's field of view among them)."""
+    from dprl_flight.cameras import CAMERA_SPECS, is_camera_spec
+
+    if is_camera_spec(spec):
+        return _open_camera(spec, cfg, clock, pace, realsense)
     if spec == "sim":
         if world is None:
             raise ValueError("--depth sim needs --world FILE.json (the obstacles to render)")
@@ -314,4 +323,16 @@ def make_depth_source(spec: str, cfg: Config, world: World | None, noisy: bool =
                             cfg.camera.max_range)
         except OSError as exc:
             raise ValueError(f"--depth {spec!r}: cannot listen there ({exc.strerror or exc})") from None
-    raise ValueError(f"--depth {spec!r}: expected sim, replay:FILE.mcap or udp:HOST:PORT")
+    raise ValueError(f"--depth {spec!r}: expected sim, replay:FILE.mcap, udp:HOST:PORT or {CAMERA_SPECS}")
+
+
+def _open_camera(spec: str, cfg: Config, clock, pace: str, realsense):
+    from dprl_flight.cameras import open_camera
+
+    try:
+        return open_camera(spec, cfg.camera, clock, pace=pace, realsense=realsense)
+    except ValueError as exc:  # CameraMismatch included: the message names the camera and the policy's
+        msg = " ".join(str(exc).split())
+        raise ValueError(msg if msg.startswith("--depth") else f"--depth {spec}: {msg}") from None
+    except (RuntimeError, OSError, ImportError) as exc:  # pyrealsense2 raises RuntimeError (its error types derive from it)
+        raise ValueError(f"--depth {spec}: {' '.join(str(exc).split()) or type(exc).__name__}") from None
