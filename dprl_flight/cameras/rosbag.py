@@ -46,8 +46,8 @@ from dprl_flight.fly.depth import DepthFrame, NewestCapture, conventional_depth,
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/Image")
 INFO_TYPES = ("sensor_msgs/msg/CameraInfo", "sensor_msgs/CameraInfo")
-# encoding -> (little-endian dtype, metres per unit)
-DEPTH_ENCODINGS = {"16UC1": ("<u2", 1e-3), "mono16": ("<u2", 1e-3), "32FC1": ("<f4", 1.0)}
+# encoding -> (dtype, units per metre): millimetres divided as the flight log's replay does (fly.depth)
+DEPTH_ENCODINGS = {"16UC1": ("<u2", 1000.0), "mono16": ("<u2", 1000.0), "32FC1": ("<f4", 1.0)}
 PACES = ("recorded", "fast")
 
 
@@ -252,13 +252,13 @@ class RosbagDepth:
 
     def _metres(self, msg) -> np.ndarray:
         """The image (checked by _problem) in metres: float32, camera size, no data as recorded."""
-        code, scale = DEPTH_ENCODINGS[msg.encoding]
+        code, units = DEPTH_ENCODINGS[msg.encoding]
         dtype = np.dtype(code).newbyteorder(">" if msg.is_bigendian else "<")
         w, h = self.intrinsics.width, self.intrinsics.height
         data = np.frombuffer(msg.data, dtype=np.uint8).reshape(h, msg.step)[:, :w * dtype.itemsize]
         metres = np.ascontiguousarray(data).view(dtype).reshape(h, w).astype(np.float32)
-        if scale != 1.0:
-            metres *= np.float32(scale)
+        if units != 1.0:
+            metres /= np.float32(units)
         return metres
 
     def _take(self):
