@@ -138,13 +138,14 @@ class Bag:
 
 
 def depth_bag(depths, encoding: str = "16UC1", stamps_s=None, ros1: bool = False, info: bool = True,
-              **image_kw) -> Bag:
-    """A bag of `depths` (metres) on IMAGE_TOPIC with its CameraInfo, stamped T0_NS + stamps_s (default 0.1 s
-    apart)."""
+              intr: Intrinsics | None = None, **image_kw) -> Bag:
+    """A bag of `depths` (metres) on IMAGE_TOPIC with its CameraInfo (`intr`; default SENSOR_K, resized to the
+    frames), stamped T0_NS + stamps_s (default 0.1 s apart)."""
     bag = Bag(ros1=ros1)
     if info:
-        intr = dataclasses.replace(SENSOR_K, width=depths[0].shape[1], height=depths[0].shape[0]) \
-            if depths[0].shape != (SENSOR_K.height, SENSOR_K.width) else SENSOR_K
+        if intr is None:
+            intr = dataclasses.replace(SENSOR_K, width=depths[0].shape[1], height=depths[0].shape[0]) \
+                if depths[0].shape != (SENSOR_K.height, SENSOR_K.width) else SENSOR_K
         bag.info(intr=intr)
     stamps_s = [0.1 * i for i in range(len(depths))] if stamps_s is None else stamps_s
     for i, (d, s) in enumerate(zip(depths, stamps_s)):
