@@ -241,9 +241,16 @@ _JSON_SCHEMAS: dict[str, dict] = {
             "action_values": {"type": "array", "items": {"type": "number"}},
             "state_named": {"type": "object", "properties": {name: {"type": "number"} for name in STATE_NAMES}},
             "action_named": {"type": "object", "properties": {name: {"type": "number"} for name in ACTION_NAMES}},
-            "extra": {"type": "object", "description": "what the caller adds (the flight bridge: verdict)",
+            "extra": {"type": "object", "description": "what the caller adds (the flight bridge: verdict, the "
+                                                       "depth frame's age, a body-fixed camera's attitude)",
                       "properties": {"verdict": {"type": "string", "description": "the safety layer's verdict on "
-                                                                                 "this action (policy, clamp, ...)"}}},
+                                                                                 "this action (policy, clamp, ...)"},
+                                     "depth_age_s": {"type": "number", "description": "seconds from the depth "
+                                                     "frame's capture to this tick"},
+                                     "camera_attitude": {"type": "array", "items": {"type": "number"},
+                                                         "description": "a body-fixed camera: (roll, pitch, yaw) "
+                                                         "rad ENU of the vehicle when the frame was captured (the "
+                                                         "ATTITUDE history); absent: unknown"}}},
         },
     },
     "/mavlink/setpoint": {
@@ -647,13 +654,15 @@ class FlightLogWriter:
 
     # ------------------------------------------------------------------------------------- channels
 
-    def depth(self, t_ns: int, depth_m: np.ndarray) -> None:
+    def depth(self, t_ns: int, depth_m: np.ndarray, capture_ns: int | None = None) -> None:
         """/camera/depth: an (H, W) depth image in metres as foxglove.RawImage 32FC1 (little-endian), stored as given:
         a pixel equal to the camera's max_range saw nothing within range (see the module docstring). After camera(),
         an image of another size than the last /camera/calibration gets a calibration of its own size first.
         /camera/depth_mm: the same frame as 16UC1 millimetres for viewers (`depth_to_mm`; the no-return pixels are
-        known only after camera())."""
+        known only after camera()). `capture_ns`: when the frame was captured (log clock), the messages' `timestamp`
+        (a viewer then places a body-fixed camera's image by the /tf of that instant); default `t_ns`."""
         t = _ns(t_ns)
+        stamp = t if capture_ns is None else _ns(capture_ns)
         img = np.ascontiguousarray(np.asarray(depth_m, dtype="<f4"))
         if img.ndim == 4 and img.shape[:2] == (1, 1):
             img = img[0, 0]
@@ -661,7 +670,7 @@ class FlightLogWriter:
             raise ValueError(f"depth image must have shape (H, W), got {np.shape(depth_m)}")
         h, w = img.shape
         msg = RawImage(frame_id=CAMERA_FRAME, width=w, height=h, encoding="32FC1", step=4 * w, data=img.tobytes())
-        self._timestamp(msg, t)
+        self._timestamp(msg, stamp)
         with self._lock:
             self._check_open()
             if self._camera is not None and self._calibration_size != (w, h):
@@ -670,7 +679,7 @@ class FlightLogWriter:
             max_range = None if self._camera is None else float(self._camera.max_range)
             mm = RawImage(frame_id=CAMERA_FRAME, width=w, height=h, encoding="16UC1", step=2 * w,
                           data=depth_to_mm(img, max_range).tobytes())
-            self._timestamp(mm, t)
+            self._timestamp(mm, stamp)
             self._write_proto(TOPICS["depth_mm"], t, mm)
 
     def camera(self, t_ns: int, camera: Any, width: int | None = None, height: int | None = None) -> None:

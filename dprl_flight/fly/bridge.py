@@ -507,7 +507,8 @@ class Bridge:
             frame = self.depth_source.latest(pose, attitude=st.attitude())
             if frame is not None and frame.t != self._recorded_depth_t:
                 self._recorded_depth_t = frame.t
-                self.log.depth(t_ns, frame.depth_m.astype(np.float32))
+                self.log.depth(t_ns, frame.depth_m.astype(np.float32),
+                               capture_ns=t_ns - int(max(0.0, now - frame.t) * 1e9))
         self._log_vehicle(t_ns, st, pose, problem, commanded=None)
 
     def _log_vehicle(self, t_ns: int, st, pose, problem, commanded) -> None:
@@ -661,9 +662,15 @@ class Bridge:
                           "align" if aligning else "policy")
                 self.log.setpoint(t_ns, {**_setpoint_log(fields), "source": source})
                 if depth_u8 is not None:
-                    self.log.depth(t_ns, depth_frame.depth_m.astype(np.float32))
-                    self.log.policy_tick(t_ns, depth_u8, state, np.asarray(action, dtype=np.float32),
-                                         {"verdict": decision.verdict.value})
+                    # the frame's capture instant on the log clock, and (a body-fixed camera) the attitude then
+                    age = max(0.0, now - depth_frame.t)
+                    self.log.depth(t_ns, depth_frame.depth_m.astype(np.float32), capture_ns=t_ns - int(age * 1e9))
+                    extra = {"verdict": decision.verdict.value, "depth_age_s": round(age, 4)}
+                    if self.runtime.cfg.camera.mount == "body":
+                        seen = st.attitude_at(depth_frame.t)
+                        if seen is not None:
+                            extra["camera_attitude"] = [round(float(a), 5) for a in seen]
+                    self.log.policy_tick(t_ns, depth_u8, state, np.asarray(action, dtype=np.float32), extra)
                 self._log_vehicle(t_ns, st, pose, state_problem, self._commanded_world(decision.action, st))
             dist = float(np.linalg.norm(st.position - o.goal_enu)) if pose is not None else np.nan
             if pose is not None:

@@ -7,6 +7,7 @@ by dprl_flight.frames on arrival, and setpoints are converted on departure, so t
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,6 +18,10 @@ from dprl_flight.fly.transport import open_transport, parse_endpoint
 
 # The bridge identifies itself as an onboard computer (MAV_COMP_ID_ONBOARD_COMPUTER) of the GCS system id.
 BRIDGE_SYSID, BRIDGE_COMPID = 255, 191
+
+
+ATTITUDE_HISTORY = 256  # attitudes kept (~12 s at the 20 Hz asked for): well past any camera's latency
+ATTITUDE_HISTORY_SLACK_S = 0.1  # a frame stamped this much before the oldest attitude still gets that one
 
 
 @dataclass
@@ -41,6 +46,29 @@ class VehicleState:
     time_boot_ms: int | None = None  # the autopilot's time_boot_ms of the last LOCAL_POSITION_NED
     home: tuple | None = None  # HOME_POSITION: (lat deg, lon deg, alt m AMSL, local position ENU (3,)); None: unknown
     statustext: list = field(default_factory=list)  # (t, severity, text)
+    # (t, roll, pitch, yaw) of the last ATTITUDE_HISTORY attitudes: a real camera's frame is captured before it
+    # arrives, and a body-fixed camera looked where the vehicle pointed then (attitude_at)
+    attitude_history: deque = field(default_factory=lambda: deque(maxlen=ATTITUDE_HISTORY))
+
+    def note_attitude(self, t: float) -> None:
+        self.attitude_history.append((t, self.roll, self.pitch, self.yaw))
+
+    def attitude_at(self, t: float) -> tuple[float, float, float] | None:
+        """(roll, pitch, yaw) rad at time `t` (this state's clock): interpolated between the two attitudes around it
+        (yaw the short way round); the newest when `t` is after it or there is no history; None when `t` is older
+        than the history by more than ATTITUDE_HISTORY_SLACK_S, or no finite attitude is known."""
+        h = self.attitude_history
+        if not h or t >= h[-1][0]:
+            now = (self.roll, self.pitch, self.yaw)
+            return now if all(np.isfinite(now)) else None
+        if t < h[0][0]:
+            return h[0][1:] if h[0][0] - t <= ATTITUDE_HISTORY_SLACK_S else None
+        times = [e[0] for e in h]
+        i = int(np.searchsorted(times, t, side="right"))  # h[i-1].t <= t < h[i].t
+        (t0, r0, p0, y0), (t1, r1, p1, y1) = h[i - 1], h[i]
+        w = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
+        yaw = float(frames.wrap_angle(y0 + w * frames.wrap_angle(y1 - y0)))
+        return (r0 + w * (r1 - r0), p0 + w * (p1 - p0), yaw)
 
     @property
     def t_state(self) -> float:
@@ -181,6 +209,7 @@ class MavLink:
             s.roll, s.pitch, s.yaw = (float(a) for a in frames.attitude_ned_to_enu([msg.roll, msg.pitch, msg.yaw]))
             s.yaw_rate = float(frames.yaw_rate_ned_to_enu(msg.yawspeed))
             s.t_attitude = now
+            s.note_attitude(now)
         elif kind == "HOME_POSITION":
             s.home = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0,
                       frames.ned_to_enu([msg.x, msg.y, msg.z]))

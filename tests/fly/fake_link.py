@@ -80,6 +80,7 @@ class FakeLink:
             s.yaw, s.yaw_rate = self.yaw, self.yaw_rate
             s.roll, s.pitch = self.roll, self.pitch
             s.t_position = s.t_attitude = now
+            s.note_attitude(now)
             s.time_boot_ms = int((now - self.t_boot) * 1000)
             if self.tamper is not None:
                 self.tamper(s)

@@ -13,7 +13,7 @@ from dprl_flight.flightlog.reader import read_flight_log
 from dprl_flight.flightlog.writer import FlightLogWriter
 from dprl_flight.fly.bridge import Bridge, ExitCode, FlyOptions, Phase, policy_metadata
 from dprl_flight.fly.clock import ManualClock
-from dprl_flight.fly.depth import make_depth_source
+from dprl_flight.fly.depth import DepthFrame, make_depth_source
 from dprl_flight.policy.runtime import PolicyRuntime
 from dprl_flight.sim.world import load_world
 
@@ -401,3 +401,85 @@ def test_a_disarm_by_someone_else_in_flight_stops_commanding_with_its_own_exit_c
     assert "disarmed in flight at" in summary.reason
     # the next heartbeat (1 Hz) tells it: no setpoint later than that
     assert max(t for t, _, _ in f.link.setpoints) <= disarmed[0] + 1.1
+
+
+@pytest.fixture(scope="module")
+def body_actor_onnx(tmp_path_factory):
+    """An untrained actor whose contract has a body-fixed camera."""
+    import subprocess
+    import sys
+
+    from .conftest import ROOT
+
+    out = tmp_path_factory.mktemp("policy") / "body.onnx"
+    r = subprocess.run([sys.executable, "-m", "dprl_flight.cli.export", "onnx", "--random", "--set",
+                        "camera.mount=body", "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+class LaggedDepth(DepthWrapper):
+    """A camera whose frames arrive LAG seconds after their capture (a real camera's pipeline and USB); notes the
+    capture time of each frame it delivers in ALIGN and FLY (`captures`; the last ones are the policy ticks': the
+    tick that ends ALIGN is FLY's first)."""
+
+    LAG = 0.15
+
+    def __init__(self, inner, bridge_phase):
+        super().__init__(inner)
+        self.bridge_phase, self.captures = bridge_phase, []
+
+    def latest(self, pose, attitude=None):
+        frame = self.inner.latest(pose, attitude)
+        if frame is None:
+            return None
+        if self.bridge_phase() in (Phase.ALIGN, Phase.FLY):
+            self.captures.append(frame.t - self.LAG)
+        return DepthFrame(frame.t - self.LAG, frame.depth_m, t_arrival=frame.t, no_data_pixels=frame.no_data_pixels)
+
+
+class TurnPolicy(ConstantPolicy):
+    ACTION = np.array([0.0, 0.0, 0.0, 0.4])  # yaw at 0.4 rad/s: the attitude 0.15 s ago differs by 0.06 rad
+
+
+def test_a_lagging_body_camera_is_logged_with_its_capture_time_and_the_attitude_then(body_actor_onnx, tmp_path):
+    holder = {}
+    f = LockstepFlight(body_actor_onnx, tmp_path, wrap_runtime=TurnPolicy,
+                       wrap_depth=lambda d: holder.setdefault("d", LaggedDepth(d, lambda: f.bridge.phase)),
+                       fly=FlyConfig(max_time=3.0, takeoff_alt=2.0, setup_timeout=30.0, land_timeout=30.0))
+    truth = []  # (clock t, yaw) of every state the fake vehicle reports
+    f.link.tamper = lambda s: truth.append((f.clock.monotonic(), s.yaw))
+    summary, log = f.run()
+    assert summary.exit_code is ExitCode.OK, f.out.getvalue()
+    ticks = [m for _, m in log.messages("/policy/tick")]
+    captures = holder["d"].captures[-len(ticks):]
+    assert len(ticks) > 20
+    assert all(m["extra"]["depth_age_s"] == pytest.approx(LaggedDepth.LAG, abs=1e-3) for m in ticks)
+    # the depth messages carry the capture instant (log clock): LAG before their log time
+    assert all(t - m["timestamp"] == pytest.approx(LaggedDepth.LAG * 1e9, abs=1e6)
+               for t, m in log.messages("/camera/depth"))
+    # the yaw logged with each frame is the vehicle's at the capture (from the ATTITUDE history), not the newest
+    t_truth, yaw_truth = np.array(truth).T
+    yaw_then = np.unwrap(np.interp(captures, t_truth, np.unwrap(yaw_truth)))
+    yaw_now = np.interp(np.array(captures) + LaggedDepth.LAG, t_truth, np.unwrap(yaw_truth))
+    seen = np.unwrap([m["extra"]["camera_attitude"][2] for m in ticks])
+    late = slice(5, None)  # once the turn is under way
+    assert np.abs(seen[late] - yaw_then[late]).max() < 0.025, np.c_[seen, yaw_then, yaw_now][:10]
+    assert np.abs(seen[late] - yaw_now[late]).min() > 0.03
+
+
+def test_the_attitude_history_interpolates_and_refuses_what_is_too_old():
+    from dprl_flight.fly.link import VehicleState
+
+    s = VehicleState()
+    assert s.attitude_at(1.0) is None  # nothing known
+    for t, yaw in ((1.0, 3.0), (1.1, -3.0), (1.2, -2.9)):  # across +-pi
+        s.roll, s.pitch, s.yaw = 0.1 * t, -0.2 * t, yaw
+        s.note_attitude(t)
+    r, p, y = s.attitude_at(1.05)
+    assert r == pytest.approx(0.105) and p == pytest.approx(-0.21)
+    assert abs(y) == pytest.approx(np.pi, abs=1e-6)  # the short way round, not through 0
+    assert s.attitude_at(1.15)[2] == pytest.approx(-2.95)
+    assert s.attitude_at(5.0) == (s.roll, s.pitch, s.yaw)  # after the newest: the newest
+    assert s.attitude_at(0.95)[2] == 3.0 and s.attitude_at(0.8) is None  # before the oldest: within 0.1 s only
+
