@@ -28,7 +28,8 @@ With `cam` (the policy contract's CameraConfig) frames are reprojected into it (
 cover it is refused at construction with CameraMismatch) and delivered in the flight log's depth convention at
 cam.max_range (`conventional_depth`: no data, 0 or NaN, and beyond the range are max_range, counted in
 no_data_pixels); with `cam=None` they come at the camera's own size (max_range: the default CameraConfig's).
-`last_raw` holds the metres of the last delivered frame as recorded (camera size, no data as the camera gave it).
+`last_raw` holds the metres of the last delivered frame as recorded (camera size, no reprojection, no range clip;
+0 = no data, whether the camera wrote 0, NaN or inf: the RealSense sources' convention, for `dprl-camera`).
 
 Every refusal to open is a `RosbagError` (a ValueError) with a one-line message naming the file and topic.
 """
@@ -251,7 +252,7 @@ class RosbagDepth:
         return None
 
     def _metres(self, msg) -> np.ndarray:
-        """The image (checked by _problem) in metres: float32, camera size, no data as recorded."""
+        """The image (checked by _problem) in metres: float32, camera size, no data (0, NaN) as recorded."""
         code, units = DEPTH_ENCODINGS[msg.encoding]
         dtype = np.dtype(code).newbyteorder(">" if msg.is_bigendian else "<")
         w, h = self.intrinsics.width, self.intrinsics.height
@@ -280,7 +281,7 @@ class RosbagDepth:
         raw = self._metres(msg)
         depth = self.reproject(raw) if self.reproject is not None else raw
         depth, no_data = conventional_depth(depth, self.max_range)
-        self.last_raw = raw
+        self.last_raw = np.where(np.isfinite(raw) & (raw > 0), raw, np.float32(0.0))  # 0 = no data, as RealSense
         self.frame = DepthFrame(t, depth, no_data_pixels=no_data)
         self.delivered += 1
 

@@ -85,7 +85,9 @@ def test_raw_frames_without_a_contract_camera_and_no_data_pixels(tmp_path):
         want[[0, 1, 2, 3], [0, 1, 2, 3]] = CameraConfig.max_range  # no data arrives as far, never as 0 m
         np.testing.assert_array_equal(frame.depth_m, want)
         assert frame.no_data_pixels == 3
-        assert src.last_raw[0, 0] == 0.0  # as the camera gave it
+        # the camera's own metres, unclipped, no data 0 whatever the camera wrote
+        assert src.last_raw[0, 0] == src.last_raw[1, 1] == src.last_raw[2, 2] == 0.0
+        assert src.last_raw[3, 3] == (65.535 if enc == "16UC1" else 80.0) and src.last_raw[4, 4] == 3.0
         src.close()
 
 
