@@ -18,6 +18,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -90,8 +91,10 @@ class Stream:
     intrinsics: Any = None
     no_return: float | None = None  # a pixel at (or beyond) this value had no return (a flight log's max_range)
     min_range_m: float | None = None  # the camera's own stated minimum range, when it states one
+    note: str | None = None  # what the reader should know about the numbers (shown by inspect and check)
 
-    def frames(self, timeout: float) -> Iterator[Frame]:
+    def frames(self, timeout: float, stop=lambda: False) -> Iterator[Frame]:
+        """The frames in capture order, until the source ends, goes `timeout` s without one (live), or stop()."""
         raise NotImplementedError
 
     def close(self) -> None:
@@ -127,7 +130,7 @@ class ReplayStream(Stream):
         except (KeyError, ValueError):
             self.min_range_m = None
 
-    def frames(self, timeout: float) -> Iterator[Frame]:
+    def frames(self, timeout: float, stop=lambda: False) -> Iterator[Frame]:
         from dprl_flight.fly.depth import _recorded_metres
 
         for t_log, msg in self.messages:
@@ -183,11 +186,11 @@ class PolledStream(Stream):
         max_range = getattr(source, "max_range", None)
         self.no_return = float(max_range) if isinstance(max_range, (int, float)) else None
 
-    def frames(self, timeout: float) -> Iterator[Frame]:
+    def frames(self, timeout: float, stop=lambda: False) -> Iterator[Frame]:
         last_t = None
         idle = 0
         waited_since = time.monotonic()
-        while True:
+        while not stop():
             frame = self.source.latest(None)
             if frame is None or frame.t == last_t:
                 if self.kind == "recording":
@@ -241,7 +244,10 @@ def open_stream(spec: str, cfg=None) -> Stream:
             source = make_depth_source(spec, cfg, None)
         except (ValueError, OSError) as exc:
             raise UsageError(str(exc)) from None
-        return PolledStream(spec, source, "live", Intrinsics.of_contract(cfg.camera))
+        stream = PolledStream(spec, source, "live", Intrinsics.of_contract(cfg.camera))
+        stream.note = (f"UDP frames come already resized to the policy's camera ({cfg.camera.width}x"
+                       f"{cfg.camera.height} px): their intrinsics are taken to be its, not measured")
+        return stream
     if is_camera_spec(spec):
         kind = "live" if spec == "realsense" or spec.startswith("realsense:") else "recording"
         try:
@@ -348,13 +354,26 @@ class Stats:
 def collect(stream: Stream, frames: int | None, duration: float | None, timeout: float, desc: str,
             on_frame=None) -> tuple[Stats, bool]:
     """Read up to `frames` frames (or `duration` seconds of capture time) into Stats, with a progress bar;
-    on_frame(frame) for each. (stats, interrupted): Ctrl-C stops it and keeps what was read."""
+    on_frame(frame) for each. (stats, interrupted): Ctrl-C stops it between two frames and keeps what was read (a
+    second Ctrl-C interrupts at once, for a source that blocks)."""
+    import signal
+
     from tqdm import tqdm
 
     stats = Stats(stream.no_return)
+    stop = threading.Event()
+    previous = None
+
+    def on_sigint(signum, frame_):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGINT, on_sigint)
     bar = tqdm(total=frames, desc=desc, unit="frame", disable=None, file=sys.stderr, leave=False)
     interrupted = False
-    it = stream.frames(timeout)
+    it = stream.frames(timeout, stop.is_set)
     t0 = None
     try:
         for frame in it:
@@ -366,11 +385,14 @@ def collect(stream: Stream, frames: int | None, duration: float | None, timeout:
             if on_frame is not None:
                 on_frame(frame)
             bar.update(1)
-            if frames is not None and stats.frames >= frames:
+            if (frames is not None and stats.frames >= frames) or stop.is_set():
                 break
     except KeyboardInterrupt:
-        interrupted = True
+        stop.set()
     finally:
+        interrupted = stop.is_set()
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
         bar.close()
         it.close()
     return stats, interrupted
@@ -617,7 +639,10 @@ def cmd_inspect(args) -> int:
     lines = [f"source        {args.source} ({stream.kind})",
              f"intrinsics    {intr.describe()}",
              f"field of view {intr.hfov_deg:.1f} x {intr.vfov_deg:.1f} deg ({_fov_text(intr)})"]
-    if stats.shape != (intr.height, intr.width):
+    if stream.note:
+        lines.append(f"note          {stream.note}")
+    shape_ok = stats.shape == (intr.height, intr.width)
+    if not shape_ok:
         lines.append(f"WARNING       frames are {stats.shape[1]}x{stats.shape[0]} px, the intrinsics say "
                      f"{intr.width}x{intr.height}")
     if t["rate_hz"] is not None:
@@ -650,7 +675,7 @@ def cmd_inspect(args) -> int:
         reprojector = None
         view_line = f"policy view   {exc}"
     lines.append(view_line + ("" if runtime is not None else " (the default paper camera; --policy for a model's)"))
-    if reprojector is not None and last:
+    if reprojector is not None and last and shape_ok:
         view = policy_view(last[0].depth, reprojector, cam.max_range)
     if interrupted:
         lines.append(f"(stopped by Ctrl-C after {stats.frames} frames)")
@@ -678,12 +703,15 @@ def _png(path: Path, raw: np.ndarray, no_return, view, cam, intr, source: str, v
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
     ax = axes[0]
     cmap = plt.get_cmap("turbo").with_extremes(bad="black")
-    im = ax.imshow(shown, cmap=cmap, vmin=0.0, vmax=float(np.nanmax(shown)) if ok.any() else 1.0)
+    # each panel angle-true: a pixel drawn as tall as the degrees it spans against its width's
+    im = ax.imshow(shown, cmap=cmap, vmin=0.0, vmax=float(np.nanmax(shown)) if ok.any() else 1.0,
+                   interpolation="nearest", aspect=(intr.vfov_deg / intr.height) / (intr.hfov_deg / intr.width))
     fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="m (black: no data)")
     ax.set_title(f"raw: {intr.width}x{intr.height} px, {intr.hfov_deg:.1f} x {intr.vfov_deg:.1f} deg", fontsize=9)
     ax = axes[1]
     if view is not None:
-        ax.imshow(view, cmap="gray", vmin=0, vmax=255, interpolation="nearest")
+        ax.imshow(view, cmap="gray", vmin=0, vmax=255, interpolation="nearest",
+                  aspect=(cam.vfov_deg / cam.height) / (cam.hfov_deg / cam.width))
         ax.set_title(f"policy: {cam.width}x{cam.height} px, {cam.hfov_deg:.1f} x {cam.vfov_deg:.1f} deg, uint8 "
                      f"(near = 255, {cam.max_range:g} m and no data = 0)", fontsize=9)
     else:
@@ -719,6 +747,8 @@ def cmd_check(args) -> int:
     print(f"camera  {args.source}: {stream.intrinsics.describe()}, {stats.frames} frames")
     print(f"policy  {runtime.path}: {describe_contract(cam)}, max range {cam.max_range:g} m{stereo}; "
           f"bridge {fly.rate_hz:g} Hz, depth_max_age {fly.depth_max_age:g} s")
+    if stream.note:
+        print(f"note    {stream.note}")
     for v in verdicts:
         print(v.line())
     failed = [v.rule for v in verdicts if v.verdict == "FAIL"]
@@ -796,6 +826,9 @@ def cmd_record(args) -> int:
             if not started[0]:
                 writer.camera(t, cam)
                 started[0] = True
+            if frame.depth.shape != (intr.height, intr.width):
+                raise UsageError(f"{args.source}: a depth frame of {frame.depth.shape[1]}x{frame.depth.shape[0]} px "
+                                 f"from a camera that said {intr.width}x{intr.height}")
             depth = frame.depth if reprojector is None else reprojector(frame.depth)
             writer.depth(t, conventional_depth(depth, max_range)[0])
 
@@ -812,8 +845,10 @@ def cmd_record(args) -> int:
     rate = f" at {t['rate_hz']:.1f} Hz" if t["rate_hz"] else ""
     what = (f"reprojected into {runtime.path}'s camera ({cam.width}x{cam.height} px)" if runtime is not None
             else f"raw ({intr.width}x{intr.height} px)")
+    stalled = getattr(stream, "stalled", None)
     print(f"wrote {args.out}: {stats.frames} frames{rate}, {what}"
-          + (" (stopped by Ctrl-C; everything read so far is kept)" if interrupted else ""))
+          + (" (stopped by Ctrl-C; everything read so far is kept)" if interrupted else "")
+          + (f" (the source sent no frame for {stalled:.1f} s)" if stalled is not None else ""))
     return EXIT_OK
 
 

@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 
@@ -131,33 +134,46 @@ def test_inspect_png_shows_the_raw_frame_beside_the_policy_view(d435_log, d435_p
 
 
 def test_inspect_a_udp_camera_measures_rate_and_latency(capsys):
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    stop = threading.Event()
-
-    def send():
-        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        depth = np.full((80, 100), 5.0, np.float32)
-        depth[:, :10] = 0.0  # no data: 10 % of the pixels
-        while not stop.is_set():
-            header = UDP_HEADER.pack(UDP_MAGIC, 80, 100, 1, time.monotonic_ns())
-            tx.sendto(header + depth.tobytes(), ("127.0.0.1", port))
-            time.sleep(0.02)
-        tx.close()
-
-    sender = threading.Thread(target=send, daemon=True)
-    sender.start()
-    try:
-        assert _run(["inspect", f"udp:127.0.0.1:{port}", "--frames", "8", "--timeout", "2"]) == EXIT_OK
-    finally:
-        stop.set()
-        sender.join()
+    with UdpCamera() as cam:
+        assert _run(["inspect", f"udp:127.0.0.1:{cam.port}", "--frames", "8", "--timeout", "2"]) == EXIT_OK
     text = capsys.readouterr().out
     assert "100x80 px, 120.0 x 104.8 deg" in text  # the UDP frames come at the policy's camera
+    assert "taken to be its, not measured" in text
     assert "fill rate     90.0 % valid pixels" in text and "latency" in text
     rate = float(text.split("rate          ")[1].split(" Hz")[0])
     assert 15 < rate < 60
+
+
+class UdpCamera:
+    """A camera process on loopback: 100 x 80 float32 frames (5 m, the left tenth no data) every `period` s."""
+
+    def __init__(self, period: float = 0.02):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        self.period, self.stop = period, threading.Event()
+        self.thread = threading.Thread(target=self._send, daemon=True)
+
+    def _send(self):
+        tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        depth = np.full((80, 100), 5.0, np.float32)
+        depth[:, :10] = 0.0
+        while not self.stop.is_set():
+            header = UDP_HEADER.pack(UDP_MAGIC, 80, 100, 1, time.monotonic_ns())
+            try:
+                tx.sendto(header + depth.tobytes(), ("127.0.0.1", self.port))
+            except OSError:  # nobody listening yet (ICMP port unreachable)
+                pass
+            time.sleep(self.period)
+        tx.close()
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join()
 
 
 # ------------------------------------------------------------------------------------------------ record
@@ -205,6 +221,26 @@ def test_record_for_a_policy_logs_what_the_bridge_would(d435_log, d435_policy, t
         np.testing.assert_allclose(img, want, atol=0)
         np.testing.assert_array_equal(replay.latest(None).depth_m, want)
     assert replay.latest(None) is None
+
+
+def test_ctrl_c_stops_a_live_recording_and_keeps_it(tmp_path):
+    out = tmp_path / "live.mcap"
+    with UdpCamera() as cam:
+        proc = subprocess.Popen([sys.executable, "-m", "dprl_flight.cli.camera", "record",
+                                 f"udp:127.0.0.1:{cam.port}", "--out", str(out)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not out.exists():
+            time.sleep(0.05)
+        time.sleep(0.5)  # ~25 frames
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=30)
+    assert proc.returncode == EXIT_OK, stderr
+    assert "stopped by Ctrl-C" in stdout and "Traceback" not in stderr
+    n = int(stdout.split(": ")[1].split(" frames")[0])
+    log = read_flight_log(out)
+    assert log.complete and len(log.depth_images()) == n >= 2
+    assert log.depth_images()[0][1].shape == (80, 100)
 
 
 def test_record_refuses_a_camera_that_cannot_cover_the_policy(narrow_log, d435_policy, tmp_path, capsys):
