@@ -108,9 +108,12 @@ class RosbagDepth:
 
     @staticmethod
     def _open(path: Path):
-        from rosbags.highlevel import AnyReader
-        from rosbags.typesys import Stores, get_typestore
-
+        try:
+            from rosbags.highlevel import AnyReader
+            from rosbags.typesys import Stores, get_typestore
+        except ImportError:
+            raise RosbagError(f"rosbag {path}: reading ROS bags needs the rosbags library (pip install rosbags)") \
+                from None
         if not path.exists():
             raise RosbagError(f"rosbag {path}: no such file or directory")
         if path.is_dir() and not (path / "metadata.yaml").is_file():
