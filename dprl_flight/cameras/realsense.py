@@ -23,6 +23,7 @@ no reprojection), for `dprl-camera`; `last_raw` is always the raw metres (0 = no
 from __future__ import annotations
 
 import collections
+import dataclasses
 import threading
 import time
 from pathlib import Path
@@ -59,6 +60,18 @@ def intrinsics_of(profile) -> Intrinsics:
         raise CameraMismatch(f"the camera's depth stream ({i.width}x{i.height} px) reports {model} distortion "
                              f"{[round(c, 5) for c in i.coeffs]}: only undistorted depth can be reprojected")
     return Intrinsics(i.width, i.height, float(i.fx), float(i.fy), float(i.ppx), float(i.ppy), model=model)
+
+
+def _pixel_centred(scaled: Intrinsics, raw: Intrinsics) -> Intrinsics:
+    """The SDK's intrinsics of a decimated stream, in the pixel-centre convention of the raw stream's.
+
+    librealsense's decimation divides ppx, ppy by the magnitude m, as if pixel corners were integers; with pixel
+    centres at integers (OpenCV, and the SDK's own raw intrinsics), a block of m pixels has its centre at
+    (c + 0.5) / m - 0.5: without this shift the reprojected image is off by (m - 1) / 2 raw pixels."""
+    mx, my = raw.fx / scaled.fx, raw.fy / scaled.fy
+    if abs(mx - 1) < 1e-6 and abs(my - 1) < 1e-6:
+        return scaled
+    return dataclasses.replace(scaled, cx=(raw.cx + 0.5) / mx - 0.5, cy=(raw.cy + 0.5) / my - 0.5)
 
 
 class DepthFilters:
@@ -174,7 +187,7 @@ class _Frames:
         p = depth_frame.get_profile().as_video_stream_profile()
         key = (p.width(), p.height())
         if self.cam is not None and key not in self._reprojectors:
-            self._reprojectors[key] = Reprojector(intrinsics_of(p), self.cam)
+            self._reprojectors[key] = Reprojector(_pixel_centred(intrinsics_of(p), self.intrinsics), self.cam)
 
     def process(self, frame):
         """The filters, then metres; None for a frame refused (counted)."""
@@ -320,24 +333,28 @@ class RealSenseFileDepth:
         rs_config = sdk.config()
         rs_config.enable_device_from_file(str(path), repeat_playback=False)
         rs_config.enable_stream(sdk.stream.depth)
-        try:
-            profile = self.pipeline.start(rs_config)
+        try:  # the stream's intrinsics and the device's depth scale, before anything plays
+            profile = rs_config.resolve(sdk.pipeline_wrapper(self.pipeline))
+            self.depth_scale = profile.get_device().first_depth_sensor().get_depth_scale()
+            intrinsics = intrinsics_of(profile.get_stream(sdk.stream.depth))
         except RuntimeError as exc:
             raise ValueError(f"--depth realsense-file:{path}: the RealSense SDK cannot play it ({exc})") from None
-        try:
-            self.playback = profile.get_device().as_playback()
-            self.playback.set_real_time(False)
-            self.depth_scale = profile.get_device().first_depth_sensor().get_depth_scale()
-            self._frames = _Frames(intrinsics_of(profile.get_stream(sdk.stream.depth)), cam, config, self.clock)
-        except Exception:
-            self.pipeline.stop()
-            raise
+        self._frames = _Frames(intrinsics, cam, config, self.clock)  # CameraMismatch before anything plays
+        # Not in real time: the playback waits for each frame to be taken, so none is dropped. Set on the device the
+        # config resolved, before the pipeline starts it: switched after the start, the first frames went by at
+        # the recording's own pace and some were gone before the first read.
+        self.playback = profile.get_device().as_playback()
+        self.playback.set_real_time(False)
         self._t0: float | None = None  # the bridge's clock at the first latest() call
         self._dev0: float | None = None  # the first frame's recorded time, seconds
         self._pending = None  # the next frame read, not yet due: (device seconds, raw metres or None)
         self._ended = False
-        self._started = False  # the playback was seen playing (or gave a frame)
+        self._started = False  # the playback was seen playing (or gave a frame): it reads stopped until then
         self._closed = False
+        try:
+            self.pipeline.start(rs_config)
+        except RuntimeError as exc:
+            raise ValueError(f"--depth realsense-file:{path}: the RealSense SDK cannot play it ({exc})") from None
 
     @property
     def intrinsics(self) -> Intrinsics:
@@ -363,20 +380,18 @@ class RealSenseFileDepth:
             return None
         deadline = time.monotonic() + READ_TIMEOUT_S  # wall time: the decoder's, whatever the bridge's clock is
         while True:
-            frames = self.pipeline.poll_for_frames()
-            if frames:
-                depth = frames.get_depth_frame()
-                if depth:
-                    self._started = True
-                    return depth.get_timestamp() / 1000.0, self._frames.process(depth)
-                continue
+            ok, frames = self.pipeline.try_wait_for_frames(20)
+            depth = frames.get_depth_frame() if ok else None
+            if depth:
+                self._started = True
+                return depth.get_timestamp() / 1000.0, self._frames.process(depth)
             status = self.playback.current_status()
             if status == rs.playback_status.playing:
                 self._started = True
-            elif status == rs.playback_status.stopped and self._started:  # (it reads stopped until it starts)
+            elif status == rs.playback_status.stopped and self._started:
                 frames = self.pipeline.poll_for_frames()  # the last frame may be queued still
-                if frames and frames.get_depth_frame():
-                    depth = frames.get_depth_frame()
+                depth = frames.get_depth_frame() if frames else None
+                if depth:
                     return depth.get_timestamp() / 1000.0, self._frames.process(depth)
                 self._ended = True
                 return None
@@ -384,13 +399,11 @@ class RealSenseFileDepth:
                 count_reject(self._frames.rejected, "read timeout")
                 self._ended = True
                 return None
-            time.sleep(0.0005)
 
     def latest(self, pose, attitude=None) -> DepthFrame | None:
         now = self.clock.monotonic()
         if self._t0 is None:
             self._t0 = now
-        due = None
         while True:
             if self._pending is None:
                 self._pending = self._read()
@@ -403,12 +416,10 @@ class RealSenseFileDepth:
             if self.pace == "recorded" and t > now:
                 break  # not yet
             self._pending = None
-            if raw is not None:
-                due = (raw, t)
+            if raw is not None:  # every frame due by now, in the recording's order: the newest capture stays
+                self._frames.deliver(raw, t, now)
             if self.pace == "fast":
                 break
-        if due is not None:
-            self._frames.deliver(due[0], due[1], now)
         return self._frames.newest.frame
 
     def warm_up(self) -> None:
