@@ -32,16 +32,22 @@ arming when home is unknown or a goal fails the same checks.
 --mavlink: udpin:HOST:PORT, udpout:HOST:PORT, udp:HOST:PORT (listen), tcp:HOST:PORT, tcpin:HOST:PORT, or a serial
 DEVICE[,BAUD] (e.g. /dev/ttyACM0,921600). Each UDP datagram is parsed on its own, a serial stream resynchronises;
 only the autopilot component of the first autopilot heartbeat is listened to (and, on UDP, its address).
---depth: sim (render --world at the reported pose; --noisy-depth adds the training noise), replay:FLIGHT.mcap, or
-udp:HOST:PORT (a real camera process; datagram format in dprl_flight/fly/depth.py).
+--depth: sim (render --world at the reported pose; --noisy-depth adds the training noise), replay:FLIGHT.mcap,
+udp:HOST:PORT (a real camera process; datagram format in dprl_flight/fly/depth.py), or a camera read directly,
+reprojected into the policy's camera by its intrinsics (refused before arming when its field of view cannot cover
+the policy's): realsense[:SERIAL] (a live Intel RealSense through its SDK; the first one connected without a
+SERIAL), realsense-file:FILE.db3|FILE.bag (a recording made by the RealSense SDK, played back through it), or
+rosbag:PATH[:TOPIC] (a ROS 2 bag's depth image topic). A recording plays at its recorded pace (a gap in it brakes
+like a stalled camera), or one new frame per tick with --set fly.recording_pace=fast; the RealSense SDK's filters
+are the `realsense` group (--set realsense.spatial=true, ...; dprl_flight/config.py RealSenseConfig).
 --live [HOST:]PORT: while it flies, serve the channels the flight log records (depth image, pose, trajectory,
 obstacles, vehicle state, policy ticks, setpoints, MAVLink, events) on a Foxglove WebSocket server. A bare PORT
 binds to loopback (127.0.0.1) only; a HOST (e.g. 0.0.0.0, or [::1]:8765) is an explicit choice to serve that
 network, and the server has no authentication. The server starts before anything connects (a taken port exits 2,
 nothing armed), never makes the flight wait (a slow viewer loses messages, not ticks) and stops with the flight.
 With --log as well, the file and the live view carry the same messages.
---config/--set: the `fly` group of dprl_flight/config.py (rates, timeouts, safety limits, geofence); the flags
-below override it. Every flight log records the resolved group in its metadata.
+--config/--set: the `fly` group of dprl_flight/config.py (rates, timeouts, safety limits, geofence) and the
+`realsense` group (a RealSense camera's stream and SDK filters); the flags below override it. Every flight log records the resolved group in its metadata.
 
 exit status:
 """ + "\n".join(f"  {int(c):2d}  {c.name}" for c in ExitCode) + """
@@ -62,7 +68,8 @@ def build_parser() -> argparse.ArgumentParser:
     goal.add_argument("--mission", action="store_true",
                       help="fly the mission uploaded to the autopilot (e.g. by QGroundControl), waypoint by waypoint")
     p.add_argument("--world", type=Path, help="world file: obstacles for --depth sim and the log, geofence bounds")
-    p.add_argument("--depth", default="sim", help="depth source: sim | replay:FILE.mcap | udp:HOST:PORT (default sim)")
+    p.add_argument("--depth", default="sim", help="depth source: sim | replay:FILE.mcap | udp:HOST:PORT | "
+                   "realsense[:SERIAL] | realsense-file:FILE.db3|FILE.bag | rosbag:PATH[:TOPIC] (default sim)")
     p.add_argument("--noisy-depth", action="store_true", help="with --depth sim: add the training noise (actors "
                    "trained on noisy depth need it: see benchmarks/noise_sensitivity.py)")
     p.add_argument("--log", type=Path, help="write the flight to this MCAP file (Foxglove)")
