@@ -91,6 +91,7 @@ class Stream:
     intrinsics: Any = None
     no_return: float | None = None  # a pixel at (or beyond) this value had no return (a flight log's max_range)
     min_range_m: float | None = None  # the camera's own stated minimum range, when it states one
+    min_range_why: str = ""  # where min_range_m comes from
     note: str | None = None  # what the reader should know about the numbers (shown by inspect and check)
 
     def frames(self, timeout: float, stop=lambda: False) -> Iterator[Frame]:
@@ -126,7 +127,9 @@ class ReplayStream(Stream):
         except (KeyError, ValueError):
             self.no_return = None
         try:
-            self.min_range_m = float(log.metadata.get("dprl_camera", {})["min_range_m"])
+            rec = log.metadata.get("dprl_camera", {})
+            self.min_range_m = float(rec["min_range_m"])
+            self.min_range_why = rec.get("min_range_why") or "as recorded"
         except (KeyError, ValueError):
             self.min_range_m = None
 
@@ -171,32 +174,91 @@ def _log_intrinsics(log, size: tuple[int, int], path: Path):
         raise UsageError(f"{path}: no camera calibration for its {width}x{height} depth frames") from None
 
 
+RECORDING_STEP_S = 0.001  # a recording is played on a manual clock in these steps: its frames at their own stamps
+RECORDING_IDLE_S = 60.0  # a recording that states no end is over after this much of its time without a frame
+
+
+# RealSense stereo baselines by product (Intel's datasheets), where the device has no stereo_baseline option; the
+# D4xx search 126 disparities (no disparity shift), so the nearest depth it measures is fx * B / 126
+REALSENSE_BASELINES_M = (("D405", 0.018), ("D415", 0.055), ("D435", 0.050), ("D455", 0.095), ("D456", 0.095),
+                         ("D457", 0.095))
+REALSENSE_MAX_DISPARITY = 126.0
+
+
+def realsense_min_range(source, intr) -> tuple[float, str] | None:
+    """(metres, how) of a RealSense source's nearest measurable depth, from its device (its stereo_baseline option,
+    else its product's baseline) and the depth stream's focal length; None where neither is known."""
+    pipeline = getattr(source, "pipeline", None)
+    if pipeline is None:
+        return None
+    try:
+        import pyrealsense2 as rs
+
+        dev = pipeline.get_active_profile().get_device()
+        name = dev.get_info(rs.camera_info.name) if dev.supports(rs.camera_info.name) else ""
+        baseline, where = None, ""
+        for sensor in dev.query_sensors():
+            if sensor.supports(rs.option.stereo_baseline):
+                baseline, where = sensor.get_option(rs.option.stereo_baseline) / 1000.0, "its stereo_baseline"
+                break
+    except Exception:  # noqa: BLE001 - the SDK raises its own types; the rule then says what it cannot tell
+        return None
+    if not baseline:
+        for product, b in REALSENSE_BASELINES_M:
+            if product in name:
+                baseline, where = b, f"the {product}'s"
+                break
+    if not baseline:
+        return None
+    value = intr.fx * baseline / REALSENSE_MAX_DISPARITY
+    return value, (f"{name or 'RealSense'}: fx {intr.fx:.1f} px x {where} {baseline * 1000:g} mm baseline / "
+                   f"{REALSENSE_MAX_DISPARITY:g} px disparity search")
+
+
 class PolledStream(Stream):
     """A source of the flight bridge's interface (a camera of dprl_flight.cameras, the UDP receiver), polled for new
-    captures. A recording ends when no new frame comes; a live source when `timeout` passes without one."""
+    captures. A live source ends when `timeout` wall seconds pass without a frame. A recording is played at its
+    recorded pace on a ManualClock advanced RECORDING_STEP_S per poll (no wall time waited), so that each frame's
+    stamp is its recorded capture time; it ends when the source says so (`ended`, `finished`)."""
 
-    def __init__(self, spec: str, source, kind: str, intrinsics):
+    def __init__(self, spec: str, source, kind: str, intrinsics, clock=None):
         self.spec, self.source, self.kind, self.intrinsics = spec, source, kind, intrinsics
+        self.clock = clock  # the ManualClock a recording plays on
         self.stalled: float | None = None  # seconds without a frame that ended a live stream
         for name in ("min_range_m", "min_range"):
             value = getattr(source, name, None)
             if isinstance(value, (int, float)) and math.isfinite(value):
-                self.min_range_m = float(value)
+                self.min_range_m, self.min_range_why = float(value), f"the source's {name}"
                 break
+        else:
+            found = realsense_min_range(source, intrinsics)
+            if found is not None:
+                self.min_range_m, self.min_range_why = found
         max_range = getattr(source, "max_range", None)
         self.no_return = float(max_range) if isinstance(max_range, (int, float)) else None
 
+    def _over(self, idle_s: float) -> bool:
+        for name in ("ended", "finished"):
+            value = getattr(self.source, name, None)
+            if isinstance(value, bool):
+                return value
+        return idle_s > RECORDING_IDLE_S
+
     def frames(self, timeout: float, stop=lambda: False) -> Iterator[Frame]:
         last_t = None
-        idle = 0
         waited_since = time.monotonic()
+        idle_s = 0.0
         while not stop():
+            if self.clock is not None:
+                self.clock.advance(RECORDING_STEP_S)
             frame = self.source.latest(None)
             if frame is None or frame.t == last_t:
                 if self.kind == "recording":
-                    idle += 1
-                    if idle >= 3:
-                        return  # the recording has ended
+                    idle_s += RECORDING_STEP_S
+                    if self._over(idle_s):
+                        if last_t is None:
+                            raise UsageError(f"{self.spec}: no depth frames")
+                        return
                     continue
                 waited = time.monotonic() - waited_since
                 if waited > timeout:
@@ -206,12 +268,12 @@ class PolledStream(Stream):
                     return
                 time.sleep(0.001)
                 continue
-            idle = 0
+            idle_s = 0.0
             waited_since = time.monotonic()
             last_t = frame.t
             raw = getattr(self.source, "last_raw", None)
             depth = np.array(raw if raw is not None else frame.depth_m, dtype=np.float32)
-            arrival = getattr(frame, "t_arrival", None)
+            arrival = getattr(frame, "t_arrival", None) if self.kind == "live" else None
             yield Frame(int(round(frame.t * 1e9)), depth,
                         None if arrival is None else int(round(arrival * 1e9)))
 
@@ -249,9 +311,12 @@ def open_stream(spec: str, cfg=None) -> Stream:
                        f"{cfg.camera.height} px): their intrinsics are taken to be its, not measured")
         return stream
     if is_camera_spec(spec):
+        from dprl_flight.fly.clock import ManualClock
+
         kind = "live" if spec == "realsense" or spec.startswith("realsense:") else "recording"
+        clock = ManualClock() if kind == "recording" else None
         try:
-            source = open_camera(spec, None, pace="fast")
+            source = open_camera(spec, None, clock=clock, pace="recorded")
         except ImportError as exc:
             raise UsageError(f"{spec}: {exc} (pip install pyrealsense2 rosbags, or pip install -e . in this "
                              f"repository; pyrealsense2 needs libusb-1.0: apt install libusb-1.0-0)") from None
@@ -262,7 +327,7 @@ def open_stream(spec: str, cfg=None) -> Stream:
         except (ValueError, OSError, RuntimeError) as exc:
             source.close()
             raise UsageError(f"{spec}: {exc}") from None
-        return PolledStream(spec, source, kind, source.intrinsics)
+        return PolledStream(spec, source, kind, source.intrinsics, clock)
     raise UsageError(f"unknown source {spec!r}: expected {SOURCES}")
 
 
@@ -458,7 +523,8 @@ def _fov_text(intr) -> str:
     return f"left {left:.1f}, right {right:.1f}, up {up:.1f}, down {down:.1f} deg"
 
 
-def check_rules(intr, stats: Stats, cfg, fly, min_range_m: float | None, stalled: float | None) -> list[Verdict]:
+def check_rules(intr, stats: Stats, cfg, fly, min_range_m: float | None, stalled: float | None,
+                min_range_why: str = "") -> list[Verdict]:
     from dprl_flight.cameras.reproject import CameraMismatch, Intrinsics, Reprojector, describe_contract
 
     cam = cfg.camera
@@ -481,7 +547,8 @@ def check_rules(intr, stats: Stats, cfg, fly, min_range_m: float | None, stalled
     if min_range_m is not None:
         ok = min_range_m <= need
         out.append(Verdict("minimum range", "PASS" if ok else "FAIL",
-                           f"the camera measures from {min_range_m:.2f} m (its stated minimum range) "
+                           f"the camera measures from {min_range_m:.2f} m (its minimum range: "
+                           f"{min_range_why or 'as the source states it'}) "
                            f"{'<=' if ok else '>'} {need:.2f} m the policy needs ({why})", values))
     elif stats.nearest_m is not None and stats.nearest_m <= need:
         out.append(Verdict("minimum range", "PASS",
@@ -742,7 +809,7 @@ def cmd_check(args) -> int:
 
     cam = runtime.cfg.camera
     verdicts = check_rules(stream.intrinsics, stats, runtime.cfg, fly, stream.min_range_m,
-                           getattr(stream, "stalled", None))
+                           getattr(stream, "stalled", None), stream.min_range_why)
     stereo = f", stereo minimum range {stereo_min_range(cam):.2f} m" if cam.stereo_baseline > 0 else ""
     print(f"camera  {args.source}: {stream.intrinsics.describe()}, {stats.frames} frames")
     print(f"policy  {runtime.path}: {describe_contract(cam)}, max range {cam.max_range:g} m{stereo}; "
@@ -809,6 +876,7 @@ def cmd_record(args) -> int:
             "max_range_m": repr(max_range)}
         if stream.min_range_m is not None:
             metadata["dprl_camera"]["min_range_m"] = repr(stream.min_range_m)
+            metadata["dprl_camera"]["min_range_why"] = f"recorded from {args.source}: {stream.min_range_why}"
         try:
             writer = FlightLogWriter(args.out, metadata=metadata)
         except OSError as exc:

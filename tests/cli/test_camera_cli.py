@@ -289,6 +289,82 @@ def test_check_rate_and_undecided_minimum_range(tmp_path, d435_policy, capsys):
     assert "minimum range  UNKNOWN nothing nearer than 3.00 m" in out and "bridge 20 Hz" in out
 
 
+# ------------------------------------------------------------------------------------------------ camera recordings
+
+
+def _z16_scene(width: int, height: int, i: int) -> np.ndarray:
+    """_scene in a D435's z16 (1 mm units, 0 = no data)."""
+    return np.rint(_scene(width, height, i) * 1000).astype(np.uint16)
+
+
+@pytest.fixture(scope="module")
+def realsense_files(tmp_path_factory):
+    """RealSense SDK recordings (.db3, tests/cameras/conftest.record: a software device): a D435 stream at 848 x 480
+    (87 x 58 deg as its intrinsics say, 30 fps, 10 frames) and a 60 deg camera at 640 x 480."""
+    pytest.importorskip("pyrealsense2")
+    from tests.cameras.conftest import record
+
+    d = tmp_path_factory.mktemp("realsense")
+    d435 = Intrinsics(848, 480, 424 / math.tan(math.radians(43.5)), 240 / math.tan(math.radians(29.0)), 423.5, 239.5)
+    narrow = Intrinsics.of_contract(CameraConfig(width=640, height=480, hfov_deg=60.0, capture_width=640,
+                                                 capture_height=480))
+    return (record(d / "d435.db3", [(n / 30, _z16_scene(848, 480, n)) for n in range(10)], d435), d435,
+            record(d / "narrow.db3", [(n / 30, _z16_scene(640, 480, n)) for n in range(4)], narrow,
+                   name="Intel RealSense D415 (software)"))
+
+
+def test_check_a_realsense_recording_d435_passes_60_degrees_fails(realsense_files, d435_policy, capsys):
+    d435, _, narrow = realsense_files
+    assert _run(["check", f"realsense-file:{d435}", "--policy", str(d435_policy)]) == EXIT_OK
+    out = capsys.readouterr().out
+    assert "848x480 px, 87.0 x 58.0 deg" in out and "30.0 Hz >= the bridge's 10 Hz" in out
+    rng = next(line for line in out.splitlines() if line.startswith("minimum range"))
+    assert "PASS    the camera measures from 0.18 m" in rng and "the D435's 50 mm baseline" in rng  # 446.8 * 0.05 / 126
+    assert out.splitlines()[-1] == "PASS: the camera satisfies the policy's contract"
+    assert _run(["check", f"realsense-file:{narrow}", "--policy", str(d435_policy)]) == EXIT_FAIL
+    out = capsys.readouterr().out
+    fov = next(line for line in out.splitlines() if line.startswith("field of view"))
+    assert "FAIL" in fov and "640x480 px, 60.0 x 46.8 deg" in fov and "100x80 px, 87.0 x 56.5 deg" in fov
+
+
+def test_record_a_realsense_recording_for_the_policy(realsense_files, d435_policy, tmp_path, capsys):
+    d435, intr, _ = realsense_files
+    out = tmp_path / "rs.mcap"
+    assert _run(["record", f"realsense-file:{d435}", "--out", str(out), "--policy", str(d435_policy)]) == EXIT_OK
+    assert "10 frames at 30.0 Hz" in capsys.readouterr().out
+    log = read_flight_log(out)
+    cam = CAMERA_PRESETS["realsense_d435"]
+    reproject = Reprojector(intr, cam)
+    images = log.depth_images()
+    assert len(images) == 10
+    for i, (_, img) in enumerate(images):
+        want = conventional_depth(reproject(_z16_scene(848, 480, i).astype(np.float32) / 1000), cam.max_range)[0]
+        np.testing.assert_allclose(img, want, rtol=1e-6)
+    assert np.diff([t for t, _ in images]).tolist() == pytest.approx([1e9 / 30] * 9, abs=2)
+    replay = ReplayDepth(out, max_range=cam.max_range)
+    assert sum(replay.latest(None) is not None for _ in range(11)) == 10
+    # the camera's minimum range travels with the log: check passes the recording as it passed the camera
+    assert float(log.metadata["dprl_camera"]["min_range_m"]) == pytest.approx(intr.fx * 0.05 / 126)
+    assert _run(["check", f"replay:{out}", "--policy", str(d435_policy)]) == EXIT_OK
+
+
+def test_inspect_and_record_a_ros_bag(tmp_path, capsys):
+    pytest.importorskip("rosbags")
+    from tests.cameras.rosbag_fixtures import depth_bag
+
+    frames = [_scene(424, 240, i) for i in range(5)]
+    bag = depth_bag(frames, "16UC1").write(tmp_path / "bag")  # 0.1 s apart, the D435's 87 deg at 424 x 240
+    assert _run(["inspect", f"rosbag:{bag}"]) == EXIT_OK
+    text = capsys.readouterr().out
+    assert "424x240 px, 87.0 x 56.5 deg" in text and "10.00 Hz over 5 frames" in text
+    assert "fill rate     75.0 % valid pixels" in text
+    out = tmp_path / "bag.mcap"
+    assert _run(["record", f"rosbag:{bag}", "--out", str(out), "--frames", "4"]) == EXIT_OK
+    images = read_flight_log(out).depth_images()
+    assert len(images) == 4
+    np.testing.assert_allclose(images[3][1], conventional_depth(frames[3], 50.0)[0], atol=5e-4)  # millimetres
+
+
 # ------------------------------------------------------------------------------------------------ bad input
 
 
