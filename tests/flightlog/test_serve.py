@@ -195,11 +195,14 @@ def test_the_viewers_timeline_pauses_seeks_and_speeds_up_the_playback(flight):
         assert 0 < paused_at < len(rec.messages) / 2
         time.sleep(0.4)
         assert replay.messages_sent == paused_at  # paused: nothing more
+        t_play = time.monotonic()
         replay._on_control(types.SimpleNamespace(playback_command=PlaybackCommand.Play, playback_speed=1.0,
                                                  seek_time=None, request_id="play"))
         time.sleep(0.25)
-        resumed = replay.messages_sent - paused_at
-        assert 0 < resumed <= 4 * 5, resumed  # 0.25 s of 5-message ticks at 10 Hz: no catching up on the pause
+        resumed, played = replay.messages_sent - paused_at, time.monotonic() - t_play
+        # 5-message ticks at 10 Hz over what was played (a loaded machine oversleeps): no catching up on the 0.6 s
+        # pause, which would send 30 more at once
+        assert 0 < resumed <= 5 * (played * 10 + 2), (resumed, played)
         replay._on_control(types.SimpleNamespace(playback_command=PlaybackCommand.Pause, playback_speed=1.0,
                                                  seek_time=None, request_id="pause"))
         time.sleep(0.2)
