@@ -619,12 +619,13 @@ class RealSenseConfig:
     """Live depth stream height, pixels."""
     fps: int = 30
     """Live depth stream rate, frames per second."""
-    threshold: bool = True
-    """The threshold filter: depth outside [threshold_min, threshold_max] becomes no data (z16 0)."""
+    threshold: bool = False
+    """The threshold filter: depth outside [threshold_min, threshold_max] becomes no data (z16 0), read as far."""
     threshold_min: float = 0.1
-    """Metres; nearer is no data (below a D435's ~0.18 m minimum range a reading is a mismatch, not a surface)."""
+    """Metres; nearer is no data."""
     threshold_max: float = 16.0
-    """Metres; further is no data (the policy reads both as far: beyond its camera.max_range everything is)."""
+    """Metres, at most 16 (the SDK's limit); further is no data. Refused when below the policy's camera.max_range
+    (the paper camera's is 50 m): obstacles the policy was trained to see would vanish."""
     decimation: bool = False
     """The decimation filter (median of magnitude x magnitude blocks; the intrinsics scale with it)."""
     decimation_magnitude: int = 2
@@ -934,7 +935,8 @@ def _check_realsense(r: RealSenseConfig) -> None:
     need(r.height > 0, "height", "must be positive")
     need(r.fps > 0, "fps", "must be positive")
     need(r.threshold_min >= 0, "threshold_min", "must be >= 0")
-    need(r.threshold_max > r.threshold_min, "threshold_max", "must be above threshold_min")
+    need(r.threshold_min < r.threshold_max <= 16, "threshold_max", "must be above threshold_min and at most 16 "
+         "(metres, the SDK's threshold filter's range)")
     need(2 <= r.decimation_magnitude <= 8, "decimation_magnitude", "must be in 2-8")
     need(0.25 <= r.spatial_alpha <= 1, "spatial_alpha", "must be in [0.25, 1]")
     need(1 <= r.spatial_delta <= 50, "spatial_delta", "must be in 1-50")

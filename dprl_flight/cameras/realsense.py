@@ -149,6 +149,10 @@ class _Frames:
         self.config = config or RealSenseConfig()
         self.clock = clock or SystemClock()
         self.max_range = cam.max_range if cam is not None else CameraConfig.max_range
+        c = self.config
+        if cam is not None and c.threshold and c.threshold_max < cam.max_range:
+            raise CameraMismatch(f"realsense.threshold_max = {c.threshold_max:g} m is below the policy's camera range "
+                                 f"({cam.max_range:g} m): what it saw beyond would read as no data, far")
         # the refusal before arming: the raw stream's field of view against the contract's (a decimation keeps it)
         self._reprojectors = {(intrinsics.width, intrinsics.height): Reprojector(intrinsics, cam)} if cam else {}
         self.filters = DepthFilters(self.config)

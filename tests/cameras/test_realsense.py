@@ -274,3 +274,23 @@ def test_a_file_that_is_not_a_recording_is_a_clear_error(tmp_path):
         make_depth_source(f"realsense-file:{bad}", Config(camera=CONTRACT), None)
     with pytest.raises(ValueError, match="no such file"):
         make_depth_source(f"realsense-file:{tmp_path / 'none.db3'}", Config(camera=CONTRACT), None)
+
+
+def test_a_far_threshold_inside_the_policys_range_is_refused(d435_recording):
+    path, _, _ = d435_recording
+    with pytest.raises(CameraMismatch, match=r"threshold_max = 8 m is below the policy's camera range \(10 m\)"):
+        RealSenseFileDepth(path, CONTRACT, config=RealSenseConfig(threshold=True, threshold_max=8.0))
+    src = RealSenseFileDepth(path, CONTRACT, pace="fast", config=RealSenseConfig(threshold=True, threshold_min=3.8))
+    try:
+        frame = src.latest(None)
+        assert frame.no_data_pixels > src_no_threshold_no_data(path)  # the ground nearer than 3.8 m: no data
+    finally:
+        src.close()
+
+
+def src_no_threshold_no_data(path) -> int:
+    src = RealSenseFileDepth(path, CONTRACT, pace="fast")
+    try:
+        return src.latest(None).no_data_pixels
+    finally:
+        src.close()
