@@ -281,6 +281,14 @@ class PolledStream(Stream):
         self.source.close()
 
 
+def _about(spec: str, exc: BaseException) -> str:
+    """A source's error, naming the source once (dprl-fly's sources word theirs as `--depth SPEC: ...`)."""
+    text = str(exc)
+    if text.startswith("--depth "):
+        text = text[len("--depth "):]
+    return text if spec in text else f"{spec}: {text}"
+
+
 def open_stream(spec: str, cfg=None) -> Stream:
     """The Stream a SOURCE names; UsageError (one line) for one that cannot be opened. `cfg`: the policy's Config
     (the UDP datagrams' image size; default: the default config's camera)."""
@@ -305,7 +313,7 @@ def open_stream(spec: str, cfg=None) -> Stream:
         try:
             source = make_depth_source(spec, cfg, None)
         except (ValueError, OSError) as exc:
-            raise UsageError(str(exc)) from None
+            raise UsageError(_about(spec, exc)) from None
         stream = PolledStream(spec, source, "live", Intrinsics.of_contract(cfg.camera))
         stream.note = (f"UDP frames come already resized to the policy's camera ({cfg.camera.width}x"
                        f"{cfg.camera.height} px): their intrinsics are taken to be its, not measured")
@@ -321,12 +329,12 @@ def open_stream(spec: str, cfg=None) -> Stream:
             raise UsageError(f"{spec}: {exc} (pip install pyrealsense2 rosbags, or pip install -e . in this "
                              f"repository; pyrealsense2 needs libusb-1.0: apt install libusb-1.0-0)") from None
         except (CameraMismatch, ValueError, OSError, RuntimeError) as exc:
-            raise UsageError(f"{spec}: {exc}") from None
+            raise UsageError(_about(spec, exc)) from None
         try:
             source.warm_up()
         except (ValueError, OSError, RuntimeError) as exc:
             source.close()
-            raise UsageError(f"{spec}: {exc}") from None
+            raise UsageError(_about(spec, exc)) from None
         return PolledStream(spec, source, kind, source.intrinsics, clock)
     raise UsageError(f"unknown source {spec!r}: expected {SOURCES}")
 

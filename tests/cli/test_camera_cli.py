@@ -101,6 +101,88 @@ def test_list_without_a_device_says_so_and_exits_0(capsys, tmp_path):
     assert json.loads(out.read_text()) == {"devices": []}
 
 
+class _FakeRs:
+    """The part of pyrealsense2 that `list` uses: one D435 with two depth profiles (and a colour one)."""
+
+    class camera_info:  # noqa: N801 - the SDK's names
+        name, serial_number, firmware_version, usb_type_descriptor, product_line = range(5)
+
+    class stream:  # noqa: N801
+        depth, color = "depth", "color"
+
+    class _Intr:
+        def __init__(self, w, h, f):
+            self.width, self.height, self.fx, self.fy, self.ppx, self.ppy = w, h, f, f, (w - 1) / 2, (h - 1) / 2
+
+    class _Profile:
+        def __init__(self, kind, w, h, fps, f):
+            self.kind, self.w, self.h, self.rate, self.f = kind, w, h, fps, f
+
+        def stream_type(self):
+            return self.kind
+
+        def format(self):
+            return "format.z16"
+
+        def fps(self):
+            return self.rate
+
+        def as_video_stream_profile(self):
+            return self
+
+        def width(self):
+            return self.w
+
+        def height(self):
+            return self.h
+
+        def get_intrinsics(self):
+            return _FakeRs._Intr(self.w, self.h, self.f)
+
+    class _Sensor:
+        def get_stream_profiles(self):
+            p = _FakeRs._Profile
+            return [p("depth", 848, 480, 30, 424 / math.tan(math.radians(43.5))),
+                    p("depth", 848, 480, 90, 424 / math.tan(math.radians(43.5))),
+                    p("depth", 640, 480, 30, 320 / math.tan(math.radians(43.5))),
+                    p("color", 1920, 1080, 30, 1400.0)]
+
+    class _Device:
+        INFO = {0: "Intel RealSense D435", 1: "123456789012", 2: "5.16.0.1", 3: "3.2", 4: "D400"}
+
+        def supports(self, key):
+            return key in self.INFO
+
+        def get_info(self, key):
+            return self.INFO[key]
+
+        def query_sensors(self):
+            return [_FakeRs._Sensor()]
+
+    class context:  # noqa: N801
+        def query_devices(self):
+            return [_FakeRs._Device()]
+
+
+def test_list_a_connected_camera(monkeypatch, capsys, tmp_path):
+    monkeypatch.setitem(sys.modules, "pyrealsense2", _FakeRs)
+    out = tmp_path / "devices.json"
+    assert _run(["list", "--json", str(out)]) == EXIT_OK
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0] == ("Intel RealSense D435  serial 123456789012  firmware 5.16.0.1  USB 3.2  "
+                        "(--depth realsense:123456789012)")
+    assert lines[1] == "  depth 848x480 z16 at 90, 30 Hz, 87.0 x 56.5 deg"  # square pixels
+    assert lines[2].startswith("  depth 640x480 z16 at 30 Hz") and len(lines) == 3  # no colour stream
+    dev = json.loads(out.read_text())["devices"][0]
+    assert dev["serial"] == "123456789012" and [s["width"] for s in dev["depth_streams"]] == [848, 640]
+
+
+def test_list_without_the_sdk_says_what_to_install(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # import fails
+    assert _run(["list"]) == EXIT_USAGE
+    assert "pip install pyrealsense2" in _one_error_line(capsys)
+
+
 # ------------------------------------------------------------------------------------------------ inspect
 
 
