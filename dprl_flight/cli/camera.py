@@ -102,6 +102,9 @@ class Stream:
         pass
 
 
+RELOGGED_NS = 1_000_000  # the same pixels within this of the last frame's capture stamp: the same capture
+
+
 class ReplayStream(Stream):
     """/camera/depth of a flight log (dprl-fly --log, dprl-camera record), by each message's capture stamp."""
 
@@ -115,6 +118,7 @@ class ReplayStream(Stream):
             raise UsageError(f"{self.path}: no such file") from None
         except FlightLogError as exc:
             raise UsageError(str(exc)) from None
+        self.skipped: dict[str, int] = {}  # reason -> frames not counted as captures
         self.messages = log.messages("/camera/depth")
         if not self.messages:
             raise UsageError(f"{self.path}: no /camera/depth frames (not a flight log with a depth camera)")
@@ -136,11 +140,31 @@ class ReplayStream(Stream):
     def frames(self, timeout: float, stop=lambda: False) -> Iterator[Frame]:
         from dprl_flight.fly.depth import _recorded_metres
 
+        last = None  # (stamp, pixels) of the last frame yielded
         for t_log, msg in self.messages:
             depth = _recorded_metres(msg)
             if depth is None:
-                continue  # not depth (the replay source refuses it the same way)
-            yield Frame(int(msg.get("timestamp") or t_log), depth)
+                self.skipped["not depth"] = self.skipped.get("not depth", 0) + 1  # (as the replay source refuses it)
+                continue
+            stamp = int(msg.get("timestamp") or t_log)
+            if last is not None:
+                if stamp <= last[0] + RELOGGED_NS and np.array_equal(depth, last[1], equal_nan=True):
+                    # the bridge logs its held frame at every tick, each time stamped with its capture instant
+                    self.skipped["logged again"] = self.skipped.get("logged again", 0) + 1
+                    continue
+                if stamp < last[0]:
+                    self.skipped["out of order"] = self.skipped.get("out of order", 0) + 1
+                    continue
+            last = (stamp, depth)
+            yield Frame(stamp, depth)
+
+    @property
+    def note(self) -> str | None:
+        if not self.skipped:
+            return None
+        return "frames left out: " + ", ".join(f"{k} {v}" for k, v in sorted(self.skipped.items())) + (
+            " (a frame the bridge logged again at a later tick, with the same capture stamp, is one capture)"
+            if "logged again" in self.skipped else "")
 
 
 def _log_intrinsics(log, size: tuple[int, int], path: Path):

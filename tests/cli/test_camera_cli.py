@@ -207,6 +207,25 @@ def test_inspect_reports_the_known_intrinsics_rate_and_fill(d435_log, tmp_path, 
     assert not r["policy_camera"]["covered"]  # the default paper camera (120 deg) is wider than a D435
 
 
+def test_inspect_a_flight_log_counts_each_capture_once(tmp_path, capsys):
+    """dprl-fly logs its held frame at every 10 Hz tick with the frame's capture instant: a 5 Hz camera's frames
+    each come twice (the second a tick later, the same stamp to within rounding); a frame stamped before the last
+    one is left out as the replay source leaves it out."""
+    path = tmp_path / "flight.mcap"
+    with FlightLogWriter(path) as w:
+        w.camera(T0_NS, _camera(100, 80, 87.0, 56.5, 10.0))
+        for k in range(6):
+            capture = T0_NS + k * 200_000_000
+            frame = conventional_depth(_scene(100, 80, k), 10.0)[0]
+            w.depth(capture + 10_000_000, frame, capture_ns=capture)
+            w.depth(capture + 110_000_000, frame, capture_ns=capture + 1_000)  # the next tick: the same frame
+        w.depth(T0_NS + 1_300_000_000, conventional_depth(_scene(100, 80, 9), 10.0)[0], capture_ns=T0_NS)
+    assert _run(["inspect", f"replay:{path}"]) == EXIT_OK
+    text = capsys.readouterr().out
+    assert "5.00 Hz over 6 frames" in text
+    assert "frames left out: logged again 6, out of order 1" in text
+
+
 def test_inspect_png_shows_the_raw_frame_beside_the_policy_view(d435_log, d435_policy, tmp_path, capsys):
     png = tmp_path / "view.png"
     assert _run(["inspect", str(d435_log), "--frames", "3", "--policy", str(d435_policy), "--png", str(png)]) == 0
