@@ -21,11 +21,16 @@ STEREO_ON_PAPER_CAMERA = ["camera.stereo_baseline=0.075", "camera.disparity_sigm
 # the dynamics ranges hold the F450 (scale 1) and ArduCopter GUIDED's closed loop as measured on its SITL (time
 # constants 2.25-2.5x, dead time 3x, horizontal acceleration 0.58x, climb 0.31x: docs/results/deployment/
 # light_fit_to_autopilots.json)
-_REAL = ["dynamics.attitude_model=true", "camera.mount=body", "dynamics.time_constant_scale=[0.7, 2.6]",
-         "dynamics.acceleration_scale=[0.5, 1.2]", "dynamics.thrust_margin_scale=[0.3, 1.1]",
-         "dynamics.latency_range=[0.0, 0.1]", "camera.mount_pitch_range_deg=[-5.0, 5.0]",
-         "noise.level_range=[0.5, 2.0]", "noise.blur_kernels=[1, 3, 5]", "noise.stereo_fraction=0.5",
-         *STEREO_ON_PAPER_CAMERA]
+_REAL_VEHICLE = ["dynamics.attitude_model=true", "camera.mount=body", "dynamics.time_constant_scale=[0.7, 2.6]",
+                 "dynamics.acceleration_scale=[0.5, 1.2]", "dynamics.thrust_margin_scale=[0.3, 1.1]",
+                 "dynamics.latency_range=[0.0, 0.1]", "camera.mount_pitch_range_deg=[-5.0, 5.0]",
+                 "noise.level_range=[0.5, 2.0]", "noise.blur_kernels=[1, 3, 5]", "noise.stereo_fraction=0.5"]
+_REAL = [*_REAL_VEHICLE, *STEREO_ON_PAPER_CAMERA]
+# the RealSense D435 preset's own geometry and stereo model (87 x 58 deg, 10 m, 50 mm baseline at its 848 px capture)
+# at 64 x 36 px (its 16:9, ~ the `fast` camera's pixel count); trained on the paper forests and the structure
+# generators' worlds (docs/worlds.md)
+_D435 = ["camera=realsense_d435", "camera.width=64", "camera.height=36"]
+_RICH_WORLDS = ['train.world_variants=["paper", "forest", "paper", "mixed", "paper", "forest", "paper", "mixed"]']
 
 PRESETS: dict[str, tuple[str, list[str]]] = {
     "dprl": ("the paper's DPRL: privileged critic (own CNN on clean depth + clean state), 3 envs",
@@ -77,6 +82,11 @@ PRESETS: dict[str, tuple[str, list[str]]] = {
                   "pitch (-5 to +5 deg), the depth noise (level 0.5-2x, blur 1/3/5 px) and the sensor model (half "
                   "of the episodes a stereo camera: OAK-D Pro W parameters on the paper camera's geometry)",
                   ["train.privileged=compact", *_FAST, *_VIEW_PENALTY, *_REAL]),
+    "d435-body": ("`fast-real` for an Intel RealSense D435 fixed to the body (models/d435-body.onnx): the camera "
+                  "preset's 87 x 58 deg field of view at 64 x 36 px, its 10 m range and its stereo error model in half "
+                  "of the episodes, the mount pitch (-5 to +5 deg), the depth noise and the dynamics randomisation of "
+                  "fast-real; half of the envs paper forests, a quarter each the forest and mixed generators",
+                  ["train.privileged=compact", *_FAST, *_VIEW_PENALTY, *_D435, *_REAL_VEHICLE, *_RICH_WORLDS]),
     "fast-teacher": ("`fast` with the map-building planner as a teacher (issue 33): 40 demonstration episodes flown "
                      "before learning (a few minutes), half of every batch drawn from them (RLPD's symmetric "
                      "sampling); on the tiny task this learned on 32 of 32 seeds and kept it (docs/results.md)",
