@@ -1035,6 +1035,7 @@ def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] 
     for text in base_overrides:
         keys, value = parse_override(text)
         _merge(data, keys, value)
+        data = _expand_presets(data)  # `camera = "realsense_d435"` then `camera.width = 64`, as with --set
     if path is not None:
         path = Path(path)
         file_data = _read_mapping(path)

@@ -411,6 +411,14 @@ def test_camera_preset_then_field_override(tmp_path):
     assert cfg.camera.max_range == 8.0
 
 
+def test_a_preset_picks_a_camera_by_name_then_sets_its_fields():
+    from dprl_flight.learn.presets import preset_overrides
+
+    cfg = load_config(base_overrides=preset_overrides("d435-body"), overrides=["camera.max_range=8.0"])
+    assert (cfg.camera.hfov_deg, cfg.camera.width, cfg.camera.height) == (87.0, 64, 36)
+    assert cfg.camera.mount == "body" and cfg.camera.stereo_baseline == 0.05 and cfg.camera.max_range == 8.0
+
+
 @pytest.mark.parametrize("override, key", [("noise.level_range=[2.0, 1.0]", r"noise\.level_range"),
                                            ("noise.level_range=[-0.5, 1.0]", r"noise\.level_range"),
                                            ("noise.blur_kernels=[1, 4]", r"noise\.blur_kernels"),
