@@ -609,9 +609,16 @@ class FlyConfig:
 class RealSenseConfig:
     """An Intel RealSense camera as dprl-fly's depth source (`--depth realsense[:SERIAL]`, `realsense-file:`): the
     live stream's mode and the SDK's post-processing filters, run in the order Intel recommends (threshold,
-    decimation, depth to disparity, spatial, temporal, disparity to depth, hole filling). The defaults keep the
-    depth closest to the policy's training sensor model (noise.model = "stereo"): measured by
-    benchmarks/realsense_filters.py, docs/results/cameras/realsense_filters.json."""
+    decimation, depth to disparity, spatial, temporal, disparity to depth, hole filling). Every filter is off by
+    default: the raw z16, sampled nearest into the contract camera, is what the policy's training sensor model
+    (noise.model = "stereo") imitates, and no filter brought it closer (benchmarks/realsense_filters.py,
+    docs/results/cameras/realsense_filters.json: a D435 through the stereo model, flying at 3 m/s). Unfiltered,
+    fill 0.976 and mean input error 2.9 uint8 steps against the model's own 0.963 and 3.6; spatial smoothing
+    changes nothing the 100 x 80 contract sees (1.50 against 1.53 steps on filled pixels) for ~11 ms more a frame
+    on 2 cores; temporal smoothing lags a moving camera (25x the phantom near surfaces, error 4.6); hole filling
+    "farthest" paints the no-return sky with the ground (22 % phantom pixels), "nearest" fills the model's holes
+    (error 1.9) but the policy was trained to read holes as far; decimation 2 lowers the error (2.0) with 12x the
+    phantom pixels at silhouettes. Each stays selectable."""
 
     width: int = 848
     """Live depth stream width, pixels (848 x 480 is the D4xx depth's native, most accurate mode)."""
