@@ -639,7 +639,7 @@ def _write_json(path: Path | None, data: dict) -> None:
         return
     text = json.dumps(data, indent=1, default=float) + "\n"
     if str(path) == "-":
-        sys.stdout.write(text)
+        (_JSON_STDOUT[0] or sys.stdout).write(text)
         return
     try:
         path.write_text(text)
@@ -1018,13 +1018,24 @@ def build_parser() -> argparse.ArgumentParser:
 COMMANDS = {"list": cmd_list, "inspect": cmd_inspect, "record": cmd_record, "check": cmd_check}
 
 
+_JSON_STDOUT: list = [None]  # with --json -: the real stdout, the text going to stderr meanwhile
+
+
 def main(argv=None) -> int:
+    import contextlib
+
     args = build_parser().parse_args(argv)
     try:
+        if str(getattr(args, "json_out", None)) == "-":  # stdout is the JSON alone; the text report on stderr
+            _JSON_STDOUT[0] = sys.stdout
+            with contextlib.redirect_stdout(sys.stderr):
+                return COMMANDS[args.command](args)
         return COMMANDS[args.command](args)
     except UsageError as exc:
         print(f"{PROG}: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_USAGE
+    finally:
+        _JSON_STDOUT[0] = None
 
 
 if __name__ == "__main__":

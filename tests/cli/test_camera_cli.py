@@ -365,6 +365,15 @@ def test_check_passes_a_d435_recording_for_the_d435_policy(d435_log, d435_policy
     assert rng["nearest_valid_m"] == pytest.approx(0.4) and rng["needed_m"] == pytest.approx(0.676, abs=1e-3)
 
 
+def test_check_json_on_stdout_alone(d435_log, d435_policy, capsys):
+    assert _run(["check", str(d435_log), "--policy", str(d435_policy), "--json", "-"]) == EXIT_OK
+    captured = capsys.readouterr()
+    r = json.loads(captured.out)  # the JSON alone; the verdict lines went to stderr
+    assert r["verdict"] == "PASS" and [v["rule"] for v in r["rules"]] == ["field of view", "minimum range",
+                                                                           "resolution", "rate"]
+    assert "PASS: the camera satisfies the policy's contract" in captured.err
+
+
 def test_check_fails_a_60_degree_camera_naming_both(narrow_log, d435_policy, capsys):
     assert _run(["check", f"replay:{narrow_log}", "--policy", str(d435_policy)]) == EXIT_FAIL
     out = capsys.readouterr().out
