@@ -135,8 +135,8 @@ def main() -> None:
                 src.close()
             ms = (time.perf_counter() - t0) * 1000 / FRAMES
             out["settings"][name] = {**figures(delivered[WARM:], truth[WARM:]), "ms": round(ms, 2)}
-    out["defaults"] = {k: v for k, v in to_dict(RealSenseConfig()).items() if k in ("threshold", "decimation", "spatial",
-                                                                                    "temporal", "hole_filling")}
+    filters = ("threshold", "decimation", "spatial", "temporal", "hole_filling")
+    out["defaults"] = {k: v for k, v in to_dict(RealSenseConfig()).items() if k in filters}
     out["seconds"] = round(time.monotonic() - t_start, 1)
     json.dump(out, sys.stdout, indent=1)
     print()

@@ -174,8 +174,9 @@ class _Frames:
         if self.cam is not None:
             key = (raw_m.shape[1], raw_m.shape[0])
             rep = self._reprojectors.get(key)
-            if rep is None:
-                raise CameraMismatch(f"a {key[0]}x{key[1]} px depth frame that no intrinsics describe")
+            if rep is None:  # (learn_profile refused its intrinsics): never an exception in the bridge's tick
+                count_reject(self.rejected, "no reprojection")
+                return
             depth = rep(raw_m)
         else:
             depth = raw_m
@@ -197,7 +198,11 @@ class _Frames:
         """The filters, then metres; None for a frame refused (counted)."""
         self.frames += 1
         processed = self.filters.process(frame)
-        self.learn_profile(processed)
+        try:
+            self.learn_profile(processed)
+        except CameraMismatch:  # a filtered stream the contract cannot be reprojected from: its frames are refused
+            count_reject(self.rejected, "no reprojection")
+            return None
         return self.metres(processed)
 
     def stats_line(self) -> str:

@@ -334,5 +334,5 @@ def _open_camera(spec: str, cfg: Config, clock, pace: str, realsense):
     except ValueError as exc:  # CameraMismatch included: the message names the camera and the policy's
         msg = " ".join(str(exc).split())
         raise ValueError(msg if msg.startswith("--depth") else f"--depth {spec}: {msg}") from None
-    except (RuntimeError, OSError, ImportError) as exc:  # pyrealsense2 raises RuntimeError (its error types derive from it)
+    except (RuntimeError, OSError, ImportError) as exc:  # pyrealsense2's errors are RuntimeErrors
         raise ValueError(f"--depth {spec}: {' '.join(str(exc).split()) or type(exc).__name__}") from None

@@ -14,7 +14,7 @@ import pytest
 
 from dprl_flight.cameras.realsense import DeviceClockMap, RealSenseDepth, RealSenseFileDepth
 from dprl_flight.cameras.reproject import CameraMismatch, Intrinsics
-from dprl_flight.config import CAMERA_PRESETS, Config, RealSenseConfig
+from dprl_flight.config import Config, RealSenseConfig
 from dprl_flight.fly.clock import ManualClock
 from dprl_flight.fly.depth import OUT_OF_ORDER, make_depth_source
 from dprl_flight.fly.safety import SafetyLayer, SafetyLimits, Verdict
