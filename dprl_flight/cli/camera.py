@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import threading
 import time
@@ -671,12 +670,15 @@ def cmd_list(args) -> int:
               f"(--depth realsense:{d['serial']})")
         for s in d["depth_streams"]:
             fov = f", {s['hfov_deg']:.1f} x {s['vfov_deg']:.1f} deg" if s.get("hfov_deg") else ""
-            print(f"  depth {s['width']}x{s['height']} {s['format']} at {', '.join(f'{r:g}' for r in s['fps'])} Hz{fov}")
+            rates = ", ".join(f"{r:g}" for r in s["fps"])
+            print(f"  depth {s['width']}x{s['height']} {s['format']} at {rates} Hz{fov}")
     _write_json(args.json_out, {"devices": devices})
     return EXIT_OK
 
 
 def _device_info(rs, dev) -> dict:
+    from dprl_flight.cameras.reproject import CameraMismatch, Intrinsics
+
     def info(key):
         try:
             return dev.get_info(key) if dev.supports(key) else ""
@@ -696,9 +698,9 @@ def _device_info(rs, dev) -> dict:
             if "hfov_deg" not in s:
                 try:
                     i = v.get_intrinsics()
-                    s["hfov_deg"] = math.degrees(math.atan((i.ppx + 0.5) / i.fx) + math.atan((i.width - 0.5 - i.ppx) / i.fx))
-                    s["vfov_deg"] = math.degrees(math.atan((i.ppy + 0.5) / i.fy) + math.atan((i.height - 0.5 - i.ppy) / i.fy))
-                except RuntimeError:
+                    intr = Intrinsics(i.width, i.height, float(i.fx), float(i.fy), float(i.ppx), float(i.ppy))
+                    s["hfov_deg"], s["vfov_deg"] = intr.hfov_deg, intr.vfov_deg
+                except (RuntimeError, CameraMismatch):
                     pass
     for s in streams.values():
         s["fps"].sort(reverse=True)
@@ -973,7 +975,8 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("list", help="connected RealSense devices: serial, firmware, USB, depth streams",
                        description="Connected RealSense devices (pyrealsense2): name, serial, firmware, USB type and "
                                    "their depth stream profiles. Exit 0, also when none is connected.")
-    q.add_argument("--json", dest="json_out", type=Path, metavar="OUT.json", help="also write them as JSON (- : stdout)")
+    q.add_argument("--json", dest="json_out", type=Path, metavar="OUT.json",
+                   help="also write them as JSON (- : stdout)")
 
     q = sub.add_parser("inspect", help="intrinsics, field of view, rate and jitter, fill rate, range histogram",
                        description="What a depth source delivers: its intrinsics and field of view, frame rate and "
