@@ -124,7 +124,8 @@ def main(argv=None) -> int:
         return int(code)
 
     try:
-        fly = load_config(args.config, _overrides(args), cls=FlightConfig).fly
+        flight = load_config(args.config, _overrides(args), cls=FlightConfig)
+        fly = flight.fly
     except ConfigError as exc:
         return fail(ExitCode.USAGE, str(exc))
     try:
@@ -152,7 +153,8 @@ def main(argv=None) -> int:
         return fail(ExitCode.USAGE, f"{args.policy}: {exc}")
     try:
         depth = make_depth_source(args.depth, runtime.cfg, world, noisy=args.noisy_depth,
-                                  future_tolerance=fly.depth_future_tolerance)
+                                  future_tolerance=fly.depth_future_tolerance, pace=fly.recording_pace,
+                                  realsense=flight.realsense)
     except (ValueError, OSError) as exc:
         return fail(ExitCode.USAGE, str(exc))
     opts = FlyOptions(mavlink=args.mavlink, policy=args.policy, goal_enu=goal_enu, world=world, fly=fly,
@@ -171,7 +173,8 @@ def main(argv=None) -> int:
     log = None
     try:
         if args.log or live is not None:  # without --log: a live-only writer (no file)
-            log = FlightLogWriter(args.log, metadata=policy_metadata(args.policy, runtime.contract, fly), live=live)
+            log = FlightLogWriter(args.log, metadata=policy_metadata(args.policy, runtime.contract, fly,
+                                                                     realsense=flight.realsense), live=live)
             if world is not None:  # at the flight's start: a log time of 0 made Foxglove's timeline span 57 years
                 log.obstacles(time.time_ns(), world, goal=goal_enu, goal_radius=opts.accept_radius)
         bridge = Bridge(opts, runtime, depth, log)

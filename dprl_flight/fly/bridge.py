@@ -789,10 +789,15 @@ def _setpoint_log(fields: dict) -> dict:
     return {k: fields[k] for k in ("coordinate_frame", "type_mask", "vx", "vy", "vz", "yaw_rate")}
 
 
-def policy_metadata(path: Path, contract: dict, fly: FlyConfig | None = None) -> dict[str, dict[str, str]]:
-    """MCAP metadata records: the policy (file hash, contract), its config, the flight config, the software version."""
+def policy_metadata(path: Path, contract: dict, fly: FlyConfig | None = None,
+                    realsense=None) -> dict[str, dict[str, str]]:
+    """MCAP metadata records: the policy (file hash, contract), its config, the flight config (and the RealSense
+    group, its SDK filters, when given), the software version."""
     digest = hashlib.sha256(Path(path).read_bytes()).hexdigest()
-    return {"policy": {"path": str(path), "sha256": digest, "contract": json.dumps(contract)},
+    meta = {"policy": {"path": str(path), "sha256": digest, "contract": json.dumps(contract)},
             "config": {"config": json.dumps(contract.get("config", {}))},
             "fly": {"config": json.dumps(to_dict(fly if fly is not None else FlyConfig()))},
             "software": {"dprl_flight": __version__}}
+    if realsense is not None:
+        meta["realsense"] = {"config": json.dumps(to_dict(realsense))}
+    return meta

@@ -177,6 +177,29 @@ def test_dprl_fly_refuses_a_too_narrow_camera_before_connecting(tmp_path):
     assert "does not cover the policy's field of view" in r.stderr and "60.0 x" in r.stderr, r.stderr
 
 
+def test_dprl_fly_hands_the_realsense_group_and_the_pace_to_the_camera_and_the_log(tmp_path):
+    """--set realsense.* and fly.recording_pace reach the source and the flight log's metadata (an autopilot that
+    never answers: the flight ends in set-up, exit 8, with its log written)."""
+    import json
+
+    from dprl_flight.flightlog.reader import read_flight_log
+
+    wide = dataclasses.replace(D435_SENSOR, hfov_deg=140.0)  # 140 x 115 deg: covers the paper camera
+    path = record(tmp_path / "wide.db3", [(0.0, render_z16((0.0, 0.0, 2.0, 0.0), sensor=wide))],
+                  Intrinsics.of_contract(wide))
+    log = tmp_path / "f.mcap"
+    r = subprocess.run([sys.executable, "-m", "dprl_flight.cli.fly", "--mavlink", "udpin:127.0.0.1:9",
+                        "--policy", "pretrained", "--goal", "10", "0", "5", "--depth", f"realsense-file:{path}",
+                        "--log", str(log), "--set", "fly.setup_timeout=1", "--set", "fly.recording_pace=fast",
+                        "--set", "realsense.spatial=true", "--set", "realsense.spatial_alpha=0.3"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 8 and "Traceback" not in r.stderr, r.stdout + r.stderr
+    meta = read_flight_log(log).metadata
+    realsense = json.loads(meta["realsense"]["config"])
+    assert realsense["spatial"] is True and realsense["spatial_alpha"] == 0.3
+    assert json.loads(meta["fly"]["config"])["recording_pace"] == "fast"
+
+
 def test_a_live_camera_that_is_not_connected_is_a_clear_error():
     with pytest.raises(ValueError, match="no RealSense camera is connected|no RealSense camera with serial 0123"):
         RealSenseDepth("0123456789", CONTRACT)
