@@ -14,7 +14,8 @@ import pytest
 TESTS = Path(__file__).resolve().parent
 # folders, files or file::test names under tests/
 WALL_CLOCK = ("fly/", "sitl/", "flightlog/test_live.py", "flightlog/test_serve.py", "flightlog/test_foxglove_compat.py",
-              "eval/test_eval_live.py", "learn/test_ray_cluster.py", "learn/test_collectors.py::test_ray_collector")
+              "eval/test_eval_live.py", "eval/test_firmware_eval.py", "learn/test_ray_cluster.py",
+              "learn/test_collectors.py::test_ray_collector")
 
 
 def _wall_clock(item: pytest.Item) -> bool:

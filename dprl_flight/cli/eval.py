@@ -7,6 +7,8 @@
     dprl-eval logs DIR [--out OUT]          the same metrics over a folder of flight logs (real, SITL, evaluation)
     dprl-eval POLICY --worlds ... --out DIR --live [HOST:]PORT [--live-episode [W:]K] [--live-rate R]
     dprl-eval POLICY --worlds ... --out DIR --through bridge [--autopilot ardupilot|px4] [--jobs N]
+    dprl-eval POLICY --worlds FILE.json --out DIR --through ardupilot|px4 [--firmware PATH] [--goals N]
+              [--radius R] [--jobs N] [--max-time S] [--noisy-depth]
 
 POLICY: an exported actor (.onnx, run by the same onnxruntime policy runtime as dprl-fly), a dprl-train checkpoint
 (.pt; --averaged for its averaged actor), or a name: `pretrained` (the shipped model, models/pretrained.onnx),
@@ -38,6 +40,19 @@ safety layer, policy runtime, depth at the reported pose, MAVLink both ways) aga
 as the batch episode. DIR/<name>-bridge.json and .md: both SRs, their paired difference with its 95 % interval, the
 episodes where they disagree (with --log-mcap, each bridge flight's log in DIR/<name>-bridge-episodes/).
 
+--through ardupilot | px4 flies the policy (an .onnx file or pretrained) in real time through dprl-fly against real
+autopilot SITL firmware, a fresh process per flight (dprl_flight/eval/firmware_eval.py): the binary from --firmware
+or DPRL_ARDUPILOT_SITL / DPRL_PX4_SITL (dprl_flight/sitl/firmware.py; docs/flying.md builds them). No batch
+evaluation: --goals N goals (default 12) on the circle of --radius R metres (default 65) around the start of the one
+world file --worlds names, the first due north, every 360/N deg, at the start's height; --max-time S seconds of
+policy flight each (default 90); --noisy-depth renders the depth with the training noise (the shipped policy needs
+it); --jobs N ArduCopter instances side by side (distinct -I; default 2), PX4 one at a time (its ports are fixed).
+A flight reached its goal when dprl-fly ended it "goal reached" with exit 0 and its track never came within the
+crash distance (1 m) of an obstacle (the firmware does not see the world's). DIR/<name>-<autopilot>.json and .md:
+per flight the goal bearing, exit code and its name, the reason, reached or not, the closest obstacle, the flight
+time and the log; reached / total with its 95 % Wilson interval. Each flight's MCAP log, dprl-fly's output and the
+firmware's in DIR/<name>-<autopilot>-flights/. ArduCopter's EKF takes ~40 s per flight before take-off.
+
 Limits (a mistyped size must not run for days or fill the memory; --force runs beyond them): at most MAX_WORLDS
 (1 000) worlds in a world set, MAX_EPISODES (20 000) episodes in one evaluation (worlds x --episodes: every episode is
 kept in memory until the report, ~5-15 kB each; 20 000 take ~7 minutes on two cores), MAX_LOGGED_EPISODES (100) with
@@ -55,13 +70,16 @@ import json
 import sys
 from pathlib import Path
 
-from dprl_flight.cli import CliParser, nonneg_int, nonneg_number, positive_int
+from dprl_flight.cli import CliParser, nonneg_int, nonneg_number, positive_int, positive_number
 
 PROG = "dprl-eval"
+FIRMWARE_MODES = ("ardupilot", "px4")
+FIRMWARE_FLAGS = ("firmware", "goals", "radius", "max_time")
 MAX_WORLDS = 1000
 MAX_EPISODES = 20_000
 MAX_LOGGED_EPISODES = 100
 MAX_JOBS = 64
+MAX_FLIGHTS = 100  # --through ardupilot|px4: real-time flights, a minute or two each
 
 EXAMPLES = """examples:
   dprl-eval pretrained --worlds paper:3024-3033 --episodes 10 --out eval/pretrained
@@ -71,6 +89,8 @@ EXAMPLES = """examples:
   dprl-eval pretrained --worlds paper:3024 --episodes 3 --out eval/logged --log-mcap && dprl-eval logs eval/logged
   dprl-eval pretrained --worlds paper:3024-3025 --episodes 4 --out eval/live --live 8765    # ws://127.0.0.1:8765
   dprl-eval pretrained --worlds sim/worlds/paper_train.json --episodes 100 --out eval/parity --through bridge
+  DPRL_ARDUPILOT_SITL=.../arducopter dprl-eval pretrained --worlds sim/worlds/paper_train.json --noisy-depth \
+      --through ardupilot --jobs 3 --out eval/firmware        # 12 goals on the 65 m circle, real time
 """
 
 
@@ -87,12 +107,23 @@ def _eval_parser() -> argparse.ArgumentParser:
                    help="--live: the episode served in full, episode K of world W (default 0:0, the first)")
     p.add_argument("--live-rate", type=nonneg_number, default=1.0, metavar="R",
                    help="--live: x real time while that episode flies (default 1; 0: no waiting)")
-    p.add_argument("--through", choices=("bridge",),
-                   help="also fly every episode through the deployment path (dprl-fly's bridge against the dprl-sitl "
-                        "vehicle, lock-step in-process) and report both SRs paired (an .onnx policy or pretrained)")
+    p.add_argument("--through", choices=("bridge", *FIRMWARE_MODES),
+                   help="bridge: also fly every episode through the deployment path (dprl-fly's bridge against the "
+                        "dprl-sitl vehicle, lock-step in-process) and report both SRs paired; ardupilot | px4: "
+                        "instead, real-time flights through dprl-fly against real SITL firmware (an .onnx policy or "
+                        "pretrained)")
     p.add_argument("--autopilot", choices=("ardupilot", "px4"), default="ardupilot",
                    help="--through bridge: the vehicle's autopilot dialect (default ardupilot)")
-    p.add_argument("--jobs", type=positive_int, default=2, help="--through bridge: episodes flown side by side (default 2)")
+    p.add_argument("--jobs", type=positive_int, help="--through bridge: episodes flown side by side (default 2); "
+                   "--through ardupilot: ArduCopter instances side by side (default 2; PX4: one at a time)")
+    fwg = p.add_argument_group("--through ardupilot | px4 (real firmware, real time)")
+    fwg.add_argument("--firmware", metavar="PATH", help="the SITL binary (default: $DPRL_ARDUPILOT_SITL or "
+                     "$DPRL_PX4_SITL)")
+    fwg.add_argument("--goals", type=positive_int, help="goals on the circle, the first due north (default 12)")
+    fwg.add_argument("--radius", type=positive_number, help="the circle's radius around the start, m (default 65)")
+    fwg.add_argument("--max-time", type=positive_number, help="seconds of policy flight per goal (default 90)")
+    fwg.add_argument("--noisy-depth", action="store_true", help="the training noise on the rendered depth (the "
+                     "shipped policy was trained on it)")
     return p
 
 
@@ -184,6 +215,13 @@ def _check_sizes(args, world_specs: list[str], per_set: bool = False) -> None:
 def run_eval(args) -> int:
     from dprl_flight.eval.evaluate import EvalError, evaluate, load_policy, load_world_set, write_report
 
+    if args.through in FIRMWARE_MODES:
+        return run_through_firmware(args)
+    given = [f"--{f.replace('_', '-')}" for f in (*FIRMWARE_FLAGS, "noisy_depth") if getattr(args, f)]
+    if given:
+        raise EvalError(f"{', '.join(given)}: go with --through ardupilot or px4 (real firmware flights)")
+    if args.jobs is None:
+        args.jobs = 2
     _check_sizes(args, [args.worlds])
     if args.through == "bridge":
         _bridge_policy_file(args.policy)  # refused before the batch evaluation runs
@@ -236,7 +274,7 @@ def run_eval(args) -> int:
     return 0
 
 
-def _bridge_policy_file(spec: str) -> Path:
+def _bridge_policy_file(spec: str, mode: str = "bridge") -> Path:
     from dprl_flight.eval.evaluate import EvalError
     from dprl_flight.policy.runtime import policy_path
 
@@ -244,8 +282,57 @@ def _bridge_policy_file(spec: str) -> Path:
         return policy_path(spec)
     if spec.endswith(".onnx") and Path(spec).is_file():
         return Path(spec)
-    raise EvalError(f"--through bridge: {spec!r} is not an exported actor; the bridge flies .onnx files (dprl-export "
+    raise EvalError(f"--through {mode}: {spec!r} is not an exported actor; the bridge flies .onnx files (dprl-export "
                     "onnx RUN --out actor.onnx) or pretrained")
+
+
+def run_through_firmware(args) -> int:
+    """--through ardupilot | px4: real-time flights against real SITL firmware (dprl_flight.eval.firmware_eval)."""
+    from dprl_flight.eval import firmware_eval as fe
+    from dprl_flight.eval.evaluate import EvalError
+    from dprl_flight.sim.world import GENERATORS
+
+    mode = args.through
+    if args.log_mcap or args.live is not None or args.averaged:
+        raise EvalError(f"--through {mode}: --log-mcap, --live and --averaged are for the batch evaluation (every "
+                        "firmware flight keeps its log)")
+    spec = args.worlds
+    if any(spec.startswith(g + ":") for g in GENERATORS):
+        raise EvalError(f"--through {mode}: --worlds {spec} is a world generator; real-time firmware flights go in "
+                        "one world file (--worlds FILE.json)")
+    if Path(spec).is_dir():
+        raise EvalError(f"--through {mode}: --worlds {spec} is a folder of worlds; real-time firmware flights go in "
+                        "one world file (--worlds FILE.json)")
+    if not Path(spec).is_file():
+        raise EvalError(f"--through {mode}: --worlds {spec}: no such world file")
+    policy = _bridge_policy_file(args.policy, mode)
+    if not policy.is_file():
+        raise EvalError(f"{args.policy}: {policy} is missing from this checkout")
+    goals = args.goals or 12
+    _within(goals, MAX_FLIGHTS, f"--goals {goals}", "real-time flights, a minute or two each", args.force)
+    jobs = args.jobs or (2 if mode == "ardupilot" else 1)
+    _within(jobs, MAX_JOBS, f"--jobs {jobs}", "a firmware process each", args.force)
+    if mode == "px4" and jobs > 1:
+        print(f"{PROG}: note: --through px4 flies one goal at a time (PX4 SITL's UDP ports are fixed); --jobs {jobs} "
+              "is not used", file=sys.stderr)
+        jobs = 1
+    try:
+        binary = fe.firmware_binary(mode, args.firmware)
+        name = "pretrained" if args.policy == "pretrained" else policy.stem
+        report = fe.run_firmware_eval(policy, Path(spec), mode, binary, args.out, name, goals=goals,
+                                      radius=args.radius or 65.0, jobs=jobs, max_time=args.max_time or 90.0,
+                                      noisy_depth=args.noisy_depth,
+                                      meta={"command": " ".join([PROG, *sys.argv[1:]])})
+    except (fe.FirmwareEvalError, ValueError) as exc:
+        raise EvalError(str(exc)) from None
+    lo, hi = report["sr_95"]
+    stem = args.out / f"{name}-{mode}"
+    print(f"{name} through real {mode} firmware: {report['reached']} / {report['flights']} goals reached "
+          f"[{100 * lo:.1f} %, {100 * hi:.1f} %], {report['collisions']} collisions, {report['wall_s']} s")
+    for f in report["failures"]:
+        print(f"  {f['tag']}: {f['reason']}")
+    print(f"wrote {stem}.json, {stem}.md and the flight logs in {stem}-flights/")
+    return 0
 
 
 def _through_bridge(args, policy, batch_metrics: dict, episodes: list, worlds) -> None:
