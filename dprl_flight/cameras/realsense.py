@@ -226,7 +226,28 @@ def connected_cameras() -> list[tuple[str, str]]:
     return out
 
 
-class RealSenseDepth:
+class _FramesSource:
+    """What both sources show of their `_Frames`: the stream's intrinsics, the last raw frame, the rejects."""
+
+    _frames: "_Frames"
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return self._frames.intrinsics
+
+    @property
+    def last_raw(self) -> np.ndarray | None:
+        return self._frames.last_raw
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        return self._frames.rejected
+
+    def warm_up(self) -> None:
+        pass
+
+
+class RealSenseDepth(_FramesSource):
     """A live RealSense camera: `serial` (None: the first one connected), its depth stream at the config's mode,
     read by a thread of its own (each frame stamped on arrival, filtered there, off the bridge's tick); `latest`
     hands the newest frame over."""
@@ -267,14 +288,6 @@ class RealSenseDepth:
         self._thread = threading.Thread(target=self._read, name="realsense", daemon=True)
         self._thread.start()
 
-    @property
-    def intrinsics(self) -> Intrinsics:
-        return self._frames.intrinsics
-
-    @property
-    def last_raw(self) -> np.ndarray | None:
-        return self._frames.last_raw
-
     def _read(self) -> None:
         while not self._stop.is_set():
             try:
@@ -301,9 +314,6 @@ class RealSenseDepth:
             self._frames.deliver(*ready)
         return self._frames.newest.frame  # none new: the held one ages, and the safety layer brakes
 
-    def warm_up(self) -> None:
-        pass
-
     def stats_line(self) -> str:
         line = self._frames.stats_line()
         if self._error:
@@ -319,7 +329,7 @@ class RealSenseDepth:
             pass
 
 
-class RealSenseFileDepth:
+class RealSenseFileDepth(_FramesSource):
     """A recording made by the RealSense SDK (`.db3`, rosbag2, from SDK 2.55 on; `.bag`, rosbag1), played back
     through the SDK's pipeline, not in real time (no frame is dropped by the reader), each frame delivered as
     `pace` says: "recorded" at clock-at-start + (its time - the first frame's time), the first `latest` call being
@@ -364,18 +374,6 @@ class RealSenseFileDepth:
             self.pipeline.start(rs_config)
         except RuntimeError as exc:
             raise ValueError(f"--depth realsense-file:{path}: the RealSense SDK cannot play it ({exc})") from None
-
-    @property
-    def intrinsics(self) -> Intrinsics:
-        return self._frames.intrinsics
-
-    @property
-    def last_raw(self) -> np.ndarray | None:
-        return self._frames.last_raw
-
-    @property
-    def rejected(self) -> dict[str, int]:
-        return self._frames.rejected
 
     @property
     def ended(self) -> bool:
@@ -430,9 +428,6 @@ class RealSenseFileDepth:
             if self.pace == "fast":
                 break
         return self._frames.newest.frame
-
-    def warm_up(self) -> None:
-        pass
 
     def stats_line(self) -> str:
         return self._frames.stats_line()
