@@ -224,12 +224,12 @@ def fly_once(policy: Path, world: Path, flight: Flight, start_vehicle: Callable,
     (out / f"{flight.tag}.fly.log").write_text(text)
     if vehicle_text:
         (out / f"{flight.tag}.vehicle.log").write_text(vehicle_text)
-    m, why = {}, None
+    m, why, flown = {}, None, None
     if mcap.is_file():
         try:
             log = read_flight_log(mcap)
             m = flight_metrics(log, world=_load_world(world))
-            why = end_reason(log)
+            why, flown = end_reason(log), policy_flight_s(log)
         except Exception as exc:  # noqa: BLE001 - a damaged log is reported in the row, not a traceback
             why = f"unreadable flight log ({type(exc).__name__}: {exc})"
     lines = [line.strip() for line in text.splitlines() if line.strip()]
@@ -250,9 +250,28 @@ def fly_once(policy: Path, world: Path, flight: Flight, start_vehicle: Callable,
             "goal_reached_by_bridge": goal_reached, "collided": collided,
             "min_obstacle_distance_m": rnd(closest), "closest_obstacle": m.get("closest_obstacle_name"),
             "end_distance_to_goal_m": rnd(math.dist(end[:2], flight.goal_enu[:2])) if end else None,
-            "flight_time_s": rnd(m.get("duration_s"), 1), "path_length_m": rnd(m.get("path_length_m"), 1),
+            "flight_time_s": rnd(flown, 1), "path_length_m": rnd(m.get("path_length_m"), 1),
             "safety_interventions": m.get("safety_interventions"), "wall_s": round(wall, 1),
             "log": str(mcap.relative_to(out.parent)) if mcap.is_file() else None}
+
+
+def policy_flight_s(log) -> float | None:
+    """Seconds from the first ALIGN or FLY (the goal's leg) to the landing or the end: the log's own duration also
+    counts the wait for the autopilot's position and the take-off."""
+    phases = [(e["t_ns"], e["phase"]) for e in log.events("phase")]
+    start = next((t for t, ph in phases if ph in ("ALIGN", "FLY")), None)
+    if start is None:
+        return None
+    ends = [t for t, ph in phases if t > start and ph == "LAND"] + [e["t_ns"] for e in log.events("end")]
+    return (min(ends) - start) / 1e9 if ends else None
+
+
+def _shown(path: Path) -> str:
+    """`path` relative to the checkout when it lies inside it."""
+    try:
+        return str(Path(path).resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
 
 
 def _load_world(path: Path):
@@ -340,7 +359,7 @@ def run_firmware_eval(policy: Path, world: Path, autopilot: str, binary: Path, o
                        progress=done)
     finally:
         bar.close()
-    report = {"policy": str(policy), "world": str(world), "autopilot": autopilot, "firmware": str(binary),
+    report = {"policy": _shown(policy), "world": _shown(world), "autopilot": autopilot, "firmware": str(binary),
               "goals": goals, "radius_m": radius, "centre_enu": [float(v) for v in w.start], "jobs": len(slots),
               "max_time_s": max_time, "noisy_depth": noisy_depth, "crash_distance_m": CRASH_DISTANCE,
               "wall_s": round(time.monotonic() - t0, 1), "meta": meta or {}, **summary(rows), "per_flight": rows}
