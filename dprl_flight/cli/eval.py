@@ -89,7 +89,7 @@ EXAMPLES = """examples:
   dprl-eval pretrained --worlds paper:3024 --episodes 3 --out eval/logged --log-mcap && dprl-eval logs eval/logged
   dprl-eval pretrained --worlds paper:3024-3025 --episodes 4 --out eval/live --live 8765    # ws://127.0.0.1:8765
   dprl-eval pretrained --worlds sim/worlds/paper_train.json --episodes 100 --out eval/parity --through bridge
-  DPRL_ARDUPILOT_SITL=.../arducopter dprl-eval pretrained --worlds sim/worlds/paper_train.json --noisy-depth \
+  DPRL_ARDUPILOT_SITL=.../arducopter dprl-eval pretrained --worlds sim/worlds/paper_train.json --noisy-depth \\
       --through ardupilot --jobs 3 --out eval/firmware        # 12 goals on the 65 m circle, real time
 """
 
