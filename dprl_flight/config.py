@@ -58,6 +58,10 @@ class WorldConfig:
     """When a world has no fixed goal, each episode samples it on this circle at a random bearing."""
     goal_height: float = 5.0
     """Height of sampled goals (metres)."""
+    mesh: str | None = None
+    """A triangle mesh file (OBJ, PLY, STL, glTF via trimesh) of a real site added to every generated world (metres,
+    the world's frame, ground at z = 0; docs/worlds.md, "A user's own site: mesh worlds"); a world file names its
+    own with its "mesh" entry. None: no mesh."""
 
 
 @dataclass

@@ -292,7 +292,7 @@ def cmd_render(args) -> int:
     x, y, z, yaw = args.pose
     inside, which = world.nearest_obstacle(np.array([x, y, z]))
     if inside[0] <= 0.0:
-        solid = world.solid_name(int(which[0])) if world.has_extra_solids else "a cylinder"
+        solid = world.solid_name(int(which[0])) if world.has_extra_solids or world.mesh else "a cylinder"
         print(f"{PROG}: warning: the pose lies inside {solid}; the image is all zero depth", file=sys.stderr)
     elif not world.contains(np.array([x, y, z]))[0]:
         print(f"{PROG}: warning: the pose lies outside the world's flight area", file=sys.stderr)
@@ -305,7 +305,8 @@ def cmd_render(args) -> int:
         cam = dataclasses.replace(cam, mount="body")  # an attitude means a camera that tilts with the vehicle
         attitude = tuple(args.attitude)
     # every solid kind; a cylinder-only world through the cylinder kernels, as always
-    clean = render_depth(world if world.has_extra_solids else world.cylinders, (x, y, z, yaw), cam, attitude=attitude)
+    clean = render_depth(world if world.has_extra_solids or world.mesh else world.cylinders, (x, y, z, yaw), cam,
+                         attitude=attitude)
     image = clean
     noisy = None
     if args.noisy:

@@ -48,6 +48,12 @@ class MapPlanner:
         if getattr(world, "has_extra_solids", False):
             heights = np.atleast_1d(np.asarray([world.start[2]] if heights is None else heights, dtype=np.float64))
             occupied |= self._extra_occupied(world, ~ground, gx, gy, heights)
+        if getattr(world, "mesh", None) is not None:  # a user's site: cells within the clearance of the mesh
+            heights = np.atleast_1d(np.asarray([world.start[2]] if heights is None else heights, dtype=np.float64))
+            scene = world.mesh_scene
+            for z in heights:
+                pts = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)])
+                occupied |= (scene.distance(pts) < self.clearance).reshape(gx.shape)
         return xs, ys, occupied
 
     def _extra_occupied(self, world, raised, gx, gy, heights) -> np.ndarray:

@@ -266,7 +266,10 @@ def render_depth(cylinders: np.ndarray, pose, cfg: CameraConfig, attitude=None, 
     attitude (roll, pitch) rad, used with `cfg.mount = "body"` (ignored by the level mount); the camera's tilt
     `cfg.mount_pitch_deg` applies to both mounts. per_pixel: always the per-pixel caster (tests).
     `cylinders`: a (K, 4) array [x, y, radius, height], or a World (dprl_flight.sim.world), whose every solid kind
-    is drawn; a World holding only cylinders on the ground renders through the cylinder kernels alone."""
+    is drawn; a World holding only cylinders on the ground renders through the cylinder kernels alone. A World with
+    a mesh (World.mesh, dprl_flight/sim/mesh.py) is its solids' render and the mesh's, the nearer per pixel."""
+    if getattr(cylinders, "mesh", None) is not None:
+        return _render_depth_with_mesh(cylinders, pose, cfg, attitude, per_pixel)
     if hasattr(cylinders, "cylinders"):
         cyl, vcyl, box, ell = pack_solids(cylinders)
         if len(vcyl) or len(box) or len(ell):
@@ -300,6 +303,27 @@ def render_depth(cylinders: np.ndarray, pose, cfg: CameraConfig, attitude=None, 
     fx, fy = intrinsics(cfg)
     out = np.empty((cfg.height, cfg.width), dtype=np.float32)
     _cast(cylinders, len(cylinders), x, y, z, yaw, fx, fy, cfg.max_range, out, np.empty(cfg.width, dtype=np.float32))
+    return out
+
+
+def _render_depth_with_mesh(world, pose, cfg: CameraConfig, attitude, per_pixel: bool) -> np.ndarray:
+    """render_depth of a World with a mesh: the solids (and the ground) by the kernels, the mesh by its MeshScene, the
+    nearer per pixel (at the capture size, before the resize, with `camera.render = "resize"`)."""
+    import dataclasses
+
+    resize = cfg.render == "resize"
+    sub = dataclasses.replace(cfg, width=cfg.capture_width, height=cfg.capture_height, render="direct") if resize \
+        else cfg
+    out = render_depth(dataclasses.replace(world, mesh=None), pose, sub, attitude, per_pixel)
+    att = None
+    if cfg.mount == "body" and attitude is not None:
+        att = np.asarray(attitude, dtype=np.float64).reshape(1, -1)
+    mesh = world.mesh_scene.render(np.asarray(pose, dtype=np.float64).reshape(1, 4), sub, att)[0]
+    out = np.minimum(out, mesh)
+    if resize:
+        import cv2
+
+        return cv2.resize(out, (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
     return out
 
 
@@ -346,7 +370,10 @@ class BatchCamera:
             self._big_profile = np.empty((self.num, cfg.capture_width), dtype=np.float32)
 
     def set_worlds(self, cylinders_per_drone: list) -> None:
-        """One world per drone: a (K, 4) cylinder array or a World."""
+        """One world per drone: a (K, 4) cylinder array or a World (with a mesh: `meshes`)."""
+        scenes = [w.mesh_scene if getattr(w, "mesh", None) is not None else None for w in cylinders_per_drone]
+        # per drone its world's MeshScene or None; None when no world has a mesh (the renders stay as they were)
+        self.meshes = scenes if any(sc is not None for sc in scenes) else None
         packs = [pack_solids(w) for w in cylinders_per_drone]
         kmax = max([len(p[0]) for p in packs] + [1])
         self.cyl = np.zeros((self.num, kmax, 4), dtype=np.float64)
@@ -377,7 +404,47 @@ class BatchCamera:
                ) -> np.ndarray:
         """poses (N, 4) -> self.depth (N, H, W) metres, for the drones in `index` (default all); self.profile (N, W)
         is the horizontal range per column (planar depth of a level ray at the camera height, for privileged critics).
-        attitude (N, >= 2) [roll, pitch, ...] rad: the body's, used with `camera.mount = "body"` (None: level)."""
+        attitude (N, >= 2) [roll, pitch, ...] rad: the body's, used with `camera.mount = "body"` (None: level).
+        Drones whose world has a mesh get the nearer of the solids' and the mesh's depth (and profile)."""
+        if self.meshes is None:
+            return self._render_solids(poses, index, attitude)
+        depth = self._render_solids(poses, index, attitude)
+        self._overlay_meshes(np.ascontiguousarray(poses, dtype=np.float64),
+                             np.arange(self.num) if index is None else np.asarray(index, dtype=np.int64), attitude)
+        return depth
+
+    def _overlay_meshes(self, poses, index, attitude) -> None:
+        """Lower depth and profile of the drones in `index` whose world has a mesh to the mesh's render (one batch
+        per MeshScene; with `render = "resize"` at the capture size, on the solids' capture-size render, resized
+        again)."""
+        cfg = self.cfg
+        resize = cfg.render == "resize"
+        width, height = (cfg.capture_width, cfg.capture_height) if resize else (cfg.width, cfg.height)
+        out, profile = (self._big, self._big_profile) if resize else (self.depth, self.profile)
+        att = None
+        if cfg.mount == "body" and attitude is not None:
+            att = np.asarray(attitude, dtype=np.float64)
+        groups: dict[int, tuple] = {}
+        for n in index:
+            scene = self.meshes[int(n)]
+            if scene is not None:
+                groups.setdefault(id(scene), (scene, []))[1].append(int(n))
+        for scene, drones in groups.values():
+            ns = np.asarray(drones, dtype=np.int64)
+            mesh = scene.render(poses[ns], cfg, None if att is None else att[ns], self.mount_pitch[ns], width, height)
+            out[ns] = np.minimum(out[ns], mesh)
+            profile[ns] = np.minimum(profile[ns], scene.level_profile(poses[ns], cfg, width))
+            if resize:
+                import cv2
+
+                for n in ns:
+                    self.depth[n] = cv2.resize(self._big[n], (cfg.width, cfg.height), interpolation=cv2.INTER_AREA)
+                    self.profile[n] = cv2.resize(self._big_profile[n][None], (cfg.width, 1),
+                                                 interpolation=cv2.INTER_AREA)[0]
+
+    def _render_solids(self, poses: np.ndarray, index: np.ndarray | None = None, attitude: np.ndarray | None = None
+                       ) -> np.ndarray:
+        """render for the analytic solids and the ground (every drone's world's kinds through the kernels)."""
         cfg = self.cfg
         poses = np.ascontiguousarray(poses, dtype=np.float64)
         index = np.arange(self.num) if index is None else np.ascontiguousarray(index, dtype=np.int64)

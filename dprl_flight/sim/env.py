@@ -233,6 +233,33 @@ class NavVectorEnv(VectorEnv):
         self.obstacle_distance[sel], self.obstacle_bearing[sel] = self._nearest_obstacles(sel)
 
     def _nearest_obstacles(self, sel=slice(None)) -> tuple[np.ndarray, np.ndarray]:
+        """`_nearest_solids`, and where a drone's world has a mesh (World.mesh) the nearer of that and the mesh's
+        unsigned distance, its bearing towards the mesh's closest point."""
+        d, bearing = self._nearest_solids(sel)
+        meshes = self.camera.meshes
+        if meshes is None:
+            return d, bearing
+        drones = np.arange(self.num_envs)[sel]
+        groups: dict[int, tuple] = {}
+        for k, n in enumerate(drones):
+            scene = meshes[int(n)]
+            if scene is not None:
+                groups.setdefault(id(scene), (scene, []))[1].append(k)
+        for scene, rows in groups.values():
+            rows = np.asarray(rows, dtype=np.int64)
+            pos = self.model.position[drones[rows]]
+            closest = scene.closest(pos)
+            dm = np.linalg.norm(closest - pos, axis=1)
+            near = dm < d[rows]
+            if near.any():
+                r = rows[near]
+                delta = closest[near] - pos[near]
+                b = np.arctan2(delta[:, 1], delta[:, 0]) - self.model.yaw[drones[r]]
+                d[r] = dm[near]
+                bearing[r] = (b + np.pi) % (2 * np.pi) - np.pi
+        return d, bearing
+
+    def _nearest_solids(self, sel=slice(None)) -> tuple[np.ndarray, np.ndarray]:
         """Distance to the nearest solid's surface (finite solids; 0 inside) and its bearing in the heading frame, for
         the drones `sel` (an index array or a slice; default all). Cylinder-only worlds: numpy over the camera's
         padded cylinders, as always; worlds with boxes, ellipsoids or raised cylinders: `nearest_solids_kernel` over
@@ -352,8 +379,8 @@ class NavVectorEnv(VectorEnv):
 def _camera_world(world: World):
     """What the camera (and so `_nearest_obstacles`) gets for a world: its (K, 4) cylinder array when it holds only
     cylinders on the ground (the cylinder kernels alone, bit for bit as they always were), else the World itself
-    (every kind packed by camera.pack_solids)."""
-    return world if world.has_extra_solids else world.cylinders
+    (every kind packed by camera.pack_solids; a world with a mesh too, so that the camera finds its MeshScene)."""
+    return world if world.has_extra_solids or world.mesh is not None else world.cylinders
 
 
 # ------------------------------------------------------------------- nearest solid of every kind (numba)

@@ -53,7 +53,7 @@ GENERATORS = ("paper", "random", "forest", "urban", "mixed")
 structures of every solid kind (docs/worlds.md, "Generators")."""
 _STRUCTURE_GENERATORS = ("forest", "urban", "mixed")
 
-_TOP_KEYS = ("name", "cylinders", "boxes", "ellipsoids", "bounds", "start", "goal")
+_TOP_KEYS = ("name", "cylinders", "boxes", "ellipsoids", "mesh", "bounds", "start", "goal")
 _AXES = ("x", "y", "z")
 _CYL_FIELDS = ("x", "y", "radius", "height")
 _CYL_FIELDS5 = _CYL_FIELDS + ("base",)
@@ -64,6 +64,9 @@ _KINDS = ("cylinders", "boxes", "ellipsoids")  # the order of World.nearest_obst
 _BATCH = 128
 _MAX_TRIES_PER_CYLINDER = 80 * _BATCH
 _MAX_GOAL_TRIES = 1000
+MESH_CLEARANCE = 1.0
+"""The start and a fixed goal must lie at least this far (m) from a world's mesh (the default reward.crash_distance:
+nearer, a drone would crash at once) and outside its closed parts."""
 MAX_COORDINATE = 1e6
 """The largest magnitude (m) of any coordinate, bound, radius or height in a world: 1000 km is far beyond any flight
 area, and squares of it (the distance computations) stay ~1e12, where 1e308 overflowed to inf with a warning."""
@@ -91,6 +94,10 @@ class World:
     boxes: np.ndarray | None = None
     ellipsoids: np.ndarray | None = None
     cylinder_base: np.ndarray | None = None
+    mesh: str | None = None
+    """A triangle mesh file (a user's own site, dprl_flight/sim/mesh.py), an absolute path (a world file's relative
+    "mesh" is resolved against the file's folder); its MeshScene is loaded lazily (`mesh_scene`), once per
+    process, and only the path is written to JSON."""
 
     def __post_init__(self) -> None:
         # Copies, so a World never aliases the caller's (or another World's) arrays.
@@ -109,6 +116,16 @@ class World:
             self.goal = np.array(self.goal, dtype=np.float64)
 
     @property
+    def mesh_scene(self):
+        """The MeshScene of `mesh` (None without one), loaded on first use and shared by every World naming the same
+        file (mesh.scene_for)."""
+        if self.mesh is None:
+            return None
+        from dprl_flight.sim.mesh import scene_for
+
+        return scene_for(self.mesh)
+
+    @property
     def has_extra_solids(self) -> bool:
         """True when the world holds boxes, ellipsoids or a cylinder above the ground (base > 0)."""
         return bool(len(self.boxes) or len(self.ellipsoids) or np.any(np.asarray(self.cylinder_base) != 0.0))
@@ -121,6 +138,8 @@ class World:
             if index < n:
                 return f"{kind}[{index}]"
             index -= n
+        if index == 0 and self.mesh is not None:
+            return "mesh"
         raise IndexError(f"solid index beyond the world's {self.num_solids} solids")
 
     @property
@@ -134,6 +153,7 @@ class World:
             return False
         return (
             self.name == other.name
+            and self.mesh == other.mesh
             and np.array_equal(self.cylinders, other.cylinders)
             and np.array_equal(self.cylinder_base, other.cylinder_base)
             and np.array_equal(self.boxes, other.boxes)
@@ -149,10 +169,11 @@ class World:
         """Distance (N,) from each point (N, 3) to the nearest solid (0 inside one), and its index (N,); -1/inf if
         none. The index counts the cylinders, then the boxes, then the ellipsoids (`solid_name` names it); in a
         cylinder-only world it is the cylinder's row, as it always was. Every distance is the exact Euclidean one
-        (the ellipsoid's by bisection on its closest-point equation, to ~1e-9 m)."""
+        (the ellipsoid's by bisection on its closest-point equation, to ~1e-9 m). A world with a mesh has one more
+        index, num_solids ("mesh"): the unsigned distance to its nearest triangle (float32, ~1e-6 relative)."""
         pts = _as_points(points)
         n = pts.shape[0]
-        if self.num_solids == 0:
+        if self.num_solids == 0 and self.mesh is None:
             return np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
         parts = []
         if len(self.cylinders):
@@ -163,6 +184,8 @@ class World:
             parts.append(_box_distance(pts, self.boxes))
         if len(self.ellipsoids):
             parts.append(_ellipsoid_distance(pts, self.ellipsoids))
+        if self.mesh is not None:  # the mesh's unsigned distance, index num_solids ("mesh")
+            parts.append(self.mesh_scene.distance(pts)[:, None])
         dist = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)  # (N, solids)
         index = np.argmin(dist, axis=1)
         return dist[np.arange(n), index], index.astype(np.int64)
@@ -277,8 +300,9 @@ def _vector(value: Any, n: int, source: str, entry: str, what: str) -> list[floa
     return [_number(v, source, f"{entry}[{i}]") for i, v in enumerate(value)]
 
 
-def world_from_dict(data: dict, source: str = "<memory>") -> World:
-    """Build and validate a World from the JSON form; errors name `source` and the entry."""
+def world_from_dict(data: dict, source: str = "<memory>", base_dir: str | os.PathLike | None = None) -> World:
+    """Build and validate a World from the JSON form; errors name `source` and the entry. A relative "mesh" path is
+    resolved against `base_dir` (load_world: the world file's folder; default the working directory)."""
     if not isinstance(data, dict):
         raise WorldError(f"{source}: the top level must be an object, got {type(data).__name__}")
     for key in data:
@@ -302,6 +326,11 @@ def world_from_dict(data: dict, source: str = "<memory>") -> World:
         bases.append(values[4] if len(values) == 5 else 0.0)
     boxes = _kind_rows(data, "boxes", _BOX_FIELDS, source)
     ellipsoids = _kind_rows(data, "ellipsoids", _ELL_FIELDS, source)
+    mesh = data.get("mesh")
+    if mesh is not None:
+        if not isinstance(mesh, str) or not mesh.strip():
+            raise _fail(source, "mesh", f"expected the path of a mesh file (OBJ, PLY, STL, glTF), got {_short(mesh)}")
+        mesh = os.path.abspath((Path(base_dir) if base_dir is not None else Path.cwd()) / Path(mesh).expanduser())
 
     if "bounds" not in data:
         raise _fail(source, "bounds", 'missing (expected {"x": [lo, hi], "y": [lo, hi], "z": [lo, hi]})')
@@ -333,6 +362,7 @@ def world_from_dict(data: dict, source: str = "<memory>") -> World:
         boxes=boxes,
         ellipsoids=ellipsoids,
         cylinder_base=np.array(bases, dtype=np.float64),
+        mesh=mesh,
     )
     return validate_world(world, source)
 
@@ -401,6 +431,16 @@ def validate_world(world: World, source: str = "<memory>") -> World:
         raise _fail(source, f"boxes[{i}]", f"need z0 < z1, got [{float(boxes[i, 5])!r}, {float(boxes[i, 6])!r}]")
     ell = _check_rows(world.ellipsoids, "ellipsoids", _ELL_FIELDS, source)
     _check_positive(ell, "ellipsoids", _ELL_FIELDS, ("rx", "ry", "rz"), source)
+    scene = None
+    if world.mesh is not None:
+        if not isinstance(world.mesh, str):
+            raise _fail(source, "mesh", f"expected a path string, got {_short(world.mesh)}")
+        from dprl_flight.sim.mesh import MeshError
+
+        try:
+            scene = world.mesh_scene
+        except MeshError as exc:
+            raise _fail(source, "mesh", str(exc)) from None
 
     b = np.asarray(world.bounds)
     if b.shape != (3, 2):
@@ -427,8 +467,15 @@ def validate_world(world: World, source: str = "<memory>") -> World:
             raise _fail(source, entry, f"{p.tolist()} m is beyond the limit of {MAX_COORDINATE:g} m in magnitude")
         if not world.contains(p)[0]:
             raise _fail(source, entry, f"{p.tolist()} lies outside the bounds {b.tolist()}")
+        if scene is not None:
+            if scene.inside(p[None])[0]:
+                raise _fail(source, entry, f"{p.tolist()} lies inside the mesh {world.mesh}")
+            dm = float(scene.distance(p[None])[0])
+            if dm < MESH_CLEARANCE:
+                raise _fail(source, entry, f"{p.tolist()} is {dm:.2f} m from the mesh {world.mesh} (at least "
+                                           f"{MESH_CLEARANCE:g} m needed: a drone there would crash at once)")
         dist, idx = world.nearest_obstacle(p)
-        if dist[0] <= 0:
+        if dist[0] <= 0 and int(idx[0]) < world.num_solids:
             name = world.solid_name(int(idx[0]))
             kind, i = name.split("[")[0], int(name.split("[")[1][:-1])
             row = getattr(world, kind)[i].tolist()
@@ -455,6 +502,8 @@ def world_to_dict(world: World) -> dict:
         rows = np.asarray(getattr(world, kind)).reshape(-1, width)
         if len(rows):  # written only when present: a cylinder world's file is what it always was
             out[kind] = [[float(v) for v in row] for row in rows]
+    if world.mesh is not None:
+        out["mesh"] = str(world.mesh)
     out["bounds"] = {axis: [float(v) for v in row] for axis, row in zip(_AXES, np.asarray(world.bounds))}
     out["start"] = [float(v) for v in world.start]
     out["goal"] = None if world.goal is None else [float(v) for v in world.goal]
@@ -493,7 +542,7 @@ def load_world(path: str | os.PathLike) -> World:
         data = jsontext.loads(text)  # a file nested 100 000 deep is a decode error, not a RecursionError
     except ValueError as exc:  # JSONDecodeError, and an integer beyond Python's 4300-digit conversion limit
         raise WorldError(f"{path}: not valid JSON: {exc}") from None
-    world = world_from_dict(data, source=str(path))
+    world = world_from_dict(data, source=str(path), base_dir=path.parent)
     if not world.name:
         world.name = path.stem
     return world
@@ -565,6 +614,14 @@ def generate_world(generator: str, seed: int, cfg: WorldConfig) -> World:
         if not 0 < lo <= hi:
             raise _fail(name, key, f"need 0 < min <= max, got ({lo}, {hi})")
 
+    if getattr(cfg, "mesh", None):  # world.mesh: the user's site joins the generated solids
+        world = _generate(generator, seed, cfg, name, n)
+        world.mesh = str(Path(cfg.mesh).expanduser().resolve())
+        return validate_world(world, source=name)
+    return _generate(generator, seed, cfg, name, n)
+
+
+def _generate(generator: str, seed: int, cfg: WorldConfig, name: str, n: int) -> World:
     if generator in _STRUCTURE_GENERATORS:
         return _generate_structures(generator, seed, cfg, name)
 
