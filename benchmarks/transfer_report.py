@@ -8,8 +8,9 @@ Settings (only what the setting names changes; the actor's image, state and acti
   a  light model (the fitted defaults, no attitude), level camera, the paper's depth noise
   a+ light model with its tilt model, body-fixed camera, the paper's depth noise (the cheap stand-in for b)
   b  JSBSim F450 under the project's cascaded controller, body-fixed camera, the paper's depth noise
-  c  JSBSim F450, body-fixed camera, a stereo depth sensor (OAK-D Pro W parameters on the paper camera's geometry,
-     learn/presets.py STEREO_ON_PAPER_CAMERA)
+  c  JSBSim F450, body-fixed camera, a stereo depth sensor: the trained camera's own stereo parameters (a camera
+     preset's, e.g. the D435's), else OAK-D Pro W parameters on the paper camera's geometry (learn/presets.py
+     STEREO_ON_PAPER_CAMERA)
 Worlds: the paper generator's held-out layouts (the trainer's: seeds world_seed + 1000 + i), `--episodes` per world,
 one evaluation seed for every actor and setting, so that episode (world, k) has the same goal everywhere. Per setting:
 SR and crash rate with 95 % Wilson intervals, ASSE, clearance of the successes (mean, 95 % interval), and the paired
@@ -64,9 +65,10 @@ def setting_config(trained: Config, setting: str) -> Config:
         dyn = dataclasses.replace(dyn, backend="jsbsim")
         cam = dataclasses.replace(cam, mount="body")
     if setting == "c":
-        stereo = load_config(None, STEREO_ON_PAPER_CAMERA).camera
-        cam = dataclasses.replace(cam, **{k: getattr(stereo, k) for k in (
-            "stereo_baseline", "disparity_sigma", "disparity_step", "max_disparity")})
+        if cam.stereo_baseline <= 0:  # a camera trained without a stereo model of its own: the OAK-D Pro W one
+            stereo = load_config(None, STEREO_ON_PAPER_CAMERA).camera
+            cam = dataclasses.replace(cam, **{k: getattr(stereo, k) for k in (
+                "stereo_baseline", "disparity_sigma", "disparity_step", "max_disparity")})
         noise = dataclasses.replace(noise, model="stereo")
     return dataclasses.replace(cfg, dynamics=dyn, camera=cam, noise=noise).validate()
 
