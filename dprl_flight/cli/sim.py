@@ -271,6 +271,8 @@ def _summary(world, cfg: Config) -> str:
     if world.has_extra_solids:  # a cylinder world's line is what it always was
         kinds += (f" ({n['raised_cylinders']} raised), {n['boxes']} boxes ({n['raised_boxes']} raised), "
                   f"{n['ellipsoids']} ellipsoids, {world.num_solids} solids")
+    if world.mesh is not None:  # a user's site (docs/worlds.md, "mesh worlds")
+        kinds += f", mesh {world.mesh} ({world.mesh_scene.num_triangles} triangles)"
     return f"{world.name or 'world'}: {kinds}, start {world.start.tolist()}, {goal}"
 
 

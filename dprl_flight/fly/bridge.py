@@ -141,6 +141,12 @@ def goal_problem(goal_enu, fly: FlyConfig, world=None) -> str | None:
                     f"ellipsoid at ENU ({r[0]:g}, {r[1]:g}, {r[2]:g}), radii {r[3]:g}, {r[4]:g}, {r[5]:g} m")
             return (f"{neu}: inside obstacle {name} of the world ({what}; {d[0]:.2f} m from it, fly.goal_clearance = "
                     f"{fly.goal_clearance} m)")
+    if world is not None and getattr(world, "mesh", None) is not None:  # a user's site (dprl_flight/sim/mesh.py)
+        scene = world.mesh_scene
+        d = float(scene.distance(g[None])[0])
+        if scene.inside(g[None])[0] or d < fly.goal_clearance:
+            return (f"{neu}: inside the world's mesh {world.mesh} ({d:.2f} m from its surface, fly.goal_clearance = "
+                    f"{fly.goal_clearance} m)")
     return None
 
 

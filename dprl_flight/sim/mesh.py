@@ -25,6 +25,7 @@ import math
 import os
 from pathlib import Path
 
+import numba as nb
 import numpy as np
 
 from dprl_flight.config import CameraConfig
@@ -38,22 +39,36 @@ class MeshError(ValueError):
     """A mesh file cannot be used; the message names the file."""
 
 
-def camera_rays(poses: np.ndarray, cam: CameraConfig, attitude: np.ndarray | None = None,
-                mount_pitch: np.ndarray | float | None = None, width: int | None = None,
-                height: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Origins (N, H, W, 3) and directions (N, H, W, 3) float64 of the pixel rays of N cameras at poses (N, 4)
-    [x, y, z, yaw] (camera.py's rays: forward component 1 along the optical axis). attitude (N, >= 2) [roll, pitch]
-    rad is used with cam.mount = "body"; mount_pitch (N,) or a float rad (default cam.mount_pitch_deg)."""
+@nb.njit(cache=True, parallel=True)
+def _fill_rays(poses, rots, a, b, out):
+    """out (N, H, W, 6) float32 [origin, direction]: direction = rot[:, 0] + a[j] rot[:, 1] + b[i] rot[:, 2]."""
+    n, height, width = out.shape[0], out.shape[1], out.shape[2]
+    for k in nb.prange(n * height):
+        m = k // height
+        i = k % height
+        r = rots[m]
+        for j in range(width):
+            for c in range(3):
+                out[m, i, j, c] = poses[m, c]
+                out[m, i, j, 3 + c] = r[c, 0] + a[j] * r[c, 1] + b[i] * r[c, 2]
+
+
+def camera_ray_array(poses: np.ndarray, cam: CameraConfig, attitude: np.ndarray | None = None,
+                     mount_pitch: np.ndarray | float | None = None, width: int | None = None,
+                     height: int | None = None) -> np.ndarray:
+    """(N, H, W, 6) float32 [origin, direction] of the pixel rays of N cameras at poses (N, 4) [x, y, z, yaw]
+    (camera.py's rays: forward component 1 along the optical axis), in the layout Open3D casts. attitude (N, >= 2)
+    [roll, pitch] rad is used with cam.mount = "body"; mount_pitch (N,) or a float rad (default
+    cam.mount_pitch_deg)."""
     from dprl_flight.sim.camera import camera_rotation, intrinsics
 
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4)
+    poses = np.ascontiguousarray(np.asarray(poses, dtype=np.float64).reshape(-1, 4))
     n = len(poses)
     width = cam.width if width is None else width
     height = cam.height if height is None else height
     fx, fy = intrinsics(cam, width, height)
     a = -(np.arange(width) + 0.5 - width / 2) / fx  # left
     b = -(np.arange(height) + 0.5 - height / 2) / fy  # up
-    d_cam = np.stack(np.broadcast_arrays(np.ones((height, width)), a[None, :], b[:, None]), axis=-1)  # (H, W, 3)
     if mount_pitch is None:
         mount_pitch = math.radians(cam.mount_pitch_deg)
     mp = np.broadcast_to(np.asarray(mount_pitch, dtype=np.float64), (n,))
@@ -62,9 +77,17 @@ def camera_rays(poses: np.ndarray, cam: CameraConfig, attitude: np.ndarray | Non
         att = np.asarray(attitude, dtype=np.float64)[:, :2]
     rots = np.stack([camera_rotation(float(att[k, 0]), float(att[k, 1]), float(poses[k, 3]), float(mp[k]))
                      for k in range(n)]) if n else np.zeros((0, 3, 3))
-    dirs = np.einsum("nij,hwj->nhwi", rots, d_cam)
-    origins = np.broadcast_to(poses[:, None, None, :3], dirs.shape)
-    return origins, dirs
+    out = np.empty((n, height, width, 6), dtype=np.float32)
+    _fill_rays(poses, rots, a, b, out)
+    return out
+
+
+def camera_rays(poses: np.ndarray, cam: CameraConfig, attitude: np.ndarray | None = None,
+                mount_pitch: np.ndarray | float | None = None, width: int | None = None,
+                height: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Origins (N, H, W, 3) and directions (N, H, W, 3) float32 of camera_ray_array's rays."""
+    rays = camera_ray_array(poses, cam, attitude, mount_pitch, width, height)
+    return rays[..., :3], rays[..., 3:]
 
 
 def solids_mesh(world, sections: int = 64, subdivisions: int = 4):
@@ -201,14 +224,21 @@ class MeshScene:
             return np.zeros(shape[:-1], dtype=np.float32)
         return self._scene.cast_rays(self._o3c.Tensor(rays.reshape(-1, 6)))["t_hit"].numpy().reshape(shape[:-1])
 
+    def cast_array(self, rays: np.ndarray) -> np.ndarray:
+        """cast for rays (..., 6) float32 [origin, direction] (camera_ray_array's layout): t (...) float32."""
+        if rays.size == 0:
+            return np.zeros(rays.shape[:-1], dtype=np.float32)
+        t = self._scene.cast_rays(self._o3c.Tensor.from_numpy(np.ascontiguousarray(rays.reshape(-1, 6))))["t_hit"]
+        return t.numpy().reshape(rays.shape[:-1])
+
     def render(self, poses: np.ndarray, cam: CameraConfig, attitude: np.ndarray | None = None,
                mount_pitch: np.ndarray | float | None = None, width: int | None = None,
                height: int | None = None) -> np.ndarray:
         """(N, H, W) float32 planar depth of the mesh alone (no ground) seen by N cameras at poses (N, 4), clipped to
         cam.max_range (no hit: max_range); attitude and mount_pitch as camera_rays."""
-        o, d = camera_rays(poses, cam, attitude, mount_pitch, width, height)
-        t = self.cast(o, d)
-        return np.minimum(t, np.float32(cam.max_range))
+        rays = camera_ray_array(poses, cam, attitude, mount_pitch, width, height)
+        t = self.cast_array(rays)
+        return np.minimum(t, np.float32(cam.max_range), out=t)
 
     def level_profile(self, poses: np.ndarray, cam: CameraConfig, width: int | None = None) -> np.ndarray:
         """(N, W) float32: per image column the planar depth of the level ray at the camera height (the range

@@ -301,3 +301,17 @@ def test_dprl_eval_runs_on_a_mesh_world(worlds, tmp_path):
     assert rc == 0
     report = json.loads((out / "pretrained.json").read_text())
     assert report  # the metrics were written
+
+
+def test_dprl_fly_goal_check_and_sim_depth_source(worlds):
+    """dprl-fly --depth sim --world site.json: the source renders the mesh; a goal in or near the mesh is refused."""
+    from dprl_flight.config import FlyConfig
+    from dprl_flight.fly.bridge import goal_problem
+    from dprl_flight.fly.depth import SimDepth, make_depth_source
+
+    meshed = worlds["room"][1]
+    fly = FlyConfig()
+    assert isinstance(make_depth_source("sim", Config(), meshed), SimDepth)
+    problem = goal_problem(np.array([9.8, -3.0, 2.0]), fly, meshed)
+    assert problem is not None and "inside the world's mesh" in problem and meshed.mesh in problem
+    assert goal_problem(np.array([14.0, 0.0, 2.0]), fly, meshed) is None  # inside the room, clear of the walls
