@@ -276,20 +276,21 @@ def run_eval(args) -> int:
 
 def _bridge_policy_file(spec: str, mode: str = "bridge") -> Path:
     from dprl_flight.eval.evaluate import EvalError
-    from dprl_flight.policy.runtime import policy_path
+    from dprl_flight.policy.runtime import SHIPPED_MODELS, policy_path
 
-    if spec == "pretrained":
+    if spec in SHIPPED_MODELS:
         return policy_path(spec)
     if spec.endswith(".onnx") and Path(spec).is_file():
         return Path(spec)
     raise EvalError(f"--through {mode}: {spec!r} is not an exported actor; the bridge flies .onnx files (dprl-export "
-                    "onnx RUN --out actor.onnx) or pretrained")
+                    "onnx RUN --out actor.onnx) or a shipped model's name (models/README.md)")
 
 
 def run_through_firmware(args) -> int:
     """--through ardupilot | px4: real-time flights against real SITL firmware (dprl_flight.eval.firmware_eval)."""
     from dprl_flight.eval import firmware_eval as fe
     from dprl_flight.eval.evaluate import EvalError
+    from dprl_flight.policy.runtime import SHIPPED_MODELS
     from dprl_flight.sim.world import GENERATORS
 
     mode = args.through
@@ -318,7 +319,7 @@ def run_through_firmware(args) -> int:
         jobs = 1
     try:
         binary = fe.firmware_binary(mode, args.firmware)
-        name = "pretrained" if args.policy == "pretrained" else policy.stem
+        name = args.policy if args.policy in SHIPPED_MODELS else policy.stem
         report = fe.run_firmware_eval(policy, Path(spec), mode, binary, args.out, name, goals=goals,
                                       radius=args.radius or 65.0, jobs=jobs, max_time=args.max_time or 90.0,
                                       noisy_depth=args.noisy_depth,

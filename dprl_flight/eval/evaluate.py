@@ -26,9 +26,10 @@ import numpy as np
 
 from dprl_flight.config import Config, ConfigError, apply_overrides
 from dprl_flight.eval.metrics import batch_layout, paired_difference, run_episodes, summarize, wilson_interval
+from dprl_flight.policy.runtime import SHIPPED_MODELS  # the shipped models by name (models/)
 from dprl_flight.sim.world import GENERATORS, World, generate_worlds, load_world
 
-NAMED = ("pretrained", "planner", "map-planner")
+NAMED = (*SHIPPED_MODELS, "planner", "map-planner")
 # the paper's Table 3 (AER, ASSE, SR): training environment and random environments, 30 episodes each
 PAPER_TABLE3 = {
     "training world": {"DPRL": (33.685, 191.0, 0.86667), "TD3": (16.205, 202.0, 0.33333),
@@ -141,14 +142,14 @@ def load_policy(spec: str, overrides=(), averaged: bool = False) -> tuple[Policy
 
     overrides = list(overrides)
     if spec in NAMED:
-        if spec == "pretrained":
+        if spec in SHIPPED_MODELS:
             from dprl_flight.policy.runtime import policy_path
 
             path = policy_path(spec)
             if not path.is_file():
-                raise EvalError(f"pretrained: {path} is missing from this checkout")
+                raise EvalError(f"{spec}: {path} is missing from this checkout")
             policy, bind = load_policy(str(path), overrides)
-            policy.name, policy.kind = "pretrained", "onnx"
+            policy.name, policy.kind = spec, "onnx"
             return policy, bind
         cfg = _config(Config(), overrides)
         if spec == "planner":

@@ -39,11 +39,11 @@ _MISSING = object()
 
 # The shipped models (models/ in the repository; docs in models/README.md), by name: `--policy pretrained`.
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
-SHIPPED_MODELS = {"pretrained": "pretrained.onnx"}
+SHIPPED_MODELS = {"pretrained": "pretrained.onnx", "d435-body": "d435-body.onnx"}
 
 
 def policy_path(spec: str | os.PathLike) -> Path:
-    """A shipped model's name (`pretrained`) -> its file under models/; anything else is taken as a path."""
+    """A shipped model's name (`pretrained`, `d435-body`) -> its file under models/; anything else is a path."""
     name = os.fspath(spec)
     return MODELS_DIR / SHIPPED_MODELS[name] if name in SHIPPED_MODELS else Path(name)
 
