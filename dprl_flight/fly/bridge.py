@@ -132,7 +132,7 @@ def goal_problem(goal_enu, fly: FlyConfig, world=None) -> str | None:
         # the other kinds (docs/worlds.md): the exact distance; a cylinder this near was named above (its test is
         # wider than the distance), so a nearest solid within the clearance here is a box or an ellipsoid
         d, idx = world.nearest_obstacle(g)
-        if d[0] < fly.goal_clearance:
+        if d[0] < fly.goal_clearance and int(idx[0]) < world.num_solids:  # the mesh: below
             name = world.solid_name(int(idx[0]))
             kind, row = name.split("[")[0], int(name.split("[")[1][:-1])
             r = getattr(world, kind)[row]

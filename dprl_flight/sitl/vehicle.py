@@ -477,8 +477,11 @@ class SitlVehicle:
         if dist[0] < self.crash_distance:  # every solid kind (World.nearest_obstacle, docs/worlds.md)
             i = int(idx[0])
             name = self.world.solid_name(i)
-            kind, row = name.split("[")[0], int(name.split("[")[1][:-1])
-            if kind == "cylinders":  # a cylinder's index is its row, named as it always was
+            kind, row = (name, 0) if name == "mesh" else (name.split("[")[0], int(name.split("[")[1][:-1]))
+            if kind == "mesh":  # a user's site (World.mesh)
+                reason = f"obstacle mesh at {dist[0]:.2f} m"
+                detail = f"mesh {self.world.mesh} surface {dist[0]:.2f} m < {self.crash_distance:g} m"
+            elif kind == "cylinders":  # a cylinder's index is its row, named as it always was
                 c = self.world.cylinders[row].tolist()
                 base = float(self.world.cylinder_base[row])
                 reason = f"obstacle {row} at {dist[0]:.2f} m"

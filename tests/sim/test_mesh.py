@@ -315,3 +315,20 @@ def test_dprl_fly_goal_check_and_sim_depth_source(worlds):
     problem = goal_problem(np.array([9.8, -3.0, 2.0]), fly, meshed)
     assert problem is not None and "inside the world's mesh" in problem and meshed.mesh in problem
     assert goal_problem(np.array([14.0, 0.0, 2.0]), fly, meshed) is None  # inside the room, clear of the walls
+
+
+def test_sitl_crash_names_the_mesh(worlds):
+    """dprl-sitl's crash check (World.nearest_obstacle) names the mesh."""
+    from dprl_flight.sitl.vehicle import SitlVehicle
+
+    meshed = worlds["room"][1]
+    lines = []
+    v = SitlVehicle(Config(), meshed, "ardupilot", None, ekf_delay=0.5, rate=50.0, out=lines.append)
+    v.position[:] = [9.5, -3.0, 1.5]  # 0.35 m from the west wall
+    v._check_crash()
+    assert any("CRASH" in line and "obstacle mesh at 0.35 m" in line and meshed.mesh in line for line in lines), lines
+    d, idx = meshed.nearest_obstacle(np.array([[9.5, -3.0, 1.5]]))
+    assert meshed.solid_name(int(idx[0])) == "mesh" and abs(d[0] - 0.35) < 1e-3
+    both = dataclasses.replace(trees_world(), mesh=meshed.mesh)
+    d, idx = both.nearest_obstacle(np.array([[9.5, -3.0, 1.5]]))
+    assert both.solid_name(int(idx[0])) == "mesh" and int(idx[0]) == both.num_solids
