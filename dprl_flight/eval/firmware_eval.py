@@ -197,6 +197,8 @@ def fly_once(policy: Path, world: Path, flight: Flight, start_vehicle: Callable,
     from dprl_flight.flightlog.reader import read_flight_log
     from dprl_flight.flightlog.replay import end_reason, flight_metrics
 
+    # absolute: dprl-fly runs in the checkout, the firmware in its run folder
+    out, policy, world = Path(out).resolve(), Path(policy).resolve(), Path(world).resolve()
     out.mkdir(parents=True, exist_ok=True)
     mcap, run_dir = out / f"{flight.tag}.mcap", out / f"{flight.tag}-run"
     t0 = time.monotonic()

@@ -71,11 +71,13 @@ def test_firmware_flags_without_a_firmware_mode_are_refused(tmp_path, capsys):
     assert "--goals" in capsys.readouterr().err
 
 
-def test_px4_flight_to_a_goal_through_dprl_eval(actor_onnx, empty_world, tmp_path, capsys):  # noqa: F811
+def test_px4_flight_to_a_goal_through_dprl_eval(actor_onnx, empty_world, tmp_path, capsys,  # noqa: F811
+                                                monkeypatch):
     firmware(PX4_ENV)
     policy = goal_seeking_onnx(actor_onnx, 1.5, tmp_path / "seek.onnx")
+    monkeypatch.chdir(tmp_path)  # a relative --out, somewhere else than the checkout dprl-fly runs in
     out = tmp_path / "out"
-    code = main([str(policy), "--worlds", str(empty_world), "--out", str(out), "--through", "px4", "--goals", "1",
+    code = main([str(policy), "--worlds", str(empty_world), "--out", "out", "--through", "px4", "--goals", "1",
                  "--radius", "8", "--jobs", "2", "--max-time", "30"])
     text = capsys.readouterr()
     flights = out / "seek-px4-flights"
