@@ -332,3 +332,19 @@ def test_sitl_crash_names_the_mesh(worlds):
     both = dataclasses.replace(trees_world(), mesh=meshed.mesh)
     d, idx = both.nearest_obstacle(np.array([[9.5, -3.0, 1.5]]))
     assert both.solid_name(int(idx[0])) == "mesh" and int(idx[0]) == both.num_solids
+
+
+def test_batch_camera_resize_and_body_mount(worlds):
+    """BatchCamera with `render = "resize"` (the mesh at the capture size, before the resize) and with a body-fixed,
+    pitched camera: as the analytic shapes."""
+    analytic, meshed = worlds["room"]
+    poses = np.array([POSES[1], POSES[2]], dtype=np.float64)
+    att = np.array([[0.1, -0.15, 0.0], [-0.2, 0.1, 0.0]])
+    for cam in (dataclasses.replace(Config().camera, render="resize", capture_width=160, capture_height=120),
+                dataclasses.replace(Config().camera, mount="body", mount_pitch_deg=-10.0)):
+        got = BatchCamera(cam, [meshed, meshed])
+        want = BatchCamera(cam, [analytic, analytic])
+        a = want.render(poses, attitude=att).copy()
+        m = got.render(poses, attitude=att)
+        assert agree(a, m, 0.02) >= 0.99, cam.render
+        assert agree(want.profile, got.profile, 0.02) >= 0.99
