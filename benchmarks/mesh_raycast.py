@@ -1,8 +1,8 @@
 """Which CPU ray caster renders a user's mesh world (docs/worlds.md, "A user's own site: mesh worlds"): rays/s at the
 eval batch sizes, the distance queries (collision, the privileged nearest-obstacle distance) and the install cost.
 
-    PYTHONPATH=/tmp/o3d_site:/tmp/rtree_site .venv/bin/python benchmarks/mesh_raycast.py \
-        [--drones 64] [--rounds 5] [--out docs/results/worlds/mesh_raycast.json]
+    .venv/bin/python benchmarks/mesh_raycast.py [--drones 64] [--rounds 7] [--env-steps 40] \
+        [--out docs/results/worlds/mesh_raycast.json]
 
 The mesh: the `mixed` generator's seed-0 world (~130 solids) triangulated by `mesh.solids_mesh` (cylinders with
 `--sections` sides, ellipsoids as icospheres, boxes as 12 triangles): ~10k triangles, the size of a small
@@ -16,8 +16,9 @@ planar depth directly), max_range 50 m. Each figure is the best of `--rounds` (t
 - trimesh: trimesh's own numpy ray/triangle caster (`trimesh.ray.ray_triangle`), a small batch only.
 - analytic: this project's numba renderer of the same solids (camera.BatchCamera), the reference speed.
 
-Open3D or rtree may be installed out of the venv (pip install --target DIR) and put on PYTHONPATH for the run;
-a candidate that cannot be imported is reported as missing.
+Open3D and trimesh are the project's dependencies; embreex and rtree (trimesh's numpy caster and its closest_point,
+which also needs scipy) may be installed out of the venv (pip install --target DIR) and put on PYTHONPATH for the
+run (the committed JSON: PYTHONPATH=/tmp/rtree_site); a candidate that cannot be imported is reported as missing.
 """
 
 from __future__ import annotations
