@@ -201,6 +201,7 @@ def fly_once(policy: Path, world: Path, flight: Flight, start_vehicle: Callable,
     out, policy, world = Path(out).resolve(), Path(policy).resolve(), Path(world).resolve()
     out.mkdir(parents=True, exist_ok=True)
     mcap, run_dir = out / f"{flight.tag}.mcap", out / f"{flight.tag}-run"
+    mcap.unlink(missing_ok=True)  # an earlier run's log in the same folder is not this flight's
     t0 = time.monotonic()
     code, text, vehicle_text = None, "", ""
     vehicle = None
@@ -215,7 +216,7 @@ def fly_once(policy: Path, world: Path, flight: Flight, start_vehicle: Callable,
                "--max-time", str(max_time), *(["--noisy-depth"] if noisy_depth else []), *fly_args]
         code, text = _run(cmd, timeout=max_time + 400)
     except (RuntimeError, fw.FirmwareUnavailable, OSError) as exc:
-        text = f"the vehicle did not start: {exc}"
+        text = f"the vehicle did not start: {exc}" if not started else f"dprl-fly did not run: {exc}"
     finally:
         if vehicle is not None:
             vehicle.stop()

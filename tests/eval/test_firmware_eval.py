@@ -39,6 +39,19 @@ def test_the_summary_counts_reached_goals_with_a_wilson_interval():
     assert s["failures"] == [{"tag": "goal-002", "bearing_deg": 2, "reason": "collision: ..."}]
 
 
+def test_a_vehicle_that_does_not_start_is_a_failed_flight_that_says_why(tmp_path):
+    def start(run_dir, slot):
+        raise RuntimeError(f"arducopter died on start (instance {slot})")
+
+    (tmp_path / "goal-000.mcap").write_bytes(b"an earlier run's log")
+    row = fe.fly_once(Path("models/pretrained.onnx"), WORLD, fe.Flight("goal-000", 0.0, [0.0, 65.0, 5.0]), start,
+                      tmp_path, slot=11)
+    assert (row["exit"], row["exit_name"], row["reached"], row["log"]) == (None, "VEHICLE_FAILED", False, None)
+    assert row["reason"] == "the vehicle did not start: arducopter died on start (instance 11)"
+    assert (tmp_path / "goal-000.fly.log").read_text() == row["reason"]
+    assert not (tmp_path / "goal-000.mcap").exists()
+
+
 @pytest.mark.parametrize("autopilot,env", [("px4", PX4_ENV), ("ardupilot", ARDUPILOT_ENV)])
 def test_without_firmware_the_error_names_the_flag_and_the_variable(autopilot, env, monkeypatch, tmp_path, capsys):
     monkeypatch.delenv(env, raising=False)
