@@ -23,10 +23,11 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python -m dprl_flight.cli.demo --out logs/demo
 
-# two workers: the real-time flights on one (tests/conftest.py groups them), the CPU-bound tests on the other;
-# -rs lists each skipped test with its reason (the real-autopilot tests say "not run: ..." without their binaries)
+# two workers: the real-time flights in two groups, each on one worker (tests/conftest.py), the CPU-bound tests
+# around them; -rs lists each skipped test with its reason (the real-autopilot tests say "not run: ..." without their
+# binaries); --durations shows where the time went
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadgroup -rs
+	$(BIN)/python -m pytest -n 2 --dist loadgroup -rs --durations=15
 
 bench: $(STAMP)
 	$(BIN)/dprl-sim bench --envs 64 --steps 1000
