@@ -254,9 +254,8 @@ class NavVectorEnv(VectorEnv):
             if near.any():
                 r = rows[near]
                 delta = closest[near] - pos[near]
-                b = np.arctan2(delta[:, 1], delta[:, 0]) - self.model.yaw[drones[r]]
                 d[r] = dm[near]
-                bearing[r] = (b + np.pi) % (2 * np.pi) - np.pi
+                bearing[r] = frames.wrap_angle(np.arctan2(delta[:, 1], delta[:, 0]) - self.model.yaw[drones[r]])
         return d, bearing
 
     def _nearest_solids(self, sel=slice(None)) -> tuple[np.ndarray, np.ndarray]:
