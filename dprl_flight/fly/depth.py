@@ -8,7 +8,9 @@ rejected), `close()`.
   `noise.model = "stereo"` the sensor model's own metres, where it has no data max_range as for a real camera).
   A surface at 0 m (the camera on the ground, or the near noise value) is delivered as SURFACE_AT_LENS_M, near.
 - `replay:FILE.mcap`: the /camera/depth frames of a flight log, in order, one per call.
-- `udp:HOST:PORT`: the plug-in point for a real camera. A companion process (RealSense, OAK-D, a ROS node...)
+- `realsense[:SERIAL]`, `realsense-file:FILE.db3`, `rosbag:PATH[:TOPIC]`: real cameras and their recordings
+  (dprl_flight/cameras: reprojected into the policy's camera by both intrinsics; docs/real_cameras.md).
+- `udp:HOST:PORT`: the plug-in point for any other camera. A companion process (RealSense, OAK-D, a ROS node...)
   sends one UDP datagram per frame: a 24-byte little-endian header ``b"DPTH", uint32 height, uint32 width,
   uint32 encoding (1 = float32 metres, 2 = uint16 millimetres), uint64 capture time (CLOCK_MONOTONIC ns)`` then
   the pixels, row-major, planar depth, already resized to the policy's camera size. Zero, negative, NaN or inf = no
