@@ -116,24 +116,19 @@ class Bag:
             from rosbags.rosbag1 import Writer as Writer1
 
             assert self.ros1
-            with Writer1(path) as w:
-                conns = {}
-                for i in order:
-                    topic, t, msg = self.messages[i]
-                    if topic not in conns:
-                        conns[topic] = w.add_connection(topic, msg.__msgtype__, typestore=self.ts)
-                    w.write(conns[topic], t, self.ts.serialize_ros1(msg, msg.__msgtype__))
-            return path
-        from rosbags.rosbag2 import StoragePlugin, Writer
+            writer, serialize = Writer1(path), self.ts.serialize_ros1
+        else:
+            from rosbags.rosbag2 import StoragePlugin, Writer
 
-        plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
-        with Writer(path, version=9, storage_plugin=plugin) as w:
+            plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
+            writer, serialize = Writer(path, version=9, storage_plugin=plugin), self.ts.serialize_cdr
+        with writer as w:
             conns = {}
             for i in order:
                 topic, t, msg = self.messages[i]
                 if topic not in conns:
                     conns[topic] = w.add_connection(topic, msg.__msgtype__, typestore=self.ts)
-                w.write(conns[topic], t, self.ts.serialize_cdr(msg, msg.__msgtype__))
+                w.write(conns[topic], t, serialize(msg, msg.__msgtype__))
         return path
 
 
